@@ -1,0 +1,159 @@
+"""The run configuration every role reads, and the control-scheme names of the paper.
+
+A scheme is a torque law and a commanded-acceleration law (Khosla & Kanade 1987, §2):
+
+    u1 = Kp(q_d − q) − Kv v                 (eq. 2)
+    u2 = Kp(q_d − q) + Kv(v_d − v)          (eq. 3)
+    u3 = Kp(q_d − q) + Kv(v_d − v) + a_d    (eq. 4)
+
+    IJC: τ = J u                            (eq. 5, J = Table 1's constant inertias)
+    CT:  τ = M̃(q)u + C̃(q,v)v + g̃(q)       (eq. 6)
+    RCT: τ = M̃(q)u + g̃(q)                  (eq. 7)
+
+"CT3" is CT with u3, and so on: nine schemes in all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+TORQUE_LAWS = ("IJC", "CT", "RCT")
+ACCEL_LAWS = (1, 2, 3)
+ALL_SCHEMES = tuple(f"{law}{i}" for law in ("CT", "RCT", "IJC") for i in ACCEL_LAWS)
+
+
+class ConfigError(ValueError):
+    """A configuration value or scheme name that cannot be used; the message says which."""
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """torque_law: "IJC" | "CT" | "RCT"; accel_law: 1 | 2 | 3 (eq. 2, 3 or 4)."""
+
+    torque_law: str
+    accel_law: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.torque_law}{self.accel_law}"
+
+    @property
+    def uses_dynamics_server(self) -> bool:
+        return self.torque_law != "IJC"
+
+    @classmethod
+    def parse(cls, text: str) -> Scheme:
+        name = text.strip().upper()
+        for law in ("RCT", "IJC", "CT"):
+            if name.startswith(law) and name[len(law):] in ("1", "2", "3"):
+                return cls(law, int(name[len(law):]))
+        raise ConfigError(f"unknown scheme {text!r}: expected one of {', '.join(ALL_SCHEMES)}")
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    """Per-joint velocity estimator (joint_controllers.kalman).
+
+    jerk_psd: spectral density of the white-noise jerk driving the constant-acceleration
+      model [q, v, a], (rad/s³)²/Hz. Larger tracks faster, smaller smooths more.
+    encoder_std: encoder measurement noise, rad; None = quantization noise Δ/√12 of the
+      configured encoder (or 1e-7 rad without quantization).
+    """
+
+    jerk_psd: float = 2.0e4
+    encoder_std: float | None = None
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that fixes a run's result, besides the trajectory and the scheme.
+
+    period: control period T, s (2 ms as in the paper; 1 ms must work).
+    physics_substep: MuJoCo timestep, s; must divide `period` and be ≤ 0.5 ms.
+    compute_delay: simulated time from sample k until τ(k) reaches the amplifiers, s; a
+      multiple of the substep, < period. Before it the amplifiers hold τ(k−1) (zero-order hold).
+    settle_time: time at the trajectory's first point before t = 0, under the scheme's own
+      controller, not scored, s.
+    tail_time: time scored after the trajectory's last segment ends, s.
+    encoder_bits: encoder resolution in bits per revolution; 0 = no quantization.
+    velocity_sensor: also measure joint velocity (a tachometer) and fuse it in the filter.
+    velocity_noise_std: the velocity sensor's white noise, rad/s.
+    encoder_noise_std: white noise added to the true angle before quantization, rad.
+    mismatch: max relative error of each link's mass and rotational inertia in the
+      dynamics server's estimated model (uniform in ±mismatch); 0 = the exact model.
+    mismatch_seed: seed of those errors.
+    noise_seed: seed of the sensor noise streams (one stream per source and joint).
+    """
+
+    period: float = 0.002
+    physics_substep: float = 0.0005
+    compute_delay: float = 0.0
+    settle_time: float = 0.5
+    tail_time: float = 0.25
+    encoder_bits: int = 16
+    velocity_sensor: bool = False
+    velocity_noise_std: float = 0.01
+    encoder_noise_std: float = 0.0
+    mismatch: float = 0.10
+    mismatch_seed: int = 0
+    noise_seed: int = 0
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+
+    def __post_init__(self) -> None:
+        substeps = self.period / self.physics_substep
+        if self.period <= 0 or self.physics_substep <= 0 or self.physics_substep > 0.0005 + 1e-12:
+            raise ConfigError("period must be > 0 and physics_substep in (0, 0.5 ms]")
+        if abs(substeps - round(substeps)) > 1e-9:
+            raise ConfigError(f"physics_substep {self.physics_substep} s must divide period {self.period} s")
+        delay_steps = self.compute_delay / self.physics_substep
+        if not (0 <= self.compute_delay < self.period) or abs(delay_steps - round(delay_steps)) > 1e-9:
+            raise ConfigError("compute_delay must be a multiple of physics_substep in [0, period)")
+        if not (0 <= self.mismatch < 1) or not math.isfinite(self.mismatch):
+            raise ConfigError("mismatch must be in [0, 1)")
+        if self.encoder_bits < 0 or self.settle_time < 0 or self.tail_time < 0:
+            raise ConfigError("encoder_bits, settle_time and tail_time must be ≥ 0")
+
+    @property
+    def substeps_per_tick(self) -> int:
+        return round(self.period / self.physics_substep)
+
+    @property
+    def delay_substeps(self) -> int:
+        return round(self.compute_delay / self.physics_substep)
+
+    @property
+    def settle_ticks(self) -> int:
+        return round(self.settle_time / self.period)
+
+    def tick_time(self, k: int) -> float:
+        """Trajectory time of tick k, s: t = (k − settle_ticks)·T (negative while settling)."""
+        return (k - self.settle_ticks) * self.period
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SimConfig:
+        data = dict(data)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
+        kalman = data.pop("kalman", {})
+        try:
+            return cls(kalman=KalmanConfig(**kalman), **data)
+        except TypeError as e:
+            raise ConfigError(f"bad configuration: {e}") from None
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> SimConfig:
+        try:
+            with open(path, "rb") as f:
+                return cls.from_dict(tomllib.load(f))
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"{path}: {e}") from None
