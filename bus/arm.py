@@ -52,7 +52,10 @@ class ArmLimits:
 def arm_limits(path: str | Path = ROBOT_DESCRIPTION) -> ArmLimits:
     """Parse joint ranges and actuator torque limits from the MJCF at `path`."""
     root = ET.parse(path).getroot()
-    joints = [j for j in root.find("worldbody").iter("joint") if j.get("type", "hinge") == "hinge"]
+    worldbody = root.find("worldbody")
+    if worldbody is None:
+        raise ValueError(f"{path}: no <worldbody>")
+    joints = [j for j in worldbody.iter("joint") if j.get("type", "hinge") == "hinge"]
     names = tuple(j.attrib["name"] for j in joints)
     ranges = np.array([[float(x) for x in j.attrib["range"].split()] for j in joints])
     limit_by_joint = {}

@@ -63,10 +63,15 @@ class KalmanConfig:
       model [q, v, a], (rad/s³)²/Hz. Larger tracks faster, smaller smooths more.
     encoder_std: encoder measurement noise, rad; None = quantization noise Δ/√12 of the
       configured encoder (or 1e-7 rad without quantization).
+    min_bandwidth_factor: the joint controller raises a joint's jerk_psd, if needed, so the
+      filter's bandwidth ω₀ = (jerk_psd / (encoder_std²·T))^(1/6) is at least this factor
+      times the joint's velocity gain k_v (a velocity estimate slower than the loop it
+      closes destabilises joints 4 and 6); 0 disables. See joint_controllers.controller.
     """
 
-    jerk_psd: float = 2.0e4
+    jerk_psd: float = 10.0
     encoder_std: float | None = None
+    min_bandwidth_factor: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ class SegmentTable:
         if not segments:
             raise ValueError("a joint needs at least one segment")
         self.segments = sorted(segments, key=lambda s: s.t_start)
-        for prev, nxt in zip(self.segments, self.segments[1:]):
+        for prev, nxt in zip(self.segments, self.segments[1:], strict=False):
             if abs(prev.t_end - nxt.t_start) > 1e-9:
                 raise ValueError(
                     f"joint {prev.joint + 1}: segment at t={nxt.t_start} s does not start where "

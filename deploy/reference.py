@@ -1,0 +1,83 @@
+"""The in-process reference: every role's code wired together in one process, no bus.
+
+One tick k (period T), the same order as the distributed runtime:
+
+    plant ──sample k (encoder counts, optional velocity sensor)──▶ joint j
+    joint j: Kalman update → v̂_j ; u_j = eq. (2|3|4) at t_k ; IJC: τ_j = J_j u_j
+    CT/RCT:  dynamics server: τ = M̃(q)u + C̃(q,v)v + g̃(q)  |  M̃(q)u + g̃(q)   (q = encoder angles)
+    joint j: clamp τ_j to its limit ──▶ plant amplifier, applied `compute_delay` after sample k
+
+This run is the oracle every distributed run is checked against; it shares every line of
+control and physics code with them (joint_controllers, dynamics_server, plant_sim).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from bus.config import Scheme, SimConfig
+from dynamics_server.model import InverseDynamics
+from joint_controllers.controller import JointController
+from plant_sim.plant import Plant
+from supervisor.evaluation import SERIES, SchemeRun
+from supervisor.trajectory import Trajectory
+
+ProgressFn = Callable[[int, int], None]
+
+
+def tick_count(trajectory: Trajectory, config: SimConfig) -> int:
+    """Ticks in a run: the settling period, then t = 0 .. t_end + tail inclusive."""
+    scored = math.floor((trajectory.t_end + config.tail_time) / config.period + 1e-9) + 1
+    return config.settle_ticks + scored
+
+
+def run_scheme(trajectory: Trajectory, scheme: Scheme, config: SimConfig,
+               dynamics: InverseDynamics | None = None,
+               progress: ProgressFn | None = None) -> SchemeRun:
+    """Simulate `scheme` on `trajectory` in one process and record every tick.
+
+    The arm starts at rest at the trajectory's first point and settles there under the scheme's
+    own controller for config.settle_time before t = 0. `dynamics` may be shared between schemes
+    (it holds no state between ticks); by default it is built from the config's mismatch.
+    """
+    q0 = trajectory.q[0]
+    plant = Plant(config)
+    plant.reset(q0)
+    tables = trajectory.tables()
+    joints = [JointController(j, scheme, config, tables[j], float(q0[j])) for j in range(6)]
+    if scheme.uses_dynamics_server and dynamics is None:
+        dynamics = InverseDynamics(config.mismatch, config.mismatch_seed)
+    n = tick_count(trajectory, config)
+    rec = {name: np.zeros((n, 6)) for name in SERIES}
+    q_meas, v_hat, u = np.zeros(6), np.zeros(6), np.zeros(6)
+    tau_applied = np.zeros(6)
+    for k in range(n):
+        sample = plant.sample()
+        for j, joint in enumerate(joints):
+            v_sensor = None if sample.v_meas is None else float(sample.v_meas[j])
+            st = joint.update(k, float(sample.q_meas[j]), v_sensor)
+            q_meas[j], v_hat[j], u[j] = st.q, st.v_hat, st.u
+            rec["q_d"][k, j], rec["v_d"][k, j], rec["a_d"][k, j] = st.q_d, st.v_d, st.a_d
+            rec["tau_inertial"][k, j] = st.tau_ijc
+        if scheme.uses_dynamics_server:
+            assert dynamics is not None
+            tau_cmd, inertial, velocity, gravity = dynamics.compute(scheme.torque_law, q_meas, v_hat, u)
+            rec["tau_inertial"][k] = inertial
+            rec["tau_velocity"][k] = velocity
+            rec["tau_gravity"][k] = gravity
+        else:
+            tau_cmd = rec["tau_inertial"][k].copy()
+        for j, joint in enumerate(joints):
+            tau_applied[j], saturated = joint.torque_command(float(tau_cmd[j]))
+            rec["saturated"][k, j] = 1.0 if saturated else 0.0
+        rec["q"][k], rec["v"][k] = sample.q, sample.v
+        rec["q_meas"][k], rec["v_hat"][k], rec["u"][k] = q_meas, v_hat, u
+        rec["tau"][k] = plant.step(tau_applied)
+        if progress is not None:
+            progress(k + 1, n)
+    ks = np.arange(n)
+    t = np.array([config.tick_time(int(k)) for k in ks])
+    return SchemeRun(scheme.name, trajectory.name, ks, t, rec)

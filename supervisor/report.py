@@ -1,0 +1,457 @@
+"""Reports of the tracking experiments (Khosla & Kanade 1987, §5.2): Table 2, MCAP logs, Figures 2-20.
+
+* :func:`format_table2` — the maximum tracking errors of each scheme (the paper's Table 2) as a
+  plain-text table that is also GitHub Markdown, with our numbers beside the paper's for the
+  schemes the paper reports (CT3, RCT3, IJC3; joints 1-3).
+* :func:`write_mcap` / :func:`read_mcap` — every tick of every run as JSON messages in an MCAP
+  file that Foxglove opens (channel ``/<scheme>/joints``), and its exact read-back.
+* :func:`write_figures` — PNGs after the paper's Figures 2-20.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from supervisor.evaluation import PAPER_TABLE2, SERIES, SchemeRun
+
+#: Name of the MCAP metadata record written by :func:`write_mcap`.
+MCAP_METADATA_NAME = "ddarm"
+#: Name of the JSON schema of the per-tick messages.
+MCAP_SCHEMA_NAME = "ddarm.JointsTick"
+
+_N_JOINTS = 6
+
+
+# --------------------------------------------------------------------------------------------------
+# Table 2
+# --------------------------------------------------------------------------------------------------
+
+def _sig3(x: float) -> str:
+    """3 significant digits, trailing zeros kept (0.0120, 1.23e-05); nan/inf as such."""
+    x = float(x)
+    if not math.isfinite(x):
+        return str(x)
+    if x == 0.0:
+        return "0"
+    return f"{x:#.3g}"
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence[str]) -> list[str]:
+    """A Markdown pipe table padded so that it also reads as a plain-text table.
+
+    align: per column "l" or "r".
+    """
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    widths = [max(w, 3) for w in widths]
+
+    def cell(text: str, i: int) -> str:
+        return text.rjust(widths[i]) if align[i] == "r" else text.ljust(widths[i])
+
+    lines = ["| " + " | ".join(cell(h, i) for i, h in enumerate(header)) + " |"]
+    seps = [("-" * (w - 1) + ":") if a == "r" else ("-" * w) for w, a in zip(widths, align, strict=True)]
+    lines.append("| " + " | ".join(seps) + " |")
+    for r in rows:
+        lines.append("| " + " | ".join(cell(c, i) for i, c in enumerate(r)) + " |")
+    return lines
+
+
+def format_table2(summaries: list[dict]) -> str:
+    """The maximum tracking errors of each scheme, in the style of the paper's Table 2.
+
+    summaries: :func:`supervisor.evaluation.tracking_accuracy` dicts (needs "scheme",
+    "max_pos_error", "max_vel_error"; uses "trajectory" and "saturation_counts" if present),
+    shown in the order given.
+
+    Layout (fits a terminal with all nine schemes): two tables of ours — position errors and
+    velocity errors, joints 1-6 as rows, one column per scheme — then, for the schemes that are in
+    the paper's Table 2, a compact comparison (scheme, joint 1-3, ours, paper, ours/paper), and a
+    line on torque saturation if any scheme hit the limit.
+    """
+    if not summaries:
+        return "(no runs)"
+    schemes = [str(s["scheme"]) for s in summaries]
+    trajectories = sorted({str(s["trajectory"]) for s in summaries if s.get("trajectory") is not None})
+    on = f" on {', '.join(trajectories)}" if trajectories else ""
+    out: list[str] = [f"Maximum tracking errors{on} (ours; scored samples t >= 0; plant's true state)", ""]
+
+    for key, title in (("max_pos_error", "pos err (rad)"), ("max_vel_error", "vel err (rad/s)")):
+        n_j = max(len(s[key]) for s in summaries)
+        rows = [
+            [str(j + 1)] + [_sig3(s[key][j]) if j < len(s[key]) else "-" for s in summaries]
+            for j in range(n_j)
+        ]
+        out.append(title)
+        out.append("")
+        out += _md_table(["joint", *schemes], rows, ["r"] * (1 + len(schemes)))
+        out.append("")
+
+    in_paper = [s for s in summaries if s["scheme"] in PAPER_TABLE2]
+    if in_paper:
+        rows = []
+        for s in in_paper:
+            paper = PAPER_TABLE2[s["scheme"]]
+            for j in range(3):
+                row = [str(s["scheme"]), str(j + 1)]
+                for key, pkey in (("max_pos_error", "pos"), ("max_vel_error", "vel")):
+                    ours, theirs = float(s[key][j]), float(paper[pkey][j])
+                    ratio = ours / theirs if theirs else math.nan
+                    row += [_sig3(ours), f"{theirs:g}", _sig3(ratio)]
+                rows.append(row)
+        header = ["scheme", "joint", "pos err (rad)", "paper", "ratio", "vel err (rad/s)", "paper", "ratio"]
+        out.append("Comparison with the paper's Table 2 (T1, joints 1-3; ratio = ours / paper)")
+        out.append("")
+        out += _md_table(header, rows, ["l", "r", "r", "r", "r", "r", "r", "r"])
+        out.append("")
+
+    saturated = [
+        (s["scheme"], [int(c) for c in s["saturation_counts"]])
+        for s in summaries
+        if any(int(c) for c in s.get("saturation_counts", ()))
+    ]
+    if saturated:
+        parts = "; ".join(f"{name} {counts}" for name, counts in saturated)
+        out.append(f"Torque saturation (ticks at the limit, joints 1-6, settling included): {parts}")
+    else:
+        out.append("Torque saturation: none.")
+    return "\n".join(out)
+
+
+# --------------------------------------------------------------------------------------------------
+# MCAP
+# --------------------------------------------------------------------------------------------------
+
+def _series_names(run: SchemeRun) -> list[str]:
+    """The run's series, in SERIES order first, then any others in their own order."""
+    return [n for n in SERIES if n in run.series] + [n for n in run.series if n not in SERIES]
+
+
+def _json_schema(names: Iterable[str]) -> bytes:
+    value = {"type": ["number", "null", "string"],
+             "description": "float; null = NaN; \"Infinity\"/\"-Infinity\" = ±inf"}
+    props: dict[str, Any] = {
+        "k": {"type": "integer", "description": "controller tick index"},
+        "t": {"type": "number", "description": "trajectory time, s (negative while settling)"},
+    }
+    for n in names:
+        props[n] = {"type": "array", "items": value, "minItems": _N_JOINTS, "maxItems": _N_JOINTS,
+                    "description": f"{n}, joints 1-6"}
+    schema = {
+        "$schema": "http://json-schema.org/draft-07/schema#",
+        "title": MCAP_SCHEMA_NAME,
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+    }
+    return json.dumps(schema, sort_keys=False).encode()
+
+
+def _rows_to_json(arr: np.ndarray) -> list:
+    """(n, m) float array -> list of lists whose JSON is valid (no NaN/Infinity literals) and exact.
+
+    Finite values stay floats (json writes repr(float), which round-trips float64 exactly);
+    NaN -> null; ±inf -> "Infinity"/"-Infinity" (numpy parses both back).
+    """
+    arr = np.asarray(arr, dtype=np.float64)
+    rows = arr.tolist()
+    if np.isfinite(arr).all():
+        return rows
+    for i in np.flatnonzero(~np.isfinite(arr).all(axis=1)):
+        rows[i] = [_nonfinite_to_json(x) for x in rows[i]]
+    return rows
+
+
+def _nonfinite_to_json(x: float) -> float | str | None:
+    if math.isnan(x):
+        return None
+    if math.isinf(x):
+        return "Infinity" if x > 0 else "-Infinity"
+    return x
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
+    """Write every tick of every run to an MCAP file (JSON messages, jsonschema schemas).
+
+    One channel per scheme, ``/<scheme>/joints``, one message per tick with payload
+    ``{"k": int, "t": float, <series name>: [6 floats], ...}``. log_time = publish_time = ns of
+    ``t - t0`` where t0 is the earliest ``t[0]`` of all runs (so that trajectory time t = 0 lines up
+    on every channel in Foxglove; with equal settling it is each run's own ``t[0]``); sequence =
+    the tick's row index. Messages are written in log-time order across channels, zstd-compressed.
+    Channel metadata holds the run's trajectory and its ``extra`` (JSON). ``metadata`` is written as
+    the metadata record "ddarm", non-string values as their JSON.
+    """
+    from mcap.writer import CompressionType, Writer
+
+    runs = list(runs)
+    topics = [f"/{r.scheme}/joints" for r in runs]
+    if len(set(topics)) != len(topics):
+        raise ValueError(f"duplicate schemes in runs: {[r.scheme for r in runs]}")
+    t0 = min((float(r.t[0]) for r in runs if len(r.t)), default=0.0)
+
+    stamps = []
+    for r in runs:
+        t = np.asarray(r.t, dtype=np.float64)
+        ns = np.rint((t - t0) * 1e9).astype(np.int64)
+        if len(ns) and (ns[0] < 0 or np.any(np.diff(ns) < 0)):
+            raise ValueError(f"{r.scheme}: t must be non-decreasing (log times would go back)")
+        stamps.append(ns)
+
+    try:
+        import zstandard  # noqa: F401
+        compression = CompressionType.ZSTD
+    except ImportError:  # pragma: no cover
+        compression = CompressionType.NONE
+
+    with open(path, "wb") as f:
+        writer = Writer(f, compression=compression)
+        writer.start(profile="", library="ddarm supervisor.report")
+        schema_ids: dict[bytes, int] = {}
+        channel_ids, payloads = [], []
+        for r in runs:
+            names = _series_names(r)
+            schema = _json_schema(names)
+            if schema not in schema_ids:
+                schema_ids[schema] = writer.register_schema(
+                    name=MCAP_SCHEMA_NAME, encoding="jsonschema", data=schema)
+            chan_meta = {"scheme": str(r.scheme), "trajectory": str(r.trajectory)}
+            try:
+                chan_meta["extra"] = json.dumps(r.extra, default=_jsonable)
+            except (TypeError, ValueError):
+                chan_meta["extra"] = json.dumps({"unserialisable": sorted(map(str, r.extra))})
+            channel_ids.append(writer.register_channel(
+                topic=f"/{r.scheme}/joints", message_encoding="json",
+                schema_id=schema_ids[schema], metadata=chan_meta))
+            cols = {n: _rows_to_json(r.series[n]) for n in names}
+            for n, rows in cols.items():
+                if len(rows) != len(r.t):
+                    raise ValueError(f"{r.scheme}: series {n} has {len(rows)} rows, t has {len(r.t)}")
+            ks = np.asarray(r.k).tolist()
+            ts = np.asarray(r.t, dtype=np.float64).tolist()
+            payloads.append((ks, ts, cols))
+
+        order = sorted((int(ns), ri, i) for ri, st in enumerate(stamps) for i, ns in enumerate(st))
+        for ns, ri, i in order:
+            ks, ts, cols = payloads[ri]
+            msg = {"k": int(ks[i]), "t": ts[i]}
+            for n, rows in cols.items():
+                msg[n] = rows[i]
+            writer.add_message(channel_id=channel_ids[ri], log_time=ns, publish_time=ns,
+                               sequence=i, data=json.dumps(msg, allow_nan=False).encode())
+
+        meta = {str(k): v if isinstance(v, str) else json.dumps(v, default=_jsonable)
+                for k, v in metadata.items()}
+        writer.add_metadata(MCAP_METADATA_NAME, meta)
+        writer.finish()
+
+
+def read_mcap(path) -> dict[str, SchemeRun]:
+    """Read back a file written by :func:`write_mcap`: scheme -> SchemeRun (k, t, series exact).
+
+    NaN comes back as NaN (any payload), ±inf as ±inf; ``extra`` is its JSON (arrays as lists).
+    """
+    from mcap.reader import make_reader
+
+    chans: dict[int, dict[str, Any]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        for channel in (summary.channels.values() if summary is not None else ()):
+            chans[channel.id] = {"channel": channel, "seq": [], "msgs": []}
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            c = chans.get(channel.id)
+            if c is None:
+                c = chans[channel.id] = {"channel": channel, "seq": [], "msgs": []}
+            c["seq"].append(message.sequence)
+            c["msgs"].append(json.loads(message.data))
+
+    runs: dict[str, SchemeRun] = {}
+    for c in chans.values():
+        ch = c["channel"]
+        order = np.argsort(np.asarray(c["seq"]), kind="stable")
+        msgs = [c["msgs"][i] for i in order]
+        if msgs:
+            names = [n for n in msgs[0] if n not in ("k", "t")]
+            series = {n: np.array([m[n] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
+                      for n in names}
+        else:
+            series = {n: np.empty((0, _N_JOINTS)) for n in SERIES}
+        scheme = ch.metadata.get("scheme") or ch.topic.strip("/").removesuffix("/joints")
+        extra = json.loads(ch.metadata["extra"]) if "extra" in ch.metadata else {}
+        runs[scheme] = SchemeRun(
+            scheme=scheme,
+            trajectory=ch.metadata.get("trajectory", ""),
+            k=np.array([m["k"] for m in msgs], dtype=np.int64),
+            t=np.array([m["t"] for m in msgs], dtype=np.float64),
+            series=series,
+            extra=extra,
+        )
+    return runs
+
+
+def read_mcap_metadata(path) -> dict[str, str]:
+    """The "ddarm" metadata record of a file written by :func:`write_mcap` (values as strings)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for rec in make_reader(f).iter_metadata():
+            if rec.name == MCAP_METADATA_NAME:
+                return dict(rec.metadata)
+    return {}
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------------
+
+#: The paper's figure numbers for the per-scheme tracking plots.
+_POS_FIG = {"CT3": 3, "IJC3": 4, "RCT3": 5}
+_VEL_FIG = {"CT3": 6, "IJC3": 7, "RCT3": 8}
+
+
+def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
+    """PNGs after the paper's Figures 2-20 (scored samples t >= 0 only). Returns the paths written.
+
+    * fig02_desired_joint2.png — q_d, v_d, a_d of joint 2 (of the first run);
+    * fig03..05_position_tracking_<S>.png, fig06..08_velocity_tracking_<S>.png — q_d vs q and
+      v_d vs v, joints 1-3, for CT3/IJC3/RCT3 if present (else position_tracking_<S>.png and
+      velocity_tracking_<S>.png for every scheme);
+    * fig09..14_{pos,vel}_error_joint<j>.png — q_d - q and v_d - v, all schemes overlaid;
+    * fig15..17_torque_joint<j>.png — applied torque, all schemes overlaid;
+    * fig18..20_torque_components_CT3_joint<j>.png — CT3's inertial, velocity-dependent and
+      gravity torques, their sum and the applied torque (if CT3 is present).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = list(runs)
+    written: list[Path] = []
+    if not runs:
+        return written
+
+    colors = plt.get_cmap("tab10").colors
+    color = {r.scheme: colors[i % len(colors)] for i, r in enumerate(runs)}
+    one_traj = len({r.trajectory for r in runs}) == 1
+    traj = f" ({runs[0].trajectory})" if one_traj and runs[0].trajectory else ""
+
+    def label(r: SchemeRun) -> str:
+        return r.scheme if one_traj else f"{r.scheme} ({r.trajectory})"
+
+    def scored(r: SchemeRun, name: str | None = None) -> np.ndarray:
+        s = r.scored
+        return r.t[s] if name is None else np.asarray(r[name])[s]
+
+    def save(fig, name: str) -> None:
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+
+    # Figure 2: desired trajectory of joint 2.
+    r0 = runs[0]
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6.5), layout="constrained")
+    for ax, (name, unit) in zip(axes, (("q_d", "rad"), ("v_d", "rad/s"), ("a_d", "rad/s²")), strict=True):
+        ax.plot(scored(r0), scored(r0, name)[:, 1], color="k", lw=1.2)
+        ax.set_ylabel(f"{name} ({unit})")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"Figure 2: Desired trajectories for joint 2{traj}")
+    save(fig, "fig02_desired_joint2.png")
+
+    # Figures 3-8: position and velocity tracking, joints 1-3, per scheme.
+    paper_runs = [r for r in runs if r.scheme in _POS_FIG]
+    track_runs = sorted(paper_runs, key=lambda r: _POS_FIG[r.scheme]) if paper_runs else runs
+    for kind, des, act, unit, figno, word in (
+        ("position", "q_d", "q", "rad", _POS_FIG, "Position"),
+        ("velocity", "v_d", "v", "rad/s", _VEL_FIG, "Velocity"),
+    ):
+        for r in track_runs:
+            fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7, 6.5), layout="constrained")
+            t = scored(r)
+            d, a = scored(r, des), scored(r, act)
+            for j, ax in enumerate(axes):
+                ax.plot(t, d[:, j], color="k", lw=1.0, ls="--", label=f"desired {des}")
+                ax.plot(t, a[:, j], color=color[r.scheme], lw=1.2, label=f"actual {act}")
+                ax.set_ylabel(f"joint {j + 1} ({unit})")
+                ax.grid(alpha=0.3)
+            axes[0].legend(loc="best", fontsize=8)
+            axes[-1].set_xlabel("time (s)")
+            n = figno.get(r.scheme)
+            prefix = f"Figure {n}: " if n else ""
+            fig.suptitle(f"{prefix}{word} tracking in {r.scheme}{traj}")
+            fname = f"{kind}_tracking_{r.scheme}.png"
+            save(fig, f"fig{n:02d}_{fname}" if n else fname)
+
+    # Figures 9-14: tracking errors per joint, schemes overlaid.
+    figno = 9
+    for j in range(3):
+        for kind, des, act, unit, word in (
+            ("pos", "q_d", "q", "rad", "Position"),
+            ("vel", "v_d", "v", "rad/s", "Velocity"),
+        ):
+            fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+            for r in runs:
+                e = scored(r, des)[:, j] - scored(r, act)[:, j]
+                ax.plot(scored(r), e, color=color[r.scheme], lw=1.0, label=label(r))
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{des} − {act} ({unit})")
+            ax.grid(alpha=0.3)
+            ax.legend(loc="best", fontsize=8, ncol=3 if len(runs) > 4 else 1)
+            ax.set_title(f"Figure {figno}: {word} tracking errors of joint {j + 1}{traj}")
+            save(fig, f"fig{figno:02d}_{kind}_error_joint{j + 1}.png")
+            figno += 1
+
+    # Figures 15-17: applied torque per joint, schemes overlaid.
+    for j in range(3):
+        fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+        for r in runs:
+            ax.plot(scored(r), scored(r, "tau")[:, j], color=color[r.scheme], lw=1.0, label=label(r))
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("torque τ (N·m)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8, ncol=3 if len(runs) > 4 else 1)
+        ax.set_title(f"Figure {15 + j}: Applied torque of joint {j + 1}{traj}")
+        save(fig, f"fig{15 + j}_torque_joint{j + 1}.png")
+
+    # Figures 18-20: torque components of CT3.
+    ct3 = next((r for r in runs if r.scheme == "CT3"), None)
+    if ct3 is not None:
+        t = scored(ct3)
+        comps = [(n, scored(ct3, n)) for n in ("tau_inertial", "tau_velocity", "tau_gravity")]
+        total = sum(c for _, c in comps)
+        tau = scored(ct3, "tau")
+        names = {"tau_inertial": "inertial M̃(q)u", "tau_velocity": "velocity-dependent C̃(q,v)v",
+                 "tau_gravity": "gravity g̃(q)"}
+        for j in range(3):
+            fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+            ax.plot(t, tau[:, j], color="tab:red", lw=3.0, alpha=0.35, label="applied τ")
+            ax.plot(t, total[:, j], color="k", lw=0.9, ls="--", label="sum of components")
+            for (n, c), col in zip(comps, ("tab:blue", "tab:orange", "tab:green"), strict=True):
+                ax.plot(t, c[:, j], color=col, lw=1.1, label=names[n])
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"joint {j + 1} torque (N·m)")
+            ax.grid(alpha=0.3)
+            ax.legend(loc="best", fontsize=8)
+            ax.set_title(f"Figure {18 + j}: Torque components in CT3, joint {j + 1}{traj}")
+            save(fig, f"fig{18 + j}_torque_components_CT3_joint{j + 1}.png")
+
+    return written

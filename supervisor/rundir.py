@@ -1,0 +1,73 @@
+"""Run directories: where a run's results and its provenance are written.
+
+A run directory holds
+    summary.json     the tracking accuracy of each scheme (see supervisor.evaluation)
+    provenance.json  the resolved configuration, seeds, model mismatch, git commit, versions
+    timeseries.mcap  every per-tick series of every scheme (opens in Foxglove)
+    figures/*.png    the paper's Figures 2-20, from this run
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+PACKAGES = ("numpy", "mujoco", "pin", "filterpy", "eclipse-zenoh", "python-can", "mcap", "matplotlib")
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
+
+def new_run_dir(base: str | Path, label: str) -> Path:
+    """Create base/<UTC timestamp>-<label>[-n] and return it."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    base = Path(base)
+    for n in range(1000):
+        path = base / (f"{stamp}-{label}" + (f"-{n}" if n else ""))
+        try:
+            path.mkdir(parents=True)
+            return path
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"cannot create a run directory under {base}")
+
+
+def git_commit() -> str:
+    """The checkout's commit (with '-dirty' if it has changes), or 'unknown'."""
+    try:
+        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), "describe", "--always", "--dirty",
+                              "--abbrev=40"], capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def provenance(config: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "config": config,
+        **extra,
+        "git_commit": git_commit(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": package_versions(),
+        "argv": sys.argv,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n")

@@ -1,0 +1,269 @@
+"""Joint trajectories: waypoint files, their polynomial segments, and sampling.
+
+A trajectory file (TOML) lists waypoints, each a time t (s) and six joint angles q (rad):
+
+    name = "my move"          # optional
+    blend = 0.5               # optional, s
+    [[waypoint]]
+    t = 0.5
+    q = [0, 0, 0, 0, 0, 0]
+
+With `blend` (via-point trajectory): straight lines through the waypoints, at velocity
+v_i = (q_{i+1} − q_i)/(t_{i+1} − t_i), at rest before the first waypoint and after the last.
+Every waypoint i (the first and last too) gets a corner blend of length b = `blend` centred on
+it, from v_in to v_out (v_in = 0 at the first, v_out = 0 at the last). In local time
+τ ∈ [0, b] from the blend start, with s = τ/b and dv = v_out − v_in, the blend is the unique
+quintic with continuous position, velocity and acceleration (zero acceleration at both ends):
+
+    v(τ) = v_in + dv (3s² − 2s³)
+    q(τ) = p0 + v_in τ + dv (τ³/b² − τ⁴/(2b³)),   p0 = q_i − v_in b/2
+    a(τ) = (6 dv/b) (s − s²),                      peak |a| = 1.5 |dv|/b at the waypoint
+
+It starts on the incoming line and ends on the outgoing one (q(b) = q_i + v_out b/2). So the
+path is hold, blend, line, blend, line, …, blend and is at rest from t_n + b/2 on.
+Rules: t_1 ≥ b/2, and t_{i+1} − t_i ≥ b.
+
+Without `blend`: rest-to-rest quintics between consecutive waypoints (zero velocity and
+acceleration at each), with T = t_{i+1} − t_i, s = τ/T, dq = q_{i+1} − q_i:
+
+    q(τ) = q_i + dq (10s³ − 15s⁴ + 6s⁵),   peak |a| = (10/√3) |dq|/T²
+
+and a hold at q_1 from t = 0 until t_1. At rest from t_n on.
+
+Every trajectory is checked against the arm: waypoint angles inside the joint ranges of
+`bus.arm.arm_limits()` (these paths never overshoot their waypoints) and peak |acceleration|
+≤ `bus.arm.MAX_JOINT_ACCELERATION` (10 rad/s²). Problems raise `TrajectoryError`, whose
+message is one line naming the file and, where relevant, the waypoint (numbered from 1) and
+the joint (numbered from 1).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.arm import MAX_JOINT_ACCELERATION, N_JOINTS, arm_limits
+from bus.segments import Segment, SegmentTable
+
+#: The shipped trajectories, by name ("T1", "T2").
+TRAJECTORY_DIR = Path(__file__).resolve().parent / "trajectories"
+SHIPPED = {"T1": "t1.toml", "T2": "t2.toml"}
+
+_TOP_KEYS = {"name", "blend", "waypoint"}
+_WAYPOINT_KEYS = {"t", "q"}
+#: Tolerance on the time rules (s) and on the acceleration limit (rad/s²).
+_T_TOL = 1e-9
+_A_TOL = 1e-9
+
+
+class TrajectoryError(ValueError):
+    """A trajectory that cannot be used; the one-line message names the file and waypoint."""
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A validated joint trajectory and its per-joint polynomial segments.
+
+    name: a label (the file's `name`, or the shipped name / the file stem).
+    source: "T1", "T2", or the path the trajectory was read from.
+    t: (n,) waypoint times, s.
+    q: (n, 6) waypoint angles, rad.
+    blend: corner-blend length, s, or None for rest-to-rest quintics.
+    segments: 6 tuples (one per joint) of contiguous `Segment`s covering [0, t_end].
+    """
+
+    name: str
+    source: str
+    t: np.ndarray
+    q: np.ndarray
+    blend: float | None
+    segments: tuple[tuple[Segment, ...], ...]
+
+    @property
+    def t_end(self) -> float:
+        """Time (s) from which every joint is at rest at its final position."""
+        return max(segs[-1].t_end for segs in self.segments)
+
+    def tables(self) -> list[SegmentTable]:
+        """One `SegmentTable` per joint (index 0..5), for evaluation at any time."""
+        return [SegmentTable(segs) for segs in self.segments]
+
+
+def load_trajectory(spec: str | Path) -> Trajectory:
+    """Read and validate a trajectory.
+
+    spec: "T1" or "T2" (any case) for the shipped files in supervisor/trajectories/, or the
+    path of a TOML trajectory file. Returns a `Trajectory`; raises `TrajectoryError`.
+    """
+    key = str(spec).strip().upper()
+    if key in SHIPPED:
+        path, source, default_name = TRAJECTORY_DIR / SHIPPED[key], key, key
+    else:
+        path = Path(spec)
+        source, default_name = str(spec), path.stem
+    label = str(path) if key not in SHIPPED else f"{key} ({path})"
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise _error(label, f"cannot read trajectory: {e}") from None
+    return _build(data, label, source, default_name)
+
+
+def sample(traj: Trajectory, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Desired (q_d rad, v_d rad/s, a_d rad/s²), each (len(times), 6), at the given times (s).
+
+    Evaluated by `SegmentTable.evaluate`, exactly as the joints do.
+    """
+    times = np.asarray(times, dtype=float).reshape(-1)
+    out = np.zeros((3, len(times), N_JOINTS))
+    for j, table in enumerate(traj.tables()):
+        for k, tk in enumerate(times):
+            out[:, k, j] = table.evaluate(float(tk))
+    return out[0], out[1], out[2]
+
+
+# --- parsing and validation ---------------------------------------------------------------
+
+
+def _error(label: str, message: str) -> TrajectoryError:
+    return TrajectoryError(" ".join(f"{label}: {message}".split()))
+
+
+def _number(value: Any, what: str, label: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _error(label, f"{what} must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise _error(label, f"{what} must be finite, got {value!r}")
+    return x
+
+
+def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> Trajectory:
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise _error(label, f"unknown top-level key(s) {', '.join(sorted(unknown))}; "
+                            f"expected {', '.join(sorted(_TOP_KEYS))}")
+    name = data.get("name", default_name)
+    if not isinstance(name, str):
+        raise _error(label, f"name must be a string, got {name!r}")
+    blend = None if data.get("blend") is None else _number(data["blend"], "blend", label)
+    if blend is not None and blend <= 0:
+        raise _error(label, f"blend must be > 0 s, got {blend} s")
+
+    wps = data.get("waypoint")
+    if wps is None or (isinstance(wps, list) and not wps):
+        raise _error(label, "no waypoints: expected a list of [[waypoint]] tables with t and q")
+    if not isinstance(wps, list) or not all(isinstance(w, dict) for w in wps):
+        raise _error(label, "waypoint must be a list of [[waypoint]] tables")
+
+    times, angles = [], []
+    for i, w in enumerate(wps, start=1):
+        where = f"waypoint {i}"
+        extra = set(w) - _WAYPOINT_KEYS
+        if extra:
+            raise _error(label, f"{where}: unknown key(s) {', '.join(sorted(extra))}; expected t and q")
+        for k in ("t", "q"):
+            if k not in w:
+                raise _error(label, f"{where}: missing {k!r}")
+        ti = _number(w["t"], f"{where}: t", label)
+        qi = w["q"]
+        if not isinstance(qi, list) or len(qi) != N_JOINTS:
+            raise _error(label, f"{where}: q must be a list of {N_JOINTS} angles (rad), got {qi!r}")
+        angles.append([_number(x, f"{where}: joint {j + 1} angle", label) for j, x in enumerate(qi)])
+        times.append(ti)
+    t = np.array(times)
+    q = np.array(angles)
+
+    for i in range(len(t)):
+        if t[i] < 0:
+            raise _error(label, f"waypoint {i + 1}: t must be >= 0 s, got {t[i]} s")
+        if i and t[i] <= t[i - 1]:
+            raise _error(label, f"waypoint {i + 1}: t must be greater than waypoint {i}'s t ({t[i - 1]} s), "
+                                f"got {t[i]} s")
+    if blend is not None:
+        if t[0] < blend / 2 - _T_TOL:
+            raise _error(label, f"waypoint 1: t = {t[0]} s is less than blend/2 = {blend / 2} s, "
+                                f"so its blend would start before t = 0")
+        for i in range(1, len(t)):
+            if t[i] - t[i - 1] < blend - _T_TOL:
+                raise _error(label, f"waypoint {i + 1}: the segment from waypoint {i} lasts "
+                                    f"{t[i] - t[i - 1]:.6g} s, shorter than the blend {blend} s")
+
+    limits = arm_limits()
+    for i in range(len(t)):
+        for j in range(N_JOINTS):
+            lo, hi = limits.q_min[j], limits.q_max[j]
+            if not lo <= q[i, j] <= hi:
+                raise _error(label, f"waypoint {i + 1}: joint {j + 1} angle {q[i, j]} rad is outside its "
+                                    f"range [{lo}, {hi}] rad")
+
+    if blend is None:
+        segments, peak = _quintic_segments(t, q)
+    else:
+        segments, peak = _blend_segments(t, q, blend)
+    a_peak, joint, where = peak
+    if a_peak > MAX_JOINT_ACCELERATION + _A_TOL:
+        raise _error(label, f"{where}: joint {joint + 1} peak acceleration {a_peak:.4g} rad/s² exceeds the "
+                            f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²")
+
+    t.setflags(write=False)
+    q.setflags(write=False)
+    return Trajectory(name, source, t, q, blend, segments)
+
+
+def _blend_segments(t: np.ndarray, q: np.ndarray, b: float):
+    """Hold, blend, line, …, blend per joint; and (peak |a|, joint, where) over all of them."""
+    n = len(t)
+    vel = np.zeros((n + 1, N_JOINTS))
+    vel[1:n] = np.diff(q, axis=0) / np.diff(t)[:, None]
+    starts = t - b / 2
+    per_joint = []
+    peak = (-1.0, 0, "")
+    for j in range(N_JOINTS):
+        segs = []
+        if starts[0] > _T_TOL:
+            segs.append(Segment(j, 0.0, float(starts[0]), (float(q[0, j]), 0.0, 0.0, 0.0, 0.0, 0.0)))
+        for i in range(n):
+            v_in, v_out = float(vel[i, j]), float(vel[i + 1, j])
+            dv = v_out - v_in
+            p0 = float(q[i, j]) - v_in * b / 2
+            segs.append(Segment(j, float(starts[i]), b, (p0, v_in, 0.0, dv / b**2, -dv / (2 * b**3), 0.0)))
+            a_i = 1.5 * abs(dv) / b
+            if a_i > peak[0]:
+                peak = (a_i, j, f"waypoint {i + 1} (blend centred on t = {t[i]} s)")
+            if i + 1 < n:
+                line_start = float(starts[i]) + b
+                line_len = float(starts[i + 1]) - line_start
+                if line_len > _T_TOL:
+                    c0 = float(q[i, j]) + v_out * b / 2
+                    segs.append(Segment(j, line_start, line_len, (c0, v_out, 0.0, 0.0, 0.0, 0.0)))
+        per_joint.append(tuple(segs))
+    return tuple(per_joint), peak
+
+
+def _quintic_segments(t: np.ndarray, q: np.ndarray):
+    """Hold, then rest-to-rest quintics per joint; and (peak |a|, joint, where) over all of them."""
+    n = len(t)
+    s_peak = (3 - math.sqrt(3)) / 6  # where |a| of 10s³ − 15s⁴ + 6s⁵ peaks (and at 1 − s_peak)
+    per_joint = []
+    peak = (-1.0, 0, "")
+    for j in range(N_JOINTS):
+        segs = []
+        if t[0] > _T_TOL or n == 1:
+            segs.append(Segment(j, 0.0, float(t[0]), (float(q[0, j]), 0.0, 0.0, 0.0, 0.0, 0.0)))
+        for i in range(n - 1):
+            T = float(t[i + 1] - t[i])
+            dq = float(q[i + 1, j] - q[i, j])
+            segs.append(Segment(j, float(t[i]), T,
+                                (float(q[i, j]), 0.0, 0.0, 10 * dq / T**3, -15 * dq / T**4, 6 * dq / T**5)))
+            a_i = 10 / math.sqrt(3) * abs(dq) / T**2
+            if a_i > peak[0]:
+                peak = (a_i, j, f"waypoint {i + 1} to {i + 2} (peak at t = {t[i] + s_peak * T:.4g} s)")
+        per_joint.append(tuple(segs))
+    return tuple(per_joint), peak

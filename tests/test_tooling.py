@@ -1,0 +1,30 @@
+"""The project's static checks, run as part of the test command (ruff lint, mypy on bus/ and
+dynamics_server/), and the CLI's help as a subprocess."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+
+
+def run(*cmd: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_ruff_lint_is_clean():
+    out = run(str(BIN / "ruff"), "check", ".")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_mypy_on_bus_and_dynamics_server():
+    out = run(sys.executable, "-m", "mypy")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_cli_help_explains_commands():
+    out = run(sys.executable, "-m", "deploy.cli", "--help", timeout=60)
+    assert out.returncode == 0 and "reference" in out.stdout
+    out = run(sys.executable, "-m", "deploy.cli", "reference", "--help", timeout=60)
+    assert out.returncode == 0 and "--trajectory" in out.stdout and "--scheme" in out.stdout
