@@ -70,7 +70,8 @@ def format_table2(summaries: list[dict]) -> str:
 
     Layout (fits a terminal with all nine schemes): two tables of ours — position errors and
     velocity errors, joints 1-6 as rows, one column per scheme — then, for the schemes that are in
-    the paper's Table 2, a compact comparison (scheme, joint 1-3, ours, paper, ours/paper), and a
+    the paper's Table 2 and ran on T1, a compact comparison (scheme, joint 1-3, ours, paper,
+    ours/paper), and a
     line on torque saturation if any scheme hit the limit.
     """
     if not summaries:
@@ -91,7 +92,8 @@ def format_table2(summaries: list[dict]) -> str:
         out += _md_table(["joint", *schemes], rows, ["r"] * (1 + len(schemes)))
         out.append("")
 
-    in_paper = [s for s in summaries if s["scheme"] in PAPER_TABLE2]
+    # The paper's Table 2 is for T1 only: compare only runs of T1.
+    in_paper = [s for s in summaries if s["scheme"] in PAPER_TABLE2 and s.get("trajectory", "T1") == "T1"]
     if in_paper:
         rows = []
         for s in in_paper:

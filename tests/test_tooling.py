@@ -28,3 +28,24 @@ def test_cli_help_explains_commands():
     assert out.returncode == 0 and "reference" in out.stdout
     out = run(sys.executable, "-m", "deploy.cli", "reference", "--help", timeout=60)
     assert out.returncode == 0 and "--trajectory" in out.stdout and "--scheme" in out.stdout
+
+
+ROLES = ("supervisor", "dynamics_server", "joint_controllers", "plant_sim")
+
+
+def test_roles_share_only_bus():
+    """No role imports another role's package (deploy/ is the only composition root)."""
+    import ast
+
+    for role in ROLES:
+        for path in (ROOT / role).rglob("*.py"):
+            tree = ast.parse(path.read_text())
+            for node in ast.walk(tree):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.module:
+                    names = [node.module]
+                for name in names:
+                    top = name.split(".")[0]
+                    assert top not in (set(ROLES) - {role}) | {"deploy"}, f"{path}: imports {name}"

@@ -20,7 +20,12 @@
   (joint 2 alone at 2 rad/s) joint 3 feels a centrifugal torque in v2^2 larger
   than its gravity torque, as in the paper's Figure 20.
   Joint ranges (rad) are hard stops; actuator ctrlrange is the amplifier's torque
-  limit (N*m), plausible for direct-drive brushless torque motors of this size.
+  limit (N*m). The DD Arm II was designed for joint accelerations up to 10 rad/s^2
+  (Appendix I); the limits are sized for that: about 1.5x J_j * 10 rad/s^2 plus the
+  worst gravity torque (joint 3: about 9 N*m at full pitch), rounded up:
+  200, 50, 20, 1, 1, 0.1 N*m. A trajectory near 10 rad/s^2 on joints 1 and 2 at
+  once, with their coupling and Coriolis terms, can exceed joint 2's limit, and the
+  supervisor's feasibility check refuses it.
   No friction, no armature, no damping: a direct-drive arm has negligible friction.
 -->
 <mujoco model="dd_arm2">
@@ -63,11 +68,11 @@
     </body>
   </worldbody>
   <actuator>
-    <motor name="motor1" joint="joint1" ctrlrange="-300 300"/>
-    <motor name="motor2" joint="joint2" ctrlrange="-100 100"/>
-    <motor name="motor3" joint="joint3" ctrlrange="-40 40"/>
-    <motor name="motor4" joint="joint4" ctrlrange="-4 4"/>
-    <motor name="motor5" joint="joint5" ctrlrange="-4 4"/>
-    <motor name="motor6" joint="joint6" ctrlrange="-0.6 0.6"/>
+    <motor name="motor1" joint="joint1" ctrlrange="-200 200"/>
+    <motor name="motor2" joint="joint2" ctrlrange="-50 50"/>
+    <motor name="motor3" joint="joint3" ctrlrange="-20 20"/>
+    <motor name="motor4" joint="joint4" ctrlrange="-1 1"/>
+    <motor name="motor5" joint="joint5" ctrlrange="-1 1"/>
+    <motor name="motor6" joint="joint6" ctrlrange="-0.1 0.1"/>
   </actuator>
 </mujoco>
