@@ -71,8 +71,7 @@ def format_table2(summaries: list[dict]) -> str:
     Layout (fits a terminal with all nine schemes): two tables of ours — position errors and
     velocity errors, joints 1-6 as rows, one column per scheme — then, for the schemes that are in
     the paper's Table 2 and ran on T1, a compact comparison (scheme, joint 1-3, ours, paper,
-    ours/paper), and a
-    line on torque saturation if any scheme hit the limit.
+    ours/paper), and a line on torque saturation if any scheme hit the limit.
     """
     if not summaries:
         return "(no runs)"

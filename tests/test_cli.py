@@ -18,7 +18,8 @@ def ddarm(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
 
 
 def test_reference_json_summary_run_dir_and_provenance(tmp_path):
-    out = ddarm("reference", "--trajectory", "T1", "--scheme", "CT3,RCT3,IJC3", "--out", str(tmp_path), "--json")
+    out = ddarm("reference", "--trajectory", "T1", "--scheme", "CT3,RCT3,IJC3",
+                "--out", str(tmp_path), "--json")
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["trajectory"] == "T1"
