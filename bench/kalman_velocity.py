@@ -36,14 +36,18 @@ def main(scheme: str, period: float, velocity_sensor: bool, trajectory: str) -> 
     rms = lambda e: np.sqrt(np.mean(e**2, axis=0))  # noqa: E731
     kf_rms, bd_rms = rms(v_kf - v_true), rms(v_bd - v_true)
     kf_max, bd_max = np.abs(v_kf - v_true).max(axis=0), np.abs(v_bd - v_true).max(axis=0)
-    print(f"Velocity estimate on {trajectory}, {scheme}, T = {period * 1e3:g} ms, 16-bit encoders"
-          f"{', velocity sensor fused' if velocity_sensor else ''}; "
-          "error vs the plant's true velocity (rad/s)\n")
+    print(
+        f"Velocity estimate on {trajectory}, {scheme}, T = {period * 1e3:g} ms, 16-bit encoders"
+        f"{', velocity sensor fused' if velocity_sensor else ''}; "
+        "error vs the plant's true velocity (rad/s)\n"
+    )
     print("| joint | Kalman RMS | backward-diff RMS | ratio | Kalman max | backward-diff max |")
     print("| ----: | ---------: | ----------------: | ----: | ---------: | ----------------: |")
     for j in range(6):
-        print(f"| {j + 1} | {kf_rms[j]:.3g} | {bd_rms[j]:.3g} | {bd_rms[j] / kf_rms[j]:.1f}x "
-              f"| {kf_max[j]:.3g} | {bd_max[j]:.3g} |")
+        print(
+            f"| {j + 1} | {kf_rms[j]:.3g} | {bd_rms[j]:.3g} | {bd_rms[j] / kf_rms[j]:.1f}x "
+            f"| {kf_max[j]:.3g} | {bd_max[j]:.3g} |"
+        )
     return {"kalman_rms": kf_rms.tolist(), "backward_difference_rms": bd_rms.tolist()}
 
 

@@ -50,8 +50,8 @@ class Scheme:
     def parse(cls, text: str) -> Scheme:
         name = text.strip().upper()
         for law in ("RCT", "IJC", "CT"):
-            if name.startswith(law) and name[len(law):] in ("1", "2", "3"):
-                return cls(law, int(name[len(law):]))
+            if name.startswith(law) and name[len(law) :] in ("1", "2", "3"):
+                return cls(law, int(name[len(law) :]))
         raise ConfigError(f"unknown scheme {text!r}: expected one of {', '.join(ALL_SCHEMES)}")
 
 

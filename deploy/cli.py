@@ -32,22 +32,37 @@ def parse_schemes(text: str) -> list[Scheme]:
 
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     """Options that fix the simulation's result, shared by every command that runs the arm."""
-    p.add_argument("--trajectory", default="T1",
-                   help="T1 (the paper's §5.1), T2 (all six joints), or a TOML file of [[waypoint]] tables")
-    p.add_argument("--scheme", default="all",
-                   help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default all")
+    p.add_argument(
+        "--trajectory",
+        default="T1",
+        help="T1 (the paper's §5.1), T2 (all six joints), or a TOML file of [[waypoint]] tables",
+    )
+    p.add_argument(
+        "--scheme",
+        default="all",
+        help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default all",
+    )
     p.add_argument("--config", help="TOML file of SimConfig fields (see bus/config.py); flags override it")
     p.add_argument("--period", type=parse_duration, help="control period, e.g. 2ms (default) or 1ms")
-    p.add_argument("--exact-model", action="store_true",
-                   help="the dynamics server uses the true parameters (no mismatch)")
+    p.add_argument(
+        "--exact-model",
+        action="store_true",
+        help="the dynamics server uses the true parameters (no mismatch)",
+    )
     p.add_argument("--mismatch", type=float, help="max relative per-link mass/inertia error (default 0.10)")
     p.add_argument("--mismatch-seed", type=int, help="seed of the model errors (default 0)")
     p.add_argument("--noise-seed", type=int, help="seed of the sensor-noise streams (default 0)")
     p.add_argument("--no-quantization", action="store_true", help="ideal encoders (no 16-bit quantization)")
-    p.add_argument("--velocity-sensor", action="store_true",
-                   help="add a noisy velocity sensor, fused in the Kalman filter")
-    p.add_argument("--allow-saturation", action="store_true",
-                   help="run even if the trajectory needs more torque than the limits (warns)")
+    p.add_argument(
+        "--velocity-sensor",
+        action="store_true",
+        help="add a noisy velocity sensor, fused in the Kalman filter",
+    )
+    p.add_argument(
+        "--allow-saturation",
+        action="store_true",
+        help="run even if the trajectory needs more torque than the limits (warns)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -104,8 +119,14 @@ def cmd_reference(args: argparse.Namespace) -> int:
     trajectory = load_trajectory(args.trajectory)
     try:
         run_dir, summary = run_reference_experiment(
-            trajectory, schemes, config, out_base=args.out, figures=not args.no_figures,
-            allow_saturation=args.allow_saturation, progress=Progress(not args.quiet and not args.json))
+            trajectory,
+            schemes,
+            config,
+            out_base=args.out,
+            figures=not args.no_figures,
+            allow_saturation=args.allow_saturation,
+            progress=Progress(not args.quiet and not args.json),
+        )
     except SaturationError as e:
         print(f"ddarm reference: {e}", file=sys.stderr)
         return 3
@@ -114,10 +135,15 @@ def cmd_reference(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        model = "exact model" if config.mismatch == 0 else (
-            f"estimated model ±{config.mismatch:.0%} (seed {config.mismatch_seed})")
-        print(f"\nTrajectory {trajectory.name}, T = {config.period * 1e3:g} ms, {model}, "
-              f"encoder {config.encoder_bits or 'ideal'} bits\n")
+        model = (
+            "exact model"
+            if config.mismatch == 0
+            else (f"estimated model ±{config.mismatch:.0%} (seed {config.mismatch_seed})")
+        )
+        print(
+            f"\nTrajectory {trajectory.name}, T = {config.period * 1e3:g} ms, {model}, "
+            f"encoder {config.encoder_bits or 'ideal'} bits\n"
+        )
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
     return 0
@@ -125,12 +151,16 @@ def cmd_reference(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+        prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    p = sub.add_parser("reference", help="run the paper's experiment in one process (the oracle)",
-                       description="Simulate the arm, its joint controllers and the dynamics server in "
-                                   "one process; print a Table-2-style comparison; write a run directory "
-                                   "(summary.json, provenance.json, timeseries.mcap, figures/).")
+    p = sub.add_parser(
+        "reference",
+        help="run the paper's experiment in one process (the oracle)",
+        description="Simulate the arm, its joint controllers and the dynamics server in "
+        "one process; print a Table-2-style comparison; write a run directory "
+        "(summary.json, provenance.json, timeseries.mcap, figures/).",
+    )
     add_sim_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")

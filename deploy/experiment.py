@@ -28,25 +28,33 @@ def check_feasible(trajectory: Trajectory, config: SimConfig, allow_saturation: 
     problems = saturation_report(trajectory, period=config.period)
     if problems and not allow_saturation:
         raise SaturationError(
-            f"trajectory {trajectory.name} needs more torque than the limits: " + "; ".join(problems)
+            f"trajectory {trajectory.name} needs more torque than the limits: "
+            + "; ".join(problems)
             + " (the paper warns CT can go unstable under saturation; --allow-saturation runs it anyway)"
         )
     return problems
 
 
-def run_reference_experiment(trajectory: Trajectory, schemes: list[Scheme], config: SimConfig,
-                             out_base: str | Path = "runs", figures: bool = True,
-                             allow_saturation: bool = False,
-                             progress: SchemeProgress | None = None) -> tuple[Path, dict[str, Any]]:
+def run_reference_experiment(
+    trajectory: Trajectory,
+    schemes: list[Scheme],
+    config: SimConfig,
+    out_base: str | Path = "runs",
+    figures: bool = True,
+    allow_saturation: bool = False,
+    progress: SchemeProgress | None = None,
+) -> tuple[Path, dict[str, Any]]:
     """Run every scheme in-process, write the run directory, return (run_dir, summary)."""
     warnings = check_feasible(trajectory, config, allow_saturation)
     dynamics = InverseDynamics(config.mismatch, config.mismatch_seed)
     runs: list[SchemeRun] = []
     started = time.perf_counter()
     for i, scheme in enumerate(schemes):
+
         def tick(k: int, n: int, name: str = scheme.name, i: int = i) -> None:
             if progress is not None:
                 progress(name, i, len(schemes), k, n)
+
         runs.append(run_scheme(trajectory, scheme, config, dynamics, tick))
     names = "all" if len(schemes) == 9 else "-".join(s.name for s in schemes)
     label = f"reference-{trajectory.name}-{names}"
@@ -61,12 +69,15 @@ def run_reference_experiment(trajectory: Trajectory, schemes: list[Scheme], conf
     }
     if len(runs) == 1:
         summary.update({k: v for k, v in summary["schemes"][0].items() if k != "trajectory"})
-    prov = provenance(config.to_dict(), {
-        "trajectory": {"name": trajectory.name, "source": trajectory.source},
-        "schemes": [s.name for s in schemes],
-        "seeds": {"mismatch_seed": config.mismatch_seed, "noise_seed": config.noise_seed},
-        "estimated_model": dynamics.mismatch_record(),
-    })
+    prov = provenance(
+        config.to_dict(),
+        {
+            "trajectory": {"name": trajectory.name, "source": trajectory.source},
+            "schemes": [s.name for s in schemes],
+            "seeds": {"mismatch_seed": config.mismatch_seed, "noise_seed": config.noise_seed},
+            "estimated_model": dynamics.mismatch_record(),
+        },
+    )
     write_json(run_dir / "summary.json", summary)
     write_json(run_dir / "provenance.json", prov)
     report.write_mcap(run_dir / "timeseries.mcap", runs, {"provenance": prov})

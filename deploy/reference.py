@@ -34,9 +34,13 @@ def tick_count(trajectory: Trajectory, config: SimConfig) -> int:
     return config.settle_ticks + scored
 
 
-def run_scheme(trajectory: Trajectory, scheme: Scheme, config: SimConfig,
-               dynamics: InverseDynamics | None = None,
-               progress: ProgressFn | None = None) -> SchemeRun:
+def run_scheme(
+    trajectory: Trajectory,
+    scheme: Scheme,
+    config: SimConfig,
+    dynamics: InverseDynamics | None = None,
+    progress: ProgressFn | None = None,
+) -> SchemeRun:
     """Simulate `scheme` on `trajectory` in one process and record every tick.
 
     The arm starts at rest at the trajectory's first point and settles there under the scheme's

@@ -35,8 +35,9 @@ from bus.arm import ROBOT_DESCRIPTION
 class InverseDynamics:
     """Inverse dynamics of the estimated arm model. Construct once; `compute` is loop-safe."""
 
-    def __init__(self, mismatch: float = 0.0, mismatch_seed: int = 0,
-                 model_path: str | Path = ROBOT_DESCRIPTION):
+    def __init__(
+        self, mismatch: float = 0.0, mismatch_seed: int = 0, model_path: str | Path = ROBOT_DESCRIPTION
+    ):
         self.model = pin.buildModelFromMJCF(str(model_path))
         if self.model.nv != 6:
             raise ValueError(f"{model_path}: expected a 6-DOF arm, got nv={self.model.nv}")
@@ -46,12 +47,17 @@ class InverseDynamics:
         self._errors: list[dict[str, Any]] = []
         for i in range(1, self.model.njoints):
             inertia = self.model.inertias[i]
-            e_mass, e_inertia = (rng.uniform(-mismatch, mismatch, size=2) if mismatch > 0 else (0.0, 0.0))
+            e_mass, e_inertia = rng.uniform(-mismatch, mismatch, size=2) if mismatch > 0 else (0.0, 0.0)
             self.model.inertias[i] = pin.Inertia(
                 inertia.mass * (1.0 + e_mass), inertia.lever.copy(), inertia.inertia * (1.0 + e_inertia)
             )
-            self._errors.append({"body_of": self.model.names[i], "mass_error": float(e_mass),
-                                 "inertia_error": float(e_inertia)})
+            self._errors.append(
+                {
+                    "body_of": self.model.names[i],
+                    "mass_error": float(e_mass),
+                    "inertia_error": float(e_inertia),
+                }
+            )
         self.data = self.model.createData()
         self._zero = np.zeros(self.model.nv)
 
@@ -59,8 +65,9 @@ class InverseDynamics:
         """The estimated model's parameter errors, for the run's provenance."""
         return {"mismatch": self.mismatch, "mismatch_seed": self.mismatch_seed, "links": self._errors}
 
-    def compute(self, torque_law: str, q: np.ndarray, v: np.ndarray, u: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def compute(
+        self, torque_law: str, q: np.ndarray, v: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Torque for `torque_law` "CT" or "RCT" at (q, v) with commanded acceleration u.
 
         Returns (τ, inertial M̃u, velocity C̃v, gravity g̃), each a new (6,) array in N·m;

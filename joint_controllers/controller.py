@@ -125,8 +125,16 @@ class JointController:
         q_hat, v_hat = self.estimator.update(q_meas, v_meas)
         u = commanded_acceleration(self.scheme.accel_law, self.kp, self.kv, q_d, v_d, a_d, q_meas, v_hat)
         state = JointState(
-            k=k, t=t, q=q_meas, q_hat=q_hat, v_hat=v_hat, q_d=q_d, v_d=v_d, a_d=a_d,
-            u=u, tau_ijc=ijc_torque(self.J, u),
+            k=k,
+            t=t,
+            q=q_meas,
+            q_hat=q_hat,
+            v_hat=v_hat,
+            q_d=q_d,
+            v_d=v_d,
+            a_d=a_d,
+            u=u,
+            tau_ijc=ijc_torque(self.J, u),
         )
         self.last = state
         return state

@@ -46,11 +46,11 @@ class PlantSample:
     """What the plant publishes at sample k (arrays of 6). v_meas is None without a sensor."""
 
     k: int
-    time: float          # plant (simulation) time of the sample, s
-    q: np.ndarray        # true angle, rad
-    v: np.ndarray        # true velocity, rad/s
-    counts: np.ndarray   # encoder counts (int64); zeros when quantization is off
-    q_meas: np.ndarray   # encoder angle, rad
+    time: float  # plant (simulation) time of the sample, s
+    q: np.ndarray  # true angle, rad
+    v: np.ndarray  # true velocity, rad/s
+    counts: np.ndarray  # encoder counts (int64); zeros when quantization is off
+    q_meas: np.ndarray  # encoder angle, rad
     v_meas: np.ndarray | None
 
 

@@ -27,15 +27,19 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
 
 #: The per-tick series of a run, each an (n_ticks, 6) float64 array (tick_count and time apart).
 SERIES = (
-    "q", "v",              # plant's true joint angle (rad) and velocity (rad/s) at sample k
-    "q_meas", "v_hat",     # encoder angle (rad) and Kalman velocity estimate (rad/s)
-    "q_d", "v_d", "a_d",   # desired angle, velocity, acceleration
-    "u",                   # commanded acceleration, rad/s²
-    "tau",                 # torque applied to the amplifier (after the limit), N·m
-    "tau_inertial",        # M̃(q)u   (IJC: J u)
-    "tau_velocity",        # C̃(q,v)v (RCT, IJC: 0)
-    "tau_gravity",         # g̃(q)    (IJC: 0)
-    "saturated",           # 1.0 where the commanded torque hit the limit, else 0.0
+    "q",
+    "v",  # plant's true joint angle (rad) and velocity (rad/s) at sample k
+    "q_meas",
+    "v_hat",  # encoder angle (rad) and Kalman velocity estimate (rad/s)
+    "q_d",
+    "v_d",
+    "a_d",  # desired angle, velocity, acceleration
+    "u",  # commanded acceleration, rad/s²
+    "tau",  # torque applied to the amplifier (after the limit), N·m
+    "tau_inertial",  # M̃(q)u   (IJC: J u)
+    "tau_velocity",  # C̃(q,v)v (RCT, IJC: 0)
+    "tau_gravity",  # g̃(q)    (IJC: 0)
+    "saturated",  # 1.0 where the commanded torque hit the limit, else 0.0
 )
 
 

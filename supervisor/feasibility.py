@@ -61,6 +61,8 @@ def saturation_report(traj: Trajectory, period: float = 0.002, margin: float = 1
         peak = tau[k, j]
         limit = margin * tau_max[j]
         if abs(peak) > limit:
-            lines.append(f"joint {j + 1}: peak torque {peak:+.3f} N·m at t = {t[k]:.3f} s exceeds "
-                         f"{limit:.3f} N·m ({margin:g} × limit {tau_max[j]:g} N·m)")
+            lines.append(
+                f"joint {j + 1}: peak torque {peak:+.3f} N·m at t = {t[k]:.3f} s exceeds "
+                f"{limit:.3f} N·m ({margin:g} × limit {tau_max[j]:g} N·m)"
+            )
     return lines

@@ -32,6 +32,7 @@ _N_JOINTS = 6
 # Table 2
 # --------------------------------------------------------------------------------------------------
 
+
 def _sig3(x: float) -> str:
     """3 significant digits, trailing zeros kept (0.0120, 1.23e-05); nan/inf as such."""
     x = float(x)
@@ -127,21 +128,29 @@ def format_table2(summaries: list[dict]) -> str:
 # MCAP
 # --------------------------------------------------------------------------------------------------
 
+
 def _series_names(run: SchemeRun) -> list[str]:
     """The run's series, in SERIES order first, then any others in their own order."""
     return [n for n in SERIES if n in run.series] + [n for n in run.series if n not in SERIES]
 
 
 def _json_schema(names: Iterable[str]) -> bytes:
-    value = {"type": ["number", "null", "string"],
-             "description": "float; null = NaN; \"Infinity\"/\"-Infinity\" = ±inf"}
+    value = {
+        "type": ["number", "null", "string"],
+        "description": 'float; null = NaN; "Infinity"/"-Infinity" = ±inf',
+    }
     props: dict[str, Any] = {
         "k": {"type": "integer", "description": "controller tick index"},
         "t": {"type": "number", "description": "trajectory time, s (negative while settling)"},
     }
     for n in names:
-        props[n] = {"type": "array", "items": value, "minItems": _N_JOINTS, "maxItems": _N_JOINTS,
-                    "description": f"{n}, joints 1-6"}
+        props[n] = {
+            "type": "array",
+            "items": value,
+            "minItems": _N_JOINTS,
+            "maxItems": _N_JOINTS,
+            "description": f"{n}, joints 1-6",
+        }
     schema = {
         "$schema": "http://json-schema.org/draft-07/schema#",
         "title": MCAP_SCHEMA_NAME,
@@ -214,6 +223,7 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
 
     try:
         import zstandard  # noqa: F401
+
         compression = CompressionType.ZSTD
     except ImportError:  # pragma: no cover
         compression = CompressionType.NONE
@@ -228,15 +238,21 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
             schema = _json_schema(names)
             if schema not in schema_ids:
                 schema_ids[schema] = writer.register_schema(
-                    name=MCAP_SCHEMA_NAME, encoding="jsonschema", data=schema)
+                    name=MCAP_SCHEMA_NAME, encoding="jsonschema", data=schema
+                )
             chan_meta = {"scheme": str(r.scheme), "trajectory": str(r.trajectory)}
             try:
                 chan_meta["extra"] = json.dumps(r.extra, default=_jsonable)
             except (TypeError, ValueError):
                 chan_meta["extra"] = json.dumps({"unserialisable": sorted(map(str, r.extra))})
-            channel_ids.append(writer.register_channel(
-                topic=f"/{r.scheme}/joints", message_encoding="json",
-                schema_id=schema_ids[schema], metadata=chan_meta))
+            channel_ids.append(
+                writer.register_channel(
+                    topic=f"/{r.scheme}/joints",
+                    message_encoding="json",
+                    schema_id=schema_ids[schema],
+                    metadata=chan_meta,
+                )
+            )
             cols = {n: _rows_to_json(r.series[n]) for n in names}
             for n, rows in cols.items():
                 if len(rows) != len(r.t):
@@ -251,11 +267,17 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
             msg = {"k": int(ks[i]), "t": ts[i]}
             for n, rows in cols.items():
                 msg[n] = rows[i]
-            writer.add_message(channel_id=channel_ids[ri], log_time=ns, publish_time=ns,
-                               sequence=i, data=json.dumps(msg, allow_nan=False).encode())
+            writer.add_message(
+                channel_id=channel_ids[ri],
+                log_time=ns,
+                publish_time=ns,
+                sequence=i,
+                data=json.dumps(msg, allow_nan=False).encode(),
+            )
 
-        meta = {str(k): v if isinstance(v, str) else json.dumps(v, default=_jsonable)
-                for k, v in metadata.items()}
+        meta = {
+            str(k): v if isinstance(v, str) else json.dumps(v, default=_jsonable) for k, v in metadata.items()
+        }
         writer.add_metadata(MCAP_METADATA_NAME, meta)
         writer.finish()
 
@@ -271,7 +293,7 @@ def read_mcap(path) -> dict[str, SchemeRun]:
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        for channel in (summary.channels.values() if summary is not None else ()):
+        for channel in summary.channels.values() if summary is not None else ():
             chans[channel.id] = {"channel": channel, "seq": [], "msgs": []}
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
             c = chans.get(channel.id)
@@ -287,8 +309,9 @@ def read_mcap(path) -> dict[str, SchemeRun]:
         msgs = [c["msgs"][i] for i in order]
         if msgs:
             names = [n for n in msgs[0] if n not in ("k", "t")]
-            series = {n: np.array([m[n] for m in msgs], dtype=np.float64).reshape(len(msgs), -1)
-                      for n in names}
+            series = {
+                n: np.array([m[n] for m in msgs], dtype=np.float64).reshape(len(msgs), -1) for n in names
+            }
         else:
             series = {n: np.empty((0, _N_JOINTS)) for n in SERIES}
         scheme = ch.metadata.get("scheme") or ch.topic.strip("/").removesuffix("/joints")
@@ -440,8 +463,11 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
         comps = [(n, scored(ct3, n)) for n in ("tau_inertial", "tau_velocity", "tau_gravity")]
         total = sum(c for _, c in comps)
         tau = scored(ct3, "tau")
-        names = {"tau_inertial": "inertial M̃(q)u", "tau_velocity": "velocity-dependent C̃(q,v)v",
-                 "tau_gravity": "gravity g̃(q)"}
+        names = {
+            "tau_inertial": "inertial M̃(q)u",
+            "tau_velocity": "velocity-dependent C̃(q,v)v",
+            "tau_gravity": "gravity g̃(q)",
+        }
         for j in range(3):
             fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
             ax.plot(t, tau[:, j], color="tab:red", lw=3.0, alpha=0.35, label="applied τ")

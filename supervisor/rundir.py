@@ -39,8 +39,12 @@ def new_run_dir(base: str | Path, label: str) -> Path:
 def git_commit() -> str:
     """The checkout's commit (with '-dirty' if it has changes), or 'unknown'."""
     try:
-        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), "describe", "--always", "--dirty",
-                              "--abbrev=40"], capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "-C", str(PROJECT_ROOT), "describe", "--always", "--dirty", "--abbrev=40"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -147,8 +147,10 @@ def _number(value: Any, what: str, label: str) -> float:
 def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> Trajectory:
     unknown = set(data) - _TOP_KEYS
     if unknown:
-        raise _error(label, f"unknown top-level key(s) {', '.join(sorted(unknown))}; "
-                            f"expected {', '.join(sorted(_TOP_KEYS))}")
+        raise _error(
+            label,
+            f"unknown top-level key(s) {', '.join(sorted(unknown))}; expected {', '.join(sorted(_TOP_KEYS))}",
+        )
     name = data.get("name", default_name)
     if not isinstance(name, str):
         raise _error(label, f"name must be a string, got {name!r}")
@@ -184,24 +186,35 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
         if t[i] < 0:
             raise _error(label, f"waypoint {i + 1}: t must be >= 0 s, got {t[i]} s")
         if i and t[i] <= t[i - 1]:
-            raise _error(label, f"waypoint {i + 1}: t must be greater than waypoint {i}'s t ({t[i - 1]} s), "
-                                f"got {t[i]} s")
+            raise _error(
+                label,
+                f"waypoint {i + 1}: t must be greater than waypoint {i}'s t ({t[i - 1]} s), got {t[i]} s",
+            )
     if blend is not None:
         if t[0] < blend / 2 - _T_TOL:
-            raise _error(label, f"waypoint 1: t = {t[0]} s is less than blend/2 = {blend / 2} s, "
-                                f"so its blend would start before t = 0")
+            raise _error(
+                label,
+                f"waypoint 1: t = {t[0]} s is less than blend/2 = {blend / 2} s, "
+                f"so its blend would start before t = 0",
+            )
         for i in range(1, len(t)):
             if t[i] - t[i - 1] < blend - _T_TOL:
-                raise _error(label, f"waypoint {i + 1}: the segment from waypoint {i} lasts "
-                                    f"{t[i] - t[i - 1]:.6g} s, shorter than the blend {blend} s")
+                raise _error(
+                    label,
+                    f"waypoint {i + 1}: the segment from waypoint {i} lasts "
+                    f"{t[i] - t[i - 1]:.6g} s, shorter than the blend {blend} s",
+                )
 
     limits = arm_limits()
     for i in range(len(t)):
         for j in range(N_JOINTS):
             lo, hi = limits.q_min[j], limits.q_max[j]
             if not lo <= q[i, j] <= hi:
-                raise _error(label, f"waypoint {i + 1}: joint {j + 1} angle {q[i, j]} rad is outside its "
-                                    f"range [{lo}, {hi}] rad")
+                raise _error(
+                    label,
+                    f"waypoint {i + 1}: joint {j + 1} angle {q[i, j]} rad is outside its "
+                    f"range [{lo}, {hi}] rad",
+                )
 
     if blend is None:
         segments, peak = _quintic_segments(t, q)
@@ -209,8 +222,11 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
         segments, peak = _blend_segments(t, q, blend)
     a_peak, joint, where = peak
     if a_peak > MAX_JOINT_ACCELERATION + _A_TOL:
-        raise _error(label, f"{where}: joint {joint + 1} peak acceleration {a_peak:.4g} rad/s² exceeds the "
-                            f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²")
+        raise _error(
+            label,
+            f"{where}: joint {joint + 1} peak acceleration {a_peak:.4g} rad/s² exceeds the "
+            f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²",
+        )
 
     t.setflags(write=False)
     q.setflags(write=False)
@@ -260,8 +276,14 @@ def _quintic_segments(t: np.ndarray, q: np.ndarray):
         for i in range(n - 1):
             T = float(t[i + 1] - t[i])
             dq = float(q[i + 1, j] - q[i, j])
-            segs.append(Segment(j, float(t[i]), T,
-                                (float(q[i, j]), 0.0, 0.0, 10 * dq / T**3, -15 * dq / T**4, 6 * dq / T**5)))
+            segs.append(
+                Segment(
+                    j,
+                    float(t[i]),
+                    T,
+                    (float(q[i, j]), 0.0, 0.0, 10 * dq / T**3, -15 * dq / T**4, 6 * dq / T**5),
+                )
+            )
             a_i = 10 / math.sqrt(3) * abs(dq) / T**2
             if a_i > peak[0]:
                 peak = (a_i, j, f"waypoint {i + 1} to {i + 2} (peak at t = {t[i] + s_peak * T:.4g} s)")

@@ -13,13 +13,15 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def ddarm(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_reference_json_summary_run_dir_and_provenance(tmp_path):
-    out = ddarm("reference", "--trajectory", "T1", "--scheme", "CT3,RCT3,IJC3",
-                "--out", str(tmp_path), "--json")
+    out = ddarm(
+        "reference", "--trajectory", "T1", "--scheme", "CT3,RCT3,IJC3", "--out", str(tmp_path), "--json"
+    )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["trajectory"] == "T1"
@@ -38,9 +40,13 @@ def test_reference_json_summary_run_dir_and_provenance(tmp_path):
     ct3 = runs["CT3"]
     assert ct3["tau"].shape[1] == 6 and ct3.t[0] < 0 <= ct3.t[-1]
     figures = {p.name for p in (run_dir / "figures").glob("*.png")}
-    for name in ("fig02_desired_joint2.png", "fig03_position_tracking_CT3.png",
-                 "fig13_pos_error_joint3.png", "fig17_torque_joint3.png",
-                 "fig20_torque_components_CT3_joint3.png"):
+    for name in (
+        "fig02_desired_joint2.png",
+        "fig03_position_tracking_CT3.png",
+        "fig13_pos_error_joint3.png",
+        "fig17_torque_joint3.png",
+        "fig20_torque_components_CT3_joint3.png",
+    ):
         assert name in figures
 
 
@@ -56,14 +62,23 @@ BAD_FILES = {
     "missing_q.toml": ("[[waypoint]]\nt = 0.5\n", "waypoint 1"),
     "not_numeric.toml": ('[[waypoint]]\nt = 0.5\nq = [0, "a", 0, 0, 0, 0]\n', "waypoint 1"),
     "nan.toml": ("[[waypoint]]\nt = 0.5\nq = [0, nan, 0, 0, 0, 0]\n", "waypoint 1"),
-    "not_increasing.toml": ("[[waypoint]]\nt = 1.0\nq = [0, 0, 0, 0, 0, 0]\n"
-                            "[[waypoint]]\nt = 1.0\nq = [0, 0.1, 0, 0, 0, 0]\n", "waypoint 2"),
-    "out_of_range.toml": ("[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n"
-                          "[[waypoint]]\nt = 3.0\nq = [0, 0, 2.9, 0, 0, 0]\n", "waypoint 2"),
-    "blend_too_long.toml": ("blend = 0.5\n[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n"
-                            "[[waypoint]]\nt = 0.8\nq = [0, 0.1, 0, 0, 0, 0]\n", "waypoint"),
-    "too_fast.toml": ("[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n"
-                      "[[waypoint]]\nt = 0.8\nq = [0, 1.0, 0, 0, 0, 0]\n", "10"),
+    "not_increasing.toml": (
+        "[[waypoint]]\nt = 1.0\nq = [0, 0, 0, 0, 0, 0]\n[[waypoint]]\nt = 1.0\nq = [0, 0.1, 0, 0, 0, 0]\n",
+        "waypoint 2",
+    ),
+    "out_of_range.toml": (
+        "[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n[[waypoint]]\nt = 3.0\nq = [0, 0, 2.9, 0, 0, 0]\n",
+        "waypoint 2",
+    ),
+    "blend_too_long.toml": (
+        "blend = 0.5\n[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n"
+        "[[waypoint]]\nt = 0.8\nq = [0, 0.1, 0, 0, 0, 0]\n",
+        "waypoint",
+    ),
+    "too_fast.toml": (
+        "[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n[[waypoint]]\nt = 0.8\nq = [0, 1.0, 0, 0, 0, 0]\n",
+        "10",
+    ),
 }
 
 
@@ -87,8 +102,9 @@ def test_missing_file_and_unknown_scheme_are_clear_errors(tmp_path):
     assert out.returncode == 2 and "CT4" in out.stderr and "Traceback" not in out.stderr
 
 
-SATURATING = ("[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n"
-              "[[waypoint]]\nt = 1.5\nq = [1.7, 1.7, 0, 0, 0, 0]\n")
+SATURATING = (
+    "[[waypoint]]\nt = 0.5\nq = [0, 0, 0, 0, 0, 0]\n[[waypoint]]\nt = 1.5\nq = [1.7, 1.7, 0, 0, 0, 0]\n"
+)
 
 
 def test_saturating_trajectory_refused_unless_allowed(tmp_path):
@@ -96,8 +112,18 @@ def test_saturating_trajectory_refused_unless_allowed(tmp_path):
     path.write_text(SATURATING)
     out = ddarm("reference", "--trajectory", str(path), "--scheme", "CT3", "--out", str(tmp_path), timeout=60)
     assert out.returncode == 3 and "joint 2" in out.stderr and "--allow-saturation" in out.stderr
-    out = ddarm("reference", "--trajectory", str(path), "--scheme", "CT3", "--out", str(tmp_path),
-                "--allow-saturation", "--json", "--no-figures")
+    out = ddarm(
+        "reference",
+        "--trajectory",
+        str(path),
+        "--scheme",
+        "CT3",
+        "--out",
+        str(tmp_path),
+        "--allow-saturation",
+        "--json",
+        "--no-figures",
+    )
     assert out.returncode == 0, out.stderr
     assert "warning: joint 2" in out.stderr
     summary = json.loads(out.stdout)

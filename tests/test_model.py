@@ -50,7 +50,7 @@ def test_only_joint2_moving_joint2_velocity_torque_zero_joint3_not():
         v = np.array([0.0, 2.0, 0, 0, 0, 0])
         _, _, velocity, gravity = dyn.compute("CT", q, v, np.zeros(6))
         assert abs(velocity[1]) < 1e-12
-        assert abs(velocity[2]) > abs(gravity[2]) > 1e-2   # Figure 20: centrifugal dominates gravity
+        assert abs(velocity[2]) > abs(gravity[2]) > 1e-2  # Figure 20: centrifugal dominates gravity
         assert abs(gravity[0]) < 1e-12 and abs(gravity[1]) < 1e-12  # joints 1, 2 vertical axes
     # joint 1 feels the inertial coupling M12 a2
     _, inertial, _, _ = dyn.compute("CT", np.zeros(6), np.zeros(6), np.array([0, 6.0, 0, 0, 0, 0]))

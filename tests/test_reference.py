@@ -40,12 +40,14 @@ def test_ct3_beats_rct3_and_ijc3_on_joints_1_and_3(seed):
 def test_u1_schemes_lag_the_most_with_a_ramp_lag_near_kv_v_over_kp():
     config = SimConfig()
     dynamics = InverseDynamics(config.mismatch, config.mismatch_seed)
-    pos2 = {s: accuracy(s, config, dynamics)["max_pos_error"][1] for s in
-            ("IJC1", "IJC2", "IJC3", "CT1", "CT3", "RCT1", "RCT3")}
+    pos2 = {
+        s: accuracy(s, config, dynamics)["max_pos_error"][1]
+        for s in ("IJC1", "IJC2", "IJC3", "CT1", "CT3", "RCT1", "RCT3")
+    }
     assert pos2["IJC1"] > pos2["IJC2"] > pos2["IJC3"]
     for law in ("CT", "RCT", "IJC"):
         assert pos2[f"{law}1"] > pos2[f"{law}3"]
-    ramp_lag = TABLE1_KV[1] * 2.0 / TABLE1_KP[1]   # u1 at cruise 2 rad/s: Kp e = Kv v
+    ramp_lag = TABLE1_KV[1] * 2.0 / TABLE1_KP[1]  # u1 at cruise 2 rad/s: Kp e = Kv v
     for s in ("IJC1", "CT1", "RCT1"):
         assert 0.8 * ramp_lag < pos2[s] < 1.2 * ramp_lag, (s, pos2[s], ramp_lag)
 
