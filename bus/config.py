@@ -162,3 +162,64 @@ class SimConfig:
                 return cls.from_dict(tomllib.load(f))
         except (OSError, tomllib.TOMLDecodeError) as e:
             raise ConfigError(f"{path}: {e}") from None
+
+
+HOPS = ("sample", "state", "torque", "command")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the distributed runtime keeps time (the in-process reference has no use for it).
+
+    clock: "lockstep" (the plant advances when all six commands of tick k are in; every decision
+      on simulated time) or "realtime" (the plant samples every T of wall-clock time).
+    torque_wait: how long after receiving sample k a joint waits for the dynamics server's τ(k)
+      before it applies its declared fallback (τ = J u, the IJC torque), s. Wall time in
+      realtime, simulated time in lockstep.
+    apply_deadline: a command reaching the plant later than this after sample k is published
+      counts as a deadline miss there (it is still applied: zero-order hold until then), s.
+    dynamics_budget: the dynamics server must publish τ(k) within this of its six inputs being
+      complete (the Marinco's 1 ms), s; a miss is counted.
+    lockstep_timeout: wall-clock time the lockstep plant waits for a tick's commands before it
+      reports which joints are missing and the run fails, s.
+    overrun_threshold: the realtime plant waking this fraction of T late is a host overrun
+      (counted apart: deadlines run from the sample actually published).
+    sim_latency: simulated latency added on a hop in lockstep, s, by hop name (sample, state,
+      torque, command). Used to show that a tick of extra delay changes the result.
+    """
+
+    clock: str = "lockstep"
+    torque_wait: float = 0.0007
+    apply_deadline: float = 0.001
+    dynamics_budget: float = 0.001
+    lockstep_timeout: float = 10.0
+    overrun_threshold: float = 0.5
+    sim_latency: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"clock must be lockstep or realtime, not {self.clock!r}")
+        unknown = set(self.sim_latency) - set(HOPS)
+        if unknown:
+            raise ConfigError(f"sim_latency: unknown hops {sorted(unknown)}; hops are {', '.join(HOPS)}")
+        for name, value in self.sim_latency.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"sim_latency.{name} must be a finite latency ≥ 0 s")
+        if self.sim_latency and any(self.sim_latency.values()) and self.clock == "realtime":
+            raise ConfigError("sim_latency applies to the lockstep clock only")
+        for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0")
+
+    def latency(self, hop: str) -> float:
+        return float(self.sim_latency.get(hop, 0.0))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RuntimeConfig:
+        try:
+            return cls(**data)
+        except TypeError as e:
+            raise ConfigError(f"bad runtime configuration: {e}") from None

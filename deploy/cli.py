@@ -1,6 +1,9 @@
 """`ddarm`: the command line of the testbed.
 
     ddarm reference --trajectory T1 --scheme all     the paper's experiment, in one process
+    ddarm run --trajectory T1 --scheme CT3,RCT3,IJC3 --clock lockstep|realtime
+                                                     the same, as nine processes over zenoh
+    ddarm role plant|dynamics|supervisor|joint       one role as its own process
 
 Run `ddarm COMMAND --help` for each command's options.
 """
@@ -149,7 +152,83 @@ def cmd_reference(args: argparse.Namespace) -> int:
     return 0
 
 
+def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> Any:
+    from bus.config import RuntimeConfig
+
+    data = dict(base or {})
+    data["clock"] = args.clock
+    for name in ("torque_wait", "apply_deadline", "dynamics_budget"):
+        value = getattr(args, name, None)
+        if value is not None:
+            data[name] = value
+    return RuntimeConfig.from_dict(data)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from bus.transport import transport_config_from_args
+    from deploy.launch import LaunchFailed, run_distributed
+    from supervisor.report import format_table2
+    from supervisor.trajectory import load_trajectory
+
+    config = config_from_args(args)
+    runtime = runtime_from_args(args)
+    schemes = parse_schemes(args.scheme)
+    trajectory = load_trajectory(args.trajectory)  # validate here: a clear error before any process
+    from deploy.experiment import SaturationError, check_feasible
+
+    try:
+        check_feasible(trajectory, config, args.allow_saturation)
+    except SaturationError as e:
+        print(f"ddarm run: {e}", file=sys.stderr)
+        return 3
+    try:
+        run_dir, summary = run_distributed(
+            args.trajectory,
+            schemes,
+            config,
+            runtime,
+            out_base=args.out,
+            transport=transport_config_from_args(args),
+            quiet=args.json,
+        )
+    except LaunchFailed as e:
+        print(f"ddarm run: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(
+        f"\nTrajectory {trajectory.name}, {len(schemes)} scheme(s), nine processes over zenoh, "
+        f"clock {runtime.clock}, T = {config.period * 1e3:g} ms\n"
+    )
+    print(format_table2(summary["schemes"]))
+    print("\nPer scheme: ticks, deadline misses (joint fallbacks + late at plant), latency p50/p99 (µs)")
+    for e in summary["schemes"]:
+        lat = e["latency_us"]
+        hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
+        print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
+    print(f"\nrun directory: {run_dir}")
+    return 0
+
+
+def cmd_role(args: argparse.Namespace) -> int:
+    from bus.transport import transport_config_from_args
+    from deploy.roles import main as role_main
+
+    return role_main(
+        args.role,
+        args.joint,
+        args.config,
+        args.run_dir,
+        transport_config_from_args(args),
+        trajectory=args.trajectory,
+        schemes=args.schemes,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from bus.transport import add_bus_arguments
+
     parser = argparse.ArgumentParser(
         prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -167,6 +246,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=cmd_reference)
+
+    p = sub.add_parser(
+        "run",
+        help="run the experiment as nine processes over zenoh (the mission)",
+        description="Start the supervisor, the dynamics server, six joint controllers and "
+        "the plant as processes on this machine, run each scheme, gather "
+        "telemetry into a run directory (as `ddarm reference`, plus per-hop "
+        "latency and deadline statistics), and stop everything.",
+    )
+    add_sim_arguments(p)
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: bit-reproducible, simulated time; realtime: wall-clock period",
+    )
+    p.add_argument(
+        "--torque-wait",
+        dest="torque_wait",
+        type=parse_duration,
+        help="how long a joint waits for τ(k) after its sample before the IJC fallback (0.7ms)",
+    )
+    p.add_argument(
+        "--apply-deadline",
+        dest="apply_deadline",
+        type=parse_duration,
+        help="a command later than this after the sample is a miss at the plant (1ms)",
+    )
+    p.add_argument(
+        "--dynamics-budget",
+        dest="dynamics_budget",
+        type=parse_duration,
+        help="the dynamics server's budget from inputs complete to τ published (1ms)",
+    )
+    add_bus_arguments(p)
+    p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.set_defaults(func=cmd_run, scheme="CT3,RCT3,IJC3")
+
+    p = sub.add_parser(
+        "role",
+        help="run one role as a process (started by `ddarm run` and deploy)",
+        description="Run one role of the distributed controller until the supervisor "
+        "shuts it down. The command line names the role (and joint).",
+    )
+    p.add_argument("role", choices=("plant", "dynamics", "supervisor", "joint"))
+    p.add_argument("--joint", type=int, help="joint number 1..6 (role joint)")
+    p.add_argument("--config", required=True, help="the run's config.json (sim and runtime sections)")
+    p.add_argument("--run-dir", required=True, help="the run directory (telemetry is written under it)")
+    p.add_argument("--trajectory", help="supervisor: T1, T2 or a TOML file")
+    p.add_argument("--schemes", help="supervisor: comma-separated schemes")
+    add_bus_arguments(p)
+    p.set_defaults(func=cmd_role)
     return parser
 
 

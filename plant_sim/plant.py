@@ -107,14 +107,38 @@ class Plant:
     def step(self, tau_cmd: np.ndarray) -> np.ndarray:
         """Apply τ(k) after the compute delay, integrate one period, advance to tick k+1.
 
-        Returns the torque the amplifiers actually took (after the limit), N·m.
+        The reference's path: every joint's command takes effect `delay_substeps` into the
+        period. Returns the torque the amplifiers took (after the limit), N·m.
         """
         tau = self.clamp(np.asarray(tau_cmd, dtype=float))
         delay = self.config.delay_substeps
-        ctrl = self.data.ctrl
-        for i in range(self.config.substeps_per_tick):
-            ctrl[:] = self._tau_held if i < delay else tau
-            mujoco.mj_step(self.model, self.data)
-        self._tau_held[:] = tau
-        self.k += 1
+        self.advance([[(delay, float(tau[j]))] for j in range(6)])
         return tau
+
+    def advance(self, events: list[list[tuple[int, float]]]) -> None:
+        """Integrate one period with per-joint amplifier switching events, advance to tick k+1.
+
+        events[j]: (substep index i, τ) pairs in time order: from substep i of this period on,
+        joint j's amplifier holds τ (N·m, clamped here); before its first event a joint holds
+        the torque it had at the end of the last period (zero-order hold). i ≥ substeps_per_tick
+        is not allowed here (a later period's event belongs to that period's call).
+        """
+        n = self.config.substeps_per_tick
+        ctrl = self.data.ctrl
+        held = self._tau_held
+        lim = self.tau_max
+        pending = [list(e) for e in events]
+        for i in range(n):
+            for j in range(6):
+                ev = pending[j]
+                while ev and ev[0][0] <= i:
+                    tau = ev.pop(0)[1]
+                    held[j] = min(max(tau, -lim[j]), lim[j]) if math.isfinite(tau) else 0.0
+            ctrl[:] = held
+            mujoco.mj_step(self.model, self.data)
+        self.k += 1
+
+    @property
+    def tau_held(self) -> np.ndarray:
+        """The torque each amplifier holds now, N·m (a copy)."""
+        return self._tau_held.copy()

@@ -1,0 +1,264 @@
+"""The messages of one tick and of the control plane, their keys and their binary codecs.
+
+Every message starts with the same 32-byte header (little-endian):
+
+    offset  type  field
+    0       u8    protocol version (PROTOCOL_VERSION); a peer with another version is refused
+    1       u8    message type (MessageType)
+    2       u16   joint index 0..5, or ALL_JOINTS (0xFFFF)
+    4       u32   tick k
+    8       f64   sample_time: the plant's simulated time of sample k, s (k·T)
+    16      f64   sim_time: simulated time at which this message reaches its receiver, s
+                  (= sample_time plus every simulated latency on its path; lockstep decides
+                  deadlines and apply instants on it, so runs are the same on any host)
+    24      i64   send_ns: the sender's CLOCK_MONOTONIC at send, ns (measured hop latency)
+
+then the type's payload. Floats stay float64 end to end, so a lockstep run reproduces the
+in-process reference bit for bit.
+
+| type | key | from → to | payload |
+| --- | --- | --- | --- |
+| SAMPLE | ddarm/wiring/sample/{j} | plant → joint j | counts i64, q_meas f64 rad, v_meas f64 rad/s (NaN: no sensor) |
+| JOINT_STATE | ddarm/fieldbus/state/{j} | joint j → dynamics server | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
+| TORQUE | ddarm/fieldbus/torque | dynamics server → joints | τ 6×f64 N·m, compute_ns i64 |
+| COMMAND | ddarm/wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
+| SEGMENT | ddarm/fieldbus/segment/{j} | supervisor → joint j | index u16, count u16, t_start f64 s, duration f64 s, c0..c5 f64 |
+| CONTROL | ddarm/control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
+| STATUS | ddarm/status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
+
+{j} in keys is the 1-based joint number, as people count joints. The prefix "ddarm" can be
+changed (KeySpace) so that several runs can share one network.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+from bus.segments import Segment
+from bus.transport import ProtocolError, ProtocolVersionError
+
+PROTOCOL_VERSION = 1
+ALL_JOINTS = 0xFFFF
+
+HEADER = struct.Struct("<BBHIddq")
+FLAG_FALLBACK = 1  # the joint applied its declared fallback (no dynamics torque by the deadline)
+FLAG_SATURATED = 2  # the torque was clamped to the joint's limit
+
+
+class MessageType(IntEnum):
+    SAMPLE = 1
+    JOINT_STATE = 2
+    TORQUE = 3
+    COMMAND = 4
+    SEGMENT = 5
+    CONTROL = 6
+    STATUS = 7
+
+
+PAYLOADS = {
+    MessageType.SAMPLE: struct.Struct("<qdd"),
+    MessageType.JOINT_STATE: struct.Struct("<ddd"),
+    MessageType.TORQUE: struct.Struct("<6dq"),
+    MessageType.COMMAND: struct.Struct("<dB"),
+    MessageType.SEGMENT: struct.Struct("<HHdd6d"),
+}
+
+
+@dataclass(frozen=True)
+class Header:
+    type: MessageType
+    joint: int
+    k: int
+    sample_time: float
+    sim_time: float
+    send_ns: int
+
+
+@dataclass(frozen=True)
+class Sample:
+    header: Header
+    counts: int
+    q_meas: float
+    v_meas: float  # NaN when the arm has no velocity sensor
+
+
+@dataclass(frozen=True)
+class JointStateMsg:
+    header: Header
+    q: float
+    v_hat: float
+    u: float
+
+
+@dataclass(frozen=True)
+class Torque:
+    header: Header
+    tau: tuple[float, ...]
+    compute_ns: int
+
+
+@dataclass(frozen=True)
+class Command:
+    header: Header
+    tau: float
+    flags: int
+
+
+@dataclass(frozen=True)
+class SegmentMsg:
+    header: Header
+    index: int
+    count: int
+    segment: Segment
+
+
+@dataclass(frozen=True)
+class Json:
+    """CONTROL or STATUS: a JSON object (the control plane is not on the tick path)."""
+
+    header: Header
+    body: dict[str, Any]
+
+
+Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json
+
+
+def _header(t: MessageType, joint: int, k: int, sample_time: float, sim_time: float, send_ns: int) -> bytes:
+    return HEADER.pack(PROTOCOL_VERSION, t, joint, k, sample_time, sim_time, send_ns)
+
+
+def encode_sample(
+    j: int,
+    k: int,
+    sample_time: float,
+    sim_time: float,
+    send_ns: int,
+    counts: int,
+    q_meas: float,
+    v_meas: float,
+) -> bytes:
+    return _header(MessageType.SAMPLE, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
+        MessageType.SAMPLE
+    ].pack(counts, q_meas, v_meas)
+
+
+def encode_joint_state(
+    j: int, k: int, sample_time: float, sim_time: float, send_ns: int, q: float, v_hat: float, u: float
+) -> bytes:
+    return _header(MessageType.JOINT_STATE, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
+        MessageType.JOINT_STATE
+    ].pack(q, v_hat, u)
+
+
+def encode_torque(
+    k: int, sample_time: float, sim_time: float, send_ns: int, tau: Any, compute_ns: int
+) -> bytes:
+    return _header(MessageType.TORQUE, ALL_JOINTS, k, sample_time, sim_time, send_ns) + PAYLOADS[
+        MessageType.TORQUE
+    ].pack(*(float(x) for x in tau), compute_ns)
+
+
+def encode_command(
+    j: int, k: int, sample_time: float, sim_time: float, send_ns: int, tau: float, flags: int
+) -> bytes:
+    return _header(MessageType.COMMAND, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
+        MessageType.COMMAND
+    ].pack(tau, flags)
+
+
+def encode_segment(seg: Segment, index: int, count: int, send_ns: int) -> bytes:
+    return _header(MessageType.SEGMENT, seg.joint, 0, 0.0, 0.0, send_ns) + PAYLOADS[MessageType.SEGMENT].pack(
+        index, count, seg.t_start, seg.duration, *seg.coeffs
+    )
+
+
+def encode_json(t: MessageType, body: dict[str, Any], send_ns: int, k: int = 0) -> bytes:
+    if t not in (MessageType.CONTROL, MessageType.STATUS):
+        raise ValueError(f"{t.name} is not a JSON message")
+    return _header(t, ALL_JOINTS, k, 0.0, 0.0, send_ns) + json.dumps(body).encode()
+
+
+def decode(payload: bytes) -> Message:
+    """Decode any message. Raises ProtocolVersionError for another protocol version and
+    ProtocolError for anything malformed (short, unknown type, wrong length, bad JSON)."""
+    if len(payload) < 1:
+        raise ProtocolError("empty message")
+    if payload[0] != PROTOCOL_VERSION:
+        raise ProtocolVersionError(
+            f"peer speaks ddarm protocol v{payload[0]}, this process speaks v{PROTOCOL_VERSION}"
+        )
+    if len(payload) < HEADER.size:
+        raise ProtocolError(f"message of {len(payload)} bytes is shorter than the {HEADER.size}-byte header")
+    _, t, joint, k, sample_time, sim_time, send_ns = HEADER.unpack_from(payload)
+    try:
+        mtype = MessageType(t)
+    except ValueError:
+        raise ProtocolError(f"unknown message type {t}") from None
+    head = Header(mtype, joint, k, sample_time, sim_time, send_ns)
+    body = payload[HEADER.size :]
+    if mtype in (MessageType.CONTROL, MessageType.STATUS):
+        try:
+            obj = json.loads(body)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ProtocolError(f"{mtype.name}: bad JSON: {e}") from None
+        if not isinstance(obj, dict):
+            raise ProtocolError(f"{mtype.name}: JSON body is not an object")
+        return Json(head, obj)
+    layout = PAYLOADS[mtype]
+    if len(body) != layout.size:
+        raise ProtocolError(f"{mtype.name}: payload of {len(body)} bytes, expected {layout.size}")
+    if joint >= 6 and not (mtype == MessageType.TORQUE and joint == ALL_JOINTS):
+        raise ProtocolError(f"{mtype.name}: joint index {joint} out of range")
+    v = layout.unpack(body)
+    if mtype == MessageType.SAMPLE:
+        return Sample(head, v[0], v[1], v[2])
+    if mtype == MessageType.JOINT_STATE:
+        return JointStateMsg(head, v[0], v[1], v[2])
+    if mtype == MessageType.TORQUE:
+        return Torque(head, tuple(v[:6]), v[6])
+    if mtype == MessageType.COMMAND:
+        return Command(head, v[0], v[1])
+    seg = Segment(joint, v[2], v[3], tuple(v[4:10]))  # type: ignore[arg-type]
+    if not (
+        math.isfinite(seg.t_start)
+        and math.isfinite(seg.duration)
+        and seg.duration >= 0
+        and all(math.isfinite(c) for c in seg.coeffs)
+    ):
+        raise ProtocolError(f"SEGMENT for joint {joint + 1}: non-finite or negative field")
+    return SegmentMsg(head, v[0], v[1], seg)
+
+
+@dataclass(frozen=True)
+class KeySpace:
+    """The key expressions of one run; see the table in the module docstring."""
+
+    prefix: str = "ddarm"
+
+    def sample(self, j: int) -> str:
+        return f"{self.prefix}/wiring/sample/{j + 1}"
+
+    def command(self, j: int) -> str:
+        return f"{self.prefix}/wiring/command/{j + 1}"
+
+    def joint_state(self, j: int) -> str:
+        return f"{self.prefix}/fieldbus/state/{j + 1}"
+
+    @property
+    def torque(self) -> str:
+        return f"{self.prefix}/fieldbus/torque"
+
+    def segment(self, j: int) -> str:
+        return f"{self.prefix}/fieldbus/segment/{j + 1}"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    def status(self, node: str) -> str:
+        return f"{self.prefix}/status/{node}"

@@ -1,0 +1,432 @@
+"""The one transport interface of `bus/`: publishers, subscriptions, and backends chosen by name.
+
+A role never imports a backend: it asks `open_transport(config)` for a `Transport`, declares a
+`Publisher` per key it writes and a `Subscription` per key expression it reads, and closes the
+transport when it stops (closing it closes everything it created)::
+
+    with open_transport(TransportConfig(backend="inproc")) as bus:
+        sub = bus.subscribe("plant/state/*", lambda key, payload: ...)
+        pub = bus.publisher("plant/state/3")
+        pub.put(b"...")
+
+Keys are zenoh key expressions: chunks separated by ``/``; a subscription may use ``*`` (exactly
+one chunk) and ``**`` (any number of chunks, zero included: ``a/**`` matches ``a``); wildcards
+never match a chunk that starts with ``@``. A publisher's key is concrete (no wildcards).
+Sub-chunk wildcards (``$*``) are not supported. `check_key_expr` enforces this for every backend.
+
+Exceptions (one shallow tree, as python-can's)::
+
+    Exception
+     └── BusError                      anything this package raises on purpose
+          ├── TransportUnavailable     a backend cannot be imported or opened (zenoh missing, an
+          │                            endpoint that cannot be listened on or connected to);
+          │                            the message names the backend and the endpoint
+          └── ProtocolError            a message that cannot be decoded (raised by the codec)
+               └── ProtocolVersionError   a message of another protocol version
+
+Invalid arguments (an unknown backend or mode, a malformed key) raise `ValueError`, not `BusError`.
+
+Backends are registered in `BACKENDS` by name as ``(module, class)`` strings and imported only when
+opened, so a missing optional dependency (say, eclipse-zenoh) breaks only its own backend.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import logging
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Self, TypeVar
+
+log = logging.getLogger(__name__)
+
+Callback = Callable[[str, bytes], None]
+"""``callback(key, payload)``: the concrete key of the sample and its payload."""
+
+_C = TypeVar("_C", bound="_Closeable")
+
+
+# ---------------------------------------------------------------------------------------- errors
+
+
+class BusError(Exception):
+    """Base of every error this package raises on purpose."""
+
+
+class TransportUnavailable(BusError):
+    """A backend cannot be imported or opened; the message names the backend and the endpoint."""
+
+
+class ProtocolError(BusError):
+    """A message that cannot be decoded (raised by the codec)."""
+
+
+class ProtocolVersionError(ProtocolError):
+    """A message written by another version of the protocol (raised by the codec)."""
+
+
+# -------------------------------------------------------------------------------------- registry
+
+BACKENDS: dict[str, tuple[str, str]] = {
+    "zenoh": ("bus.zenoh_transport", "ZenohTransport"),
+    "inproc": ("bus.inproc", "InProcTransport"),
+    # Room for CAN backends (python-can: "udp_multicast", "socketcan", "virtual"), registered the
+    # same way and mapping keys to arbitration ids. Not implemented yet.
+}
+"""Backend name -> (module, class), imported lazily by `open_transport`."""
+
+MODES = ("peer", "client", "router")
+
+
+# ---------------------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How a process joins the bus. Only `backend` and `hub` matter to the inproc backend.
+
+    backend: a name in `BACKENDS` ("zenoh" or "inproc").
+    mode: zenoh session mode, "peer" | "client" | "router".
+    connect: endpoints to connect to, e.g. ``("tcp/127.0.0.1:7447",)``.
+    listen: endpoints to listen on; zenoh backend default (if empty and no config file): a peer
+        or router listens on ``tcp/127.0.0.1:0`` (loopback, ephemeral port), a client on nothing.
+    multicast_scouting: zenoh UDP multicast discovery; off for deterministic runs.
+    express: zenoh publishers send each message at once instead of batching.
+    realtime_priority: zenoh publishers use ``Priority.REAL_TIME`` (else the default priority).
+    low_latency: zenoh ``transport/unicast/lowlatency: true`` with ``qos/enabled: false`` (which
+        that mode requires; priorities are then not carried).
+    hub: inproc backend only: transports with the same hub name in one process see each other.
+    config_file: a zenoh JSON5 configuration to start from; the fields above are written over it
+        (connect and listen only when non-empty).
+    """
+
+    backend: str = "zenoh"
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    express: bool = True
+    realtime_priority: bool = True
+    low_latency: bool = False
+    hub: str = "default"
+    config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(
+                f"unknown transport backend {self.backend!r}; known backends: {', '.join(sorted(BACKENDS))}"
+            )
+        if self.mode not in MODES:
+            raise ValueError(f"unknown transport mode {self.mode!r}; expected one of {', '.join(MODES)}")
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                raise ValueError(f"{name} must be a sequence of endpoints, not the string {value!r}")
+            endpoints = tuple(value)
+            for endpoint in endpoints:
+                if not isinstance(endpoint, str) or "/" not in endpoint:
+                    raise ValueError(
+                        f"{name} endpoint {endpoint!r} is not of the form PROTOCOL/ADDRESS "
+                        "(e.g. tcp/127.0.0.1:7447)"
+                    )
+            object.__setattr__(self, name, endpoints)  # accept lists (e.g. from TOML)
+        if not isinstance(self.hub, str) or not self.hub:
+            raise ValueError(f"hub must be a non-empty string, not {self.hub!r}")
+
+
+# ------------------------------------------------------------------------------------------ keys
+
+
+def check_key_expr(key_expr: str, *, wildcards: bool) -> None:
+    """Raise ValueError unless `key_expr` is a canonical zenoh key expression this package supports.
+
+    wildcards: whether ``*`` and ``**`` chunks are allowed (subscriptions: yes; publishers: no).
+    """
+    if not isinstance(key_expr, str) or not key_expr:
+        raise ValueError(f"key expression must be a non-empty string, not {key_expr!r}")
+    chunks = key_expr.split("/")
+    if "" in chunks:
+        raise ValueError(f"key expression {key_expr!r} has an empty chunk (leading, trailing or double '/')")
+    for bad in "#?$":
+        if bad in key_expr:
+            raise ValueError(f"key expression {key_expr!r} contains {bad!r}, which is not supported")
+    previous = ""
+    for chunk in chunks:
+        if "*" in chunk:
+            if chunk not in ("*", "**"):
+                raise ValueError(f"key expression {key_expr!r}: '*' and '**' must be whole chunks")
+            if not wildcards:
+                raise ValueError(f"publisher key {key_expr!r} must be concrete (no wildcards)")
+            if previous == "**":
+                canon = "**" if chunk == "**" else "*/**"
+                raise ValueError(
+                    f"key expression {key_expr!r} is not canonical: write '**/{chunk}' as '{canon}'"
+                )
+        previous = chunk
+
+
+# -------------------------------------------------------------------------------- the interface
+
+
+class _Closeable:
+    """Idempotent close() around a protected _close() hook, context manager, owner notification."""
+
+    def __init__(self) -> None:
+        self._closed = False
+        self._close_lock = threading.Lock()
+        self._on_close: Callable[[_Closeable], None] | None = None  # set by the owning Transport
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Release the resource. Idempotent; not for the control loop (it may block briefly)."""
+        with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self._close()
+        finally:
+            if self._on_close is not None:
+                self._on_close(self)
+
+    def _close(self) -> None:
+        """Backend hook: release the backend resource. Called once."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class Publisher(_Closeable, ABC):
+    """Publishes payloads on one concrete key. Made by `Transport.publisher`."""
+
+    def __init__(self, key: str) -> None:
+        super().__init__()
+        self.key = key
+
+    @abstractmethod
+    def put(self, payload: bytes) -> None:
+        """Send `payload` to every matching subscription. Safe in the loop (never blocks on a full
+        queue with the zenoh backend: messages are dropped). Raises BusError once closed."""
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.key!r}{' closed' if self._closed else ''}>"
+
+
+class Subscription(_Closeable, ABC):
+    """A callback registered on a key expression. Made by `Transport.subscribe`."""
+
+    def __init__(self, key_expr: str) -> None:
+        super().__init__()
+        self.key_expr = key_expr
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.key_expr!r}{' closed' if self._closed else ''}>"
+
+
+class Transport(ABC):
+    """A session on the bus. Template (as python-can's BusABC): the public methods check keys,
+    track what was created and guard close(); a backend implements `_publisher`, `_subscribe` and
+    `_close`. Thread-safe. Backends are constructed with one argument, a `TransportConfig`.
+    """
+
+    def __init__(self, config: TransportConfig) -> None:
+        self.config = config
+        self._lock = threading.Lock()
+        self._closed = False
+        self._children: dict[int, _Closeable] = {}
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def publisher(self, key: str) -> Publisher:
+        """Declare a publisher on the concrete `key`. Not for the loop: declare in configure."""
+        check_key_expr(key, wildcards=False)
+        self._check_open()
+        return self._adopt(self._publisher(key))
+
+    def subscribe(self, key_expr: str, callback: Callback) -> Subscription:
+        """Call ``callback(key, payload)`` for every sample whose key matches `key_expr`.
+
+        The callback may run on a backend thread (zenoh: one thread per subscription, so two
+        subscriptions' callbacks may run at the same time) or in the publisher's thread (inproc);
+        it must be quick, must not block, and must be thread-safe (hand the message to a queue).
+        One subscription's samples from one publisher arrive in order. An exception it raises is
+        logged and does not stop delivery. Not for the loop: subscribe in configure.
+        """
+        check_key_expr(key_expr, wildcards=True)
+        if not callable(callback):
+            raise ValueError(f"callback must be callable, not {callback!r}")
+        self._check_open()
+        return self._adopt(self._subscribe(key_expr, callback))
+
+    def close(self) -> None:
+        """Close every publisher and subscription made here, then the session. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            children = list(self._children.values())
+            self._children.clear()
+        try:
+            for child in reversed(children):
+                try:
+                    child.close()
+                except Exception:
+                    log.exception("closing %r failed", child)
+        finally:
+            self._close()
+
+    def peer_count(self) -> int | None:
+        """How many peers this transport has a direct link to now; None if it cannot tell."""
+        return None
+
+    @abstractmethod
+    def _publisher(self, key: str) -> Publisher:
+        """Backend hook: declare a publisher on a checked, concrete key."""
+
+    @abstractmethod
+    def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
+        """Backend hook: declare a subscription on a checked key expression."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Backend hook: close the session. Called once, after every child is closed."""
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError(f"{type(self).__name__} is closed")
+
+    def _adopt(self, child: _C) -> _C:
+        with self._lock:
+            if not self._closed:
+                self._children[id(child)] = child
+                child._on_close = self._forget
+                return child
+        child.close()
+        raise BusError(f"{type(self).__name__} was closed while {child!r} was being declared")
+
+    def _forget(self, child: _Closeable) -> None:
+        with self._lock:
+            self._children.pop(id(child), None)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} backend={self.config.backend!r}{' closed' if self._closed else ''}>"
+
+
+# ---------------------------------------------------------------------------------- open by name
+
+
+def open_transport(config: TransportConfig) -> Transport:
+    """Import the backend named by `config.backend` and open it.
+
+    Raises ValueError for an unknown backend, TransportUnavailable if the backend cannot be imported
+    or opened.
+    """
+    try:
+        module_name, class_name = BACKENDS[config.backend]
+    except KeyError:
+        raise ValueError(
+            f"unknown transport backend {config.backend!r}; known backends: {', '.join(sorted(BACKENDS))}"
+        ) from None
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise TransportUnavailable(
+            f"transport backend {config.backend!r} cannot be imported (module {module_name}): {err}"
+        ) from err
+    try:
+        cls = getattr(module, class_name)
+    except AttributeError:
+        raise TransportUnavailable(
+            f"transport backend {config.backend!r}: module {module_name} has no class {class_name}"
+        ) from None
+    transport: Transport = cls(config)
+    return transport
+
+
+# ----------------------------------------------------------------------------------- command line
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the shared transport flags of every process entry point (see `transport_config_from_args`)."""
+    group = parser.add_argument_group("bus")
+    group.add_argument("--transport", choices=sorted(BACKENDS), default=None, help="backend (default: zenoh)")
+    group.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to listen on (repeatable; default for a peer: tcp/127.0.0.1:0)",
+    )
+    group.add_argument(
+        "--zenoh-config", metavar="FILE", default=None, help="zenoh JSON5 config to start from"
+    )
+    group.add_argument(
+        "--no-express", dest="express", action="store_false", default=None, help="let zenoh batch messages"
+    )
+    group.add_argument(
+        "--no-realtime-priority",
+        dest="realtime_priority",
+        action="store_false",
+        default=None,
+        help="publish with zenoh's default priority instead of REAL_TIME",
+    )
+    group.add_argument(
+        "--low-latency",
+        dest="low_latency",
+        action="store_true",
+        default=None,
+        help="zenoh transport/unicast/lowlatency (disables QoS; every process must agree)",
+    )
+
+
+def transport_config_from_args(
+    args: argparse.Namespace, base: TransportConfig | None = None
+) -> TransportConfig:
+    """The TransportConfig the flags of `add_bus_arguments` describe, over `base` (default: defaults).
+
+    A flag that was not given leaves the value of `base`.
+    """
+    changes: dict[str, Any] = {}
+    if getattr(args, "transport", None) is not None:
+        changes["backend"] = args.transport
+    if getattr(args, "connect", None):
+        changes["connect"] = tuple(args.connect)
+    if getattr(args, "listen", None):
+        changes["listen"] = tuple(args.listen)
+    if getattr(args, "zenoh_config", None) is not None:
+        changes["config_file"] = args.zenoh_config
+    for name in ("express", "realtime_priority", "low_latency"):
+        value = getattr(args, name, None)
+        if value is not None:
+            changes[name] = value
+    return dataclasses.replace(base if base is not None else TransportConfig(), **changes)

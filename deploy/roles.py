@@ -1,0 +1,175 @@
+"""`ddarm role ROLE`: run one role as its own process (what `ddarm run` and deploy start).
+
+    ddarm role plant      --config C --run-dir D [bus options]
+    ddarm role dynamics   --config C --run-dir D [bus options]
+    ddarm role joint --joint N --config C --run-dir D [bus options]
+    ddarm role supervisor --config C --run-dir D --trajectory T1 --schemes CT3,IJC3 [bus options]
+
+C is the run's config.json ({"sim": SimConfig fields, "runtime": RuntimeConfig fields}); D the
+run directory (telemetry goes to D/telemetry). Each process closes its bus session on exit,
+including on SIGTERM and Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.transport import Transport, TransportConfig, open_transport
+
+
+def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
+    data = json.loads(Path(path).read_text())
+    return SimConfig.from_dict(data.get("sim", {})), RuntimeConfig.from_dict(data.get("runtime", {}))
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def main(
+    role: str,
+    joint: int | None,
+    config_path: str,
+    run_dir: str,
+    transport_config: TransportConfig,
+    trajectory: str | None = None,
+    schemes: str | None = None,
+) -> int:
+    """Run one role until it is told to shut down (or, for the supervisor, until the run ends)."""
+    signal.signal(signal.SIGTERM, _terminate)
+    sim, runtime = load_run_config(config_path)
+    telemetry = Path(run_dir) / "telemetry"
+    with open_transport(transport_config) as transport:
+        if role == "supervisor":
+            return run_supervisor(
+                transport, sim, runtime, Path(run_dir), trajectory or "T1", schemes or "CT3"
+            )
+        node: Any
+        if role == "plant":
+            from plant_sim.node import PlantNode
+
+            node = PlantNode(transport, sim, runtime, telemetry)
+        elif role == "dynamics":
+            from dynamics_server.node import DynamicsNode
+
+            node = DynamicsNode(transport, sim, runtime, telemetry)
+        elif role == "joint":
+            from joint_controllers.node import JointNode
+
+            if joint is None or not 1 <= joint <= 6:
+                print("ddarm role joint: --joint N with N in 1..6 is required", file=sys.stderr)
+                return 2
+            node = JointNode(joint - 1, transport, sim, runtime, telemetry)
+        else:
+            print(f"ddarm role: unknown role {role!r}", file=sys.stderr)
+            return 2
+        node.serve()
+    return 0
+
+
+def run_supervisor(
+    transport: Transport,
+    sim: SimConfig,
+    runtime: RuntimeConfig,
+    run_dir: Path,
+    trajectory_spec: str,
+    scheme_list: str,
+) -> int:
+    """Orchestrate every scheme, assemble and score the runs, write the run directory."""
+    from supervisor.evaluation import tracking_accuracy
+    from supervisor.node import RunFailed, SupervisorNode
+    from supervisor.rundir import provenance, write_json
+    from supervisor.telemetry import assemble, histogram
+    from supervisor.trajectory import load_trajectory
+
+    trajectory = load_trajectory(trajectory_spec)
+    schemes = [Scheme.parse(s) for s in scheme_list.split(",") if s.strip()]
+    last = [0.0]
+
+    def progress(scheme: str, tick: int, n: int) -> None:
+        now = time.monotonic()
+        if now - last[0] > 1.0 or tick >= n:
+            last[0] = now
+            print(f"  {scheme}: tick {tick}/{n}", file=sys.stderr, flush=True)
+
+    node = SupervisorNode(transport, sim, runtime, run_dir / "telemetry", progress=progress)
+    runs, entries, histograms = [], [], {}
+    all_hops: dict[str, list[Any]] = {}
+    try:
+        node.wait_ready()
+        for i, scheme in enumerate(schemes):
+            label = node.run_scheme(trajectory, scheme, i)
+            run, stats, hops = assemble(
+                run_dir / "telemetry" / label, scheme, trajectory.name, sim.period, sim.settle_ticks, runtime
+            )
+            runs.append(run)
+            entries.append({**tracking_accuracy(run), **stats})
+            histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}
+            for h, v in hops.items():
+                all_hops.setdefault(h, []).append(v.ravel())
+            print(
+                f"  {scheme.name}: done, {stats['ticks']} ticks, "
+                f"{stats['deadline_misses']['total']} deadline misses",
+                file=sys.stderr,
+                flush=True,
+            )
+    except RunFailed as e:
+        print(f"ddarm run failed: {e}", file=sys.stderr, flush=True)
+        node.shutdown()
+        node.close()
+        return 1
+    node.shutdown()
+    import numpy as np
+
+    from supervisor.telemetry import percentiles_us
+
+    merged = {h: percentiles_us(np.concatenate(v)) for h, v in all_hops.items()}
+    summary = distributed_summary(trajectory.name, entries, runtime, type(transport).__name__, merged)
+    write_json(run_dir / "summary.json", summary)
+    write_json(run_dir / "latency_histograms.json", histograms)
+    write_json(
+        run_dir / "provenance.json",
+        provenance(
+            {"sim": sim.to_dict(), "runtime": runtime.to_dict()},
+            {
+                "trajectory": {"name": trajectory.name, "source": trajectory.source},
+                "schemes": [s.name for s in schemes],
+                "seeds": {"mismatch_seed": sim.mismatch_seed, "noise_seed": sim.noise_seed},
+            },
+        ),
+    )
+    from supervisor import report
+
+    report.write_mcap(run_dir / "timeseries.mcap", runs, {"kind": "distributed"})
+    node.close()
+    return 0
+
+
+def distributed_summary(
+    trajectory: str,
+    entries: list[dict[str, Any]],
+    runtime: RuntimeConfig,
+    transport_name: str,
+    latency_us: dict[str, Any],
+) -> dict[str, Any]:
+    """summary.json of a distributed run: per scheme, plus run-wide ticks, misses and latency."""
+    summary: dict[str, Any] = {
+        "kind": "distributed",
+        "clock": runtime.clock,
+        "transport": transport_name,
+        "trajectory": trajectory,
+        "schemes": entries,
+        "ticks": sum(e["ticks"] for e in entries),
+        "deadline_misses": sum(e["deadline_misses"]["total"] for e in entries),
+        "latency_us": latency_us,
+    }
+    if len(entries) == 1:
+        summary.update({k: v for k, v in entries[0].items() if k not in ("trajectory", "deadline_misses")})
+        summary["deadline_misses_by_kind"] = entries[0]["deadline_misses"]
+    return summary

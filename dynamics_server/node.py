@@ -1,0 +1,134 @@
+"""The dynamics server as a process: the Marinco's role behind the bus.
+
+Inputs:  JOINT_STATE on ddarm/fieldbus/state/{j}: (q_j, v̂_j, u_j) of tick k from each joint
+Outputs: TORQUE on ddarm/fieldbus/torque: τ(k) for all six joints (CT or RCT, see
+         dynamics_server.model), published as soon as the six inputs of tick k are complete.
+
+Budget: τ(k) must be published within `dynamics_budget` (1 ms, the Marinco's) of the inputs
+being complete; the time from completion to publication (decode of the last input excluded,
+inverse dynamics and encode included) is measured every tick and a miss is counted. Ticks whose
+inputs never complete are dropped when a newer tick completes (counted as incomplete). The torque
+split (inertial, velocity, gravity) is logged here, where it is computed, not sent.
+In lockstep the output's sim_time is the latest input's sim_time plus the torque hop's latency.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.messages import JointStateMsg, KeySpace, Message, encode_torque
+from bus.node import Node, Recorder, State
+from bus.transport import Transport
+from dynamics_server.model import InverseDynamics
+
+DYNAMICS_FIELDS: dict[str, tuple[int, ...]] = {
+    "tau": (6,),
+    "tau_inertial": (6,),
+    "tau_velocity": (6,),
+    "tau_gravity": (6,),
+    "state_latency_ns": (6,),
+    "complete_ns": (),
+    "publish_ns": (),
+    "compute_ns": (),
+}
+
+
+class _Slot:
+    __slots__ = ("q", "v", "u", "have", "sim_time", "sample_time")
+
+    def __init__(self) -> None:
+        self.q, self.v, self.u = np.zeros(6), np.zeros(6), np.zeros(6)
+        self.have = np.zeros(6, dtype=bool)
+        self.sim_time = 0.0
+        self.sample_time = 0.0
+
+
+class DynamicsNode(Node):
+    """Inverse dynamics for CT and RCT on the estimated model, per tick, on the bus."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        sim: SimConfig,
+        runtime: RuntimeConfig,
+        telemetry_dir: str | Path,
+        keys: KeySpace | None = None,
+    ):
+        super().__init__("dynamics", transport, keys)
+        self.sim, self.runtime = sim, runtime
+        self.telemetry_dir = Path(telemetry_dir)
+        self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
+        self.torque_pub = transport.publisher(self.keys.torque)
+        for j in range(6):
+            self.listen(self.keys.joint_state(j))
+        self.slots: dict[int, _Slot] = {}
+        self.rec: Recorder | None = None
+        self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0)
+
+    def on_configure(self, body: dict[str, Any]) -> None:
+        self.run_label = str(body["label"])
+        self.scheme = Scheme.parse(body["scheme"])
+        self.n_ticks = int(body["n_ticks"])
+        self.slots = {}
+        self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
+        for c in ("computed", "budget_misses", "incomplete", "stray"):
+            self.counters[c] = 0
+
+    def on_deactivate(self, body: dict[str, Any]) -> None:
+        if self.rec is not None:
+            self.rec.save(
+                self.telemetry_dir / self.run_label / "dynamics.npz",
+                mismatch=str(self.model.mismatch_record()),
+            )
+
+    def status_extra(self) -> dict[str, Any]:
+        return {"mismatch": self.model.mismatch_record()["mismatch"]}
+
+    def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
+        if not isinstance(msg, JointStateMsg) or self.state != State.ACTIVE or self.rec is None:
+            return
+        h = msg.header
+        if not self.scheme.uses_dynamics_server or not 0 <= h.k < self.n_ticks:
+            self.counters["stray"] += 1
+            return
+        slot = self.slots.get(h.k)
+        if slot is None:
+            slot = self.slots[h.k] = _Slot()
+        j = h.joint
+        slot.q[j], slot.v[j], slot.u[j] = msg.q, msg.v_hat, msg.u
+        slot.have[j] = True
+        slot.sim_time = max(slot.sim_time, h.sim_time)
+        slot.sample_time = h.sample_time
+        self.rec["state_latency_ns"][h.k, j] = recv_ns - h.send_ns
+        if slot.have.all():
+            self._compute(h.k, slot, recv_ns)
+
+    def _compute(self, k: int, slot: _Slot, complete_ns: int) -> None:
+        assert self.rec is not None
+        t0 = time.perf_counter_ns()
+        tau, inertial, velocity, gravity = self.model.compute(self.scheme.torque_law, slot.q, slot.v, slot.u)
+        sim_time = slot.sim_time + self.runtime.latency("torque")
+        payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, 0)
+        compute_ns = time.perf_counter_ns() - t0
+        self.torque_pub.put(payload)
+        publish_ns = time.monotonic_ns()
+        rec = self.rec
+        rec["tau"][k], rec["tau_inertial"][k] = tau, inertial
+        rec["tau_velocity"][k], rec["tau_gravity"][k] = velocity, gravity
+        rec["complete_ns"][k], rec["publish_ns"][k], rec["compute_ns"][k] = (
+            complete_ns,
+            publish_ns,
+            compute_ns,
+        )
+        self.counters["computed"] += 1
+        if publish_ns - complete_ns > self.runtime.dynamics_budget * 1e9:
+            self.counters["budget_misses"] += 1
+        del self.slots[k]
+        for old in [t for t in self.slots if t < k]:
+            del self.slots[old]
+            self.counters["incomplete"] += 1

@@ -1,0 +1,230 @@
+"""A joint controller board as a process (one of six): the TMS-320's role behind the bus.
+
+Inputs:  SAMPLE on ddarm/wiring/sample/{j}       encoder reading of tick k
+         TORQUE on ddarm/fieldbus/torque         the dynamics server's τ(k), all joints (CT, RCT)
+         SEGMENT on ddarm/fieldbus/segment/{j}   this joint's trajectory, sent ahead of time
+Outputs: JOINT_STATE on ddarm/fieldbus/state/{j} (q, v̂, u of tick k; CT and RCT only)
+         COMMAND on ddarm/wiring/command/{j}     the torque for its amplifier, N·m
+
+Per sample k: Kalman update and u (JointController.update). IJC: command τ = J u at once.
+CT/RCT: send (q, v̂, u) to the dynamics server and wait for τ(k) until `torque_wait` after the
+sample (wall time in realtime; simulated time, on the messages' sim_time, in lockstep). If τ(k)
+is not there by then the joint applies its declared fallback, the IJC torque J u, flags the
+command FLAG_FALLBACK and counts a deadline miss; a τ(k) arriving later is counted late and
+dropped. Every torque is clamped to the joint's limit before it leaves.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.messages import (
+    FLAG_FALLBACK,
+    FLAG_SATURATED,
+    KeySpace,
+    Message,
+    Sample,
+    SegmentMsg,
+    Torque,
+    encode_command,
+    encode_joint_state,
+)
+from bus.node import Node, Recorder, State
+from bus.segments import Segment, SegmentTable
+from bus.transport import Transport
+from joint_controllers.controller import JointController
+
+JOINT_FIELDS: dict[str, tuple[int, ...]] = {
+    "q": (),
+    "q_hat": (),
+    "v_hat": (),
+    "q_d": (),
+    "v_d": (),
+    "a_d": (),
+    "u": (),
+    "tau_ijc": (),
+    "tau": (),
+    "fallback": (),
+    "saturated": (),
+    "late_torque": (),
+    "sample_recv_ns": (),
+    "sample_latency_ns": (),
+    "torque_recv_ns": (),
+    "torque_latency_ns": (),
+    "command_sent_ns": (),
+}
+
+
+class JointNode(Node):
+    """Joint `joint` (0-based) as a bus node."""
+
+    def __init__(
+        self,
+        joint: int,
+        transport: Transport,
+        sim: SimConfig,
+        runtime: RuntimeConfig,
+        telemetry_dir: str | Path,
+        keys: KeySpace | None = None,
+    ):
+        super().__init__(f"joint{joint + 1}", transport, keys)
+        self.joint, self.sim, self.runtime = joint, sim, runtime
+        self.telemetry_dir = Path(telemetry_dir)
+        self.state_pub = transport.publisher(self.keys.joint_state(joint))
+        self.command_pub = transport.publisher(self.keys.command(joint))
+        self.listen(self.keys.sample(joint))
+        self.listen(self.keys.torque)
+        self.listen(self.keys.segment(joint))
+        self.segments: dict[int, Segment] = {}
+        self.expected_segments = -1
+        self.controller: JointController | None = None
+        self.rec: Recorder | None = None
+        self.pending: tuple[int, float, float, int] | None = (
+            None  # k, sample_time, sample sim_time, deadline_ns
+        )
+        self.counters.update(deadline_misses=0, late_torques=0, samples=0, stray=0)
+
+    def on_configure(self, body: dict[str, Any]) -> None:
+        self.run_label = str(body["label"])
+        self.scheme = Scheme.parse(body["scheme"])
+        self.n_ticks = int(body["n_ticks"])
+        self.q0 = float(body["q0"][self.joint])
+        self.expected_segments = int(body["segments"][self.joint])
+        self.segments = {}
+        self.controller = None
+        self.pending = None
+        self.rec = Recorder(self.n_ticks, JOINT_FIELDS)
+        for c in ("deadline_misses", "late_torques", "samples", "stray"):
+            self.counters[c] = 0
+
+    def on_activate(self, body: dict[str, Any]) -> None:
+        if len(self.segments) != self.expected_segments:
+            raise RuntimeError(f"has {len(self.segments)} of {self.expected_segments} trajectory segments")
+        table = SegmentTable([self.segments[i] for i in sorted(self.segments)])
+        self.controller = JointController(self.joint, self.scheme, self.sim, table, self.q0)
+
+    def on_deactivate(self, body: dict[str, Any]) -> None:
+        if self.rec is not None:
+            self.rec.save(self.telemetry_dir / self.run_label / f"{self.name}.npz")
+        self.controller = None
+        self.pending = None
+
+    def status_extra(self) -> dict[str, Any]:
+        return {"segments": len(self.segments), "expected_segments": self.expected_segments}
+
+    # -- the tick ------------------------------------------------------------------------------
+
+    def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
+        if isinstance(msg, SegmentMsg):
+            if self.state == State.INACTIVE and msg.segment.joint == self.joint:
+                self.segments[msg.index] = msg.segment
+                if len(self.segments) == self.expected_segments:
+                    self.publish_status(**self.status_extra())
+            return
+        if self.state != State.ACTIVE or self.controller is None or self.rec is None:
+            return
+        if isinstance(msg, Sample):
+            self._on_sample(msg, recv_ns)
+        elif isinstance(msg, Torque):
+            self._on_torque(msg, recv_ns)
+
+    def _on_sample(self, msg: Sample, recv_ns: int) -> None:
+        k = msg.header.k
+        if not 0 <= k < self.n_ticks or self.controller is None or self.rec is None:
+            self.counters["stray"] += 1
+            return
+        if self.pending is not None:  # the previous tick never got its torque: fall back now
+            self._fallback()
+        self.counters["samples"] += 1
+        v_meas = None if math.isnan(msg.v_meas) else msg.v_meas
+        st = self.controller.update(k, msg.q_meas, v_meas)
+        rec = self.rec
+        rec["q"][k], rec["q_hat"][k], rec["v_hat"][k] = st.q, st.q_hat, st.v_hat
+        rec["q_d"][k], rec["v_d"][k], rec["a_d"][k], rec["u"][k] = st.q_d, st.v_d, st.a_d, st.u
+        rec["tau_ijc"][k] = st.tau_ijc
+        rec["sample_recv_ns"][k] = recv_ns
+        rec["sample_latency_ns"][k] = recv_ns - msg.header.send_ns
+        h = msg.header
+        if not self.scheme.uses_dynamics_server:
+            self._command(k, h.sample_time, h.sim_time, st.tau_ijc, 0)
+            return
+        sim_time = h.sim_time + self.runtime.latency("state")
+        self.state_pub.put(
+            encode_joint_state(
+                self.joint, k, h.sample_time, sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u
+            )
+        )
+        self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.runtime.torque_wait * 1e9))
+
+    def _on_torque(self, msg: Torque, recv_ns: int) -> None:
+        k = msg.header.k
+        if self.pending is None or self.pending[0] != k:
+            self.counters["late_torques"] += 1
+            if self.rec is not None and 0 <= k < self.n_ticks:
+                self.rec["late_torque"][k] = 1.0
+            return
+        _, sample_time, _, _ = self.pending
+        assert self.rec is not None
+        self.rec["torque_recv_ns"][k] = recv_ns
+        self.rec["torque_latency_ns"][k] = recv_ns - msg.header.send_ns
+        deadline_sim = sample_time + self.runtime.torque_wait
+        if self.runtime.clock == "lockstep" and msg.header.sim_time > deadline_sim + 1e-12:
+            self.rec["late_torque"][k] = 1.0
+            self._fallback()
+            return
+        self.pending = None
+        self._command(k, sample_time, msg.header.sim_time, msg.tau[self.joint], 0)
+
+    def _fallback(self) -> None:
+        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted."""
+        assert self.pending is not None and self.rec is not None
+        k, sample_time, sample_sim_time, _ = self.pending
+        self.pending = None
+        self.counters["deadline_misses"] += 1
+        self._command(
+            k,
+            sample_time,
+            max(sample_sim_time, sample_time + self.runtime.torque_wait),
+            float(self.rec["tau_ijc"][k]),
+            FLAG_FALLBACK,
+        )
+
+    def _command(self, k: int, sample_time: float, sim_time: float, tau: float, flags: int) -> None:
+        assert self.controller is not None and self.rec is not None
+        tau_applied, saturated = self.controller.torque_command(tau)
+        if saturated:
+            flags |= FLAG_SATURATED
+        now = time.monotonic_ns()
+        self.command_pub.put(
+            encode_command(
+                self.joint,
+                k,
+                sample_time,
+                sim_time + self.runtime.latency("command"),
+                now,
+                tau_applied,
+                flags,
+            )
+        )
+        rec = self.rec
+        rec["tau"][k] = tau_applied
+        rec["fallback"][k] = 1.0 if flags & FLAG_FALLBACK else 0.0
+        rec["saturated"][k] = 1.0 if saturated else 0.0
+        rec["command_sent_ns"][k] = now
+
+    def next_timeout(self) -> float:
+        if self.pending is not None and self.runtime.clock == "realtime":
+            return (self.pending[3] - time.monotonic_ns()) / 1e9
+        return 0.05
+
+    def on_timeout(self) -> None:
+        if (
+            self.pending is not None
+            and self.runtime.clock == "realtime"
+            and time.monotonic_ns() >= self.pending[3]
+        ):
+            self._fallback()

@@ -1,0 +1,178 @@
+"""The supervisor as a process: the M68000's role. Orchestrates runs over the bus.
+
+For each scheme: CONFIGURE every node (scheme, tick count, start point), send each joint its
+trajectory segments ahead of time, ACTIVATE, follow the plant's progress, DEACTIVATE (each node
+writes its telemetry), then assemble the run from the telemetry and score it. At the end it
+writes the run directory (the same files as `ddarm reference`, plus latency and deadline
+statistics) and tells every node to SHUT DOWN.
+
+Health: every node's STATUS is its heartbeat. A node in ERROR, a node silent for longer than
+`heartbeat_timeout`, or a step that does not finish in time fails the run with a RunFailed
+naming the node and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
+from bus.node import Node
+from bus.transport import ProtocolError, Transport
+from supervisor.trajectory import Trajectory
+
+NODES = ("plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+
+
+class RunFailed(RuntimeError):
+    """The distributed run cannot go on; the message names the node and the reason."""
+
+
+def tick_count(trajectory: Trajectory, sim: SimConfig) -> int:
+    """Ticks in a run: the settling period, then t = 0 .. t_end + tail inclusive."""
+    scored = math.floor((trajectory.t_end + sim.tail_time) / sim.period + 1e-9) + 1
+    return sim.settle_ticks + scored
+
+
+class SupervisorNode(Node):
+    """Drives the other eight nodes through each scheme's run."""
+
+    heartbeat_timeout = 2.0  # s without a STATUS from a node that was seen → the run fails
+
+    def __init__(
+        self,
+        transport: Transport,
+        sim: SimConfig,
+        runtime: RuntimeConfig,
+        telemetry_dir: str | Path,
+        keys: KeySpace | None = None,
+        progress: Callable[[str, int, int], None] | None = None,
+    ):
+        super().__init__("supervisor", transport, keys)
+        self.sim, self.runtime = sim, runtime
+        self.telemetry_dir = Path(telemetry_dir)
+        self.control_pub = transport.publisher(self.keys.control)
+        self.segment_pubs = [transport.publisher(self.keys.segment(j)) for j in range(6)]
+        self.listen(f"{self.keys.prefix}/status/*")
+        self.status: dict[str, dict[str, Any]] = {}
+        self.last_seen: dict[str, float] = {}
+        self.acks: dict[str, tuple[str, Any]] = {}
+        self.progress = progress
+
+    # -- bus plumbing --------------------------------------------------------------------------
+
+    def send(self, command: str, **body: Any) -> None:
+        self.control_pub.put(
+            encode_json(MessageType.CONTROL, {"command": command, **body}, time.monotonic_ns())
+        )
+
+    def pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
+        """Handle STATUS messages until `until()` holds; RunFailed on error, silence or timeout."""
+        end = time.monotonic() + timeout
+        while not until():
+            now = time.monotonic()
+            if now > end:
+                missing = [n for n in NODES if n not in self.status]
+                hint = f" (never heard from: {', '.join(missing)})" if missing else ""
+                raise RunFailed(f"timed out after {timeout:g} s waiting for {what}{hint}")
+            for node, seen in self.last_seen.items():
+                if now - seen > self.heartbeat_timeout:
+                    raise RunFailed(f"{node} stopped sending heartbeats ({now - seen:.1f} s of silence)")
+            try:
+                key, payload, _ = self.inbox.get(timeout=0.02)
+            except queue.Empty:
+                continue
+            try:
+                msg = decode(payload)
+            except ProtocolError as e:
+                self.counters["malformed"] += 1
+                if "protocol v" in str(e):
+                    raise RunFailed(f"refusing peer on {key}: {e}") from None
+                continue
+            if not isinstance(msg, Json) or msg.header.type != MessageType.STATUS:
+                continue
+            body = msg.body
+            node = str(body.get("node"))
+            if node not in NODES:
+                continue
+            self.status[node] = body
+            self.last_seen[node] = time.monotonic()
+            if "ack" in body:
+                self.acks[node] = (body["ack"], body.get("run"))
+            if body.get("state") == "error":
+                raise RunFailed(f"{node}: {body.get('error') or 'entered ERROR'}")
+
+    def all_acked(self, command: str, run_index: int) -> Callable[[], bool]:
+        return lambda: all(self.acks.get(n) == (command, run_index) for n in NODES)
+
+    # -- the run -------------------------------------------------------------------------------
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        if not self._heartbeat.is_alive():
+            self._heartbeat.start()
+        n_peers = len(NODES)  # every other node and this one: a full mesh of direct links
+
+        def meshed() -> bool:
+            if not all(n in self.status for n in NODES):
+                return False
+            counts = [self.status[n].get("peers") for n in NODES] + [self.transport.peer_count()]
+            return all(c is None or c >= n_peers for c in counts)
+
+        self.pump(meshed, timeout, "all nodes to come up with direct links to each other")
+
+    def run_scheme(self, trajectory: Trajectory, scheme: Scheme, run_index: int) -> str:
+        """One scheme, start to end; returns the telemetry label (its subfolder)."""
+        label = f"{run_index:02d}-{scheme.name}"
+        n_ticks = tick_count(trajectory, self.sim)
+        counts = [len(segs) for segs in trajectory.segments]
+        self.send(
+            "configure",
+            run_index=run_index,
+            label=label,
+            scheme=scheme.name,
+            n_ticks=n_ticks,
+            q0=[float(x) for x in trajectory.q[0]],
+            segments=counts,
+            clock=self.runtime.clock,
+        )
+        self.pump(self.all_acked("configure", run_index), 30.0, f"{scheme.name}: configure")
+        for j, segs in enumerate(trajectory.segments):
+            for i, seg in enumerate(segs):
+                self.segment_pubs[j].put(encode_segment(seg, i, len(segs), time.monotonic_ns()))
+        self.pump(
+            lambda: all(self.status[f"joint{j + 1}"].get("segments") == counts[j] for j in range(6)),
+            10.0,
+            f"{scheme.name}: trajectory segments to reach the joints",
+        )
+        # Activate the plant last: its first sample must find every joint already ACTIVE.
+        others = [n for n in NODES if n != "plant"]
+        self.send("activate", run_index=run_index, nodes=others)
+        self.pump(lambda: all(self.acks.get(n) == ("activate", run_index) for n in others), 30.0,
+                  f"{scheme.name}: activate")
+        self.send("activate", run_index=run_index, nodes=["plant"])
+        self.pump(self.all_acked("activate", run_index), 30.0, f"{scheme.name}: activate the plant")
+        budget = 60.0 + n_ticks * self.sim.period * (30.0 if self.runtime.clock == "lockstep" else 3.0)
+
+        def plant_done() -> bool:
+            st = self.status.get("plant", {})
+            if self.progress is not None:
+                self.progress(scheme.name, int(st.get("tick", 0)), n_ticks)
+            return bool(st.get("done"))
+
+        self.pump(plant_done, budget, f"{scheme.name}: the plant to finish {n_ticks} ticks")
+        self.send("deactivate", run_index=run_index)
+        self.pump(self.all_acked("deactivate", run_index), 30.0, f"{scheme.name}: deactivate")
+        return label
+
+    def shutdown(self) -> None:
+        """Tell every node to finish (best effort; the launcher reaps them)."""
+        try:
+            self.send("shutdown")
+        except Exception as e:  # the transport may already be gone
+            print(f"supervisor: could not send shutdown: {e}", file=sys.stderr)

@@ -1,0 +1,148 @@
+"""Assemble a distributed run from the nodes' telemetry, and its latency and deadline figures.
+
+Each node saves, at deactivate, one file per run: <telemetry>/<label>/{plant,dynamics,jointN}.npz
+(see each role's node module for its fields). From them:
+
+  - the same per-tick series as the in-process reference (supervisor.evaluation.SERIES), so the
+    two are scored and compared by the same code;
+  - latency per hop, from the receiver's arrival time minus the sender's send time (both
+    CLOCK_MONOTONIC; valid on one host), in µs:
+        sample             plant → joint             (SAMPLE)
+        state              joint → dynamics server   (JOINT_STATE)
+        torque             dynamics server → joint   (TORQUE)
+        command            joint → plant             (COMMAND)
+        dynamics_compute   six inputs complete → τ(k) published, in the dynamics server
+        sample_to_applied  sample k published → τ_j(k) taken into the amplifier
+  - message counts per hop, and deadline misses: joint fallbacks (no τ(k) by torque_wait),
+    commands late at the plant (after apply_deadline), dynamics budget misses, host overruns.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bus.config import RuntimeConfig, Scheme
+from supervisor.evaluation import SERIES, SchemeRun
+
+HOP_NAMES = ("sample", "state", "torque", "command", "dynamics_compute", "sample_to_applied")
+
+
+def percentiles_us(ns: np.ndarray) -> dict[str, float]:
+    """p50, p90, p99, p999 and max of nanosecond samples (negative = missing), in µs."""
+    x = np.asarray(ns, dtype=float).ravel()
+    x = x[x >= 0] / 1e3
+    if x.size == 0:
+        return {
+            "p50": float("nan"),
+            "p90": float("nan"),
+            "p99": float("nan"),
+            "p999": float("nan"),
+            "max": float("nan"),
+            "n": 0,
+        }
+    p = np.percentile(x, [50, 90, 99, 99.9])
+    return {
+        "p50": round(float(p[0]), 1),
+        "p90": round(float(p[1]), 1),
+        "p99": round(float(p[2]), 1),
+        "p999": round(float(p[3]), 1),
+        "max": round(float(x.max()), 1),
+        "n": int(x.size),
+    }
+
+
+def histogram(ns: np.ndarray) -> dict[str, list[float]]:
+    """A log-spaced histogram (1 µs .. 10 s, 20 bins per decade) of nanosecond samples."""
+    x = np.asarray(ns, dtype=float).ravel()
+    x = x[x >= 0] / 1e3
+    edges = np.logspace(0, 7, 141)
+    counts, _ = np.histogram(np.clip(x, edges[0], edges[-1]), bins=edges)
+    return {"edges_us": [round(float(e), 3) for e in edges], "counts": counts.astype(int).tolist()}
+
+
+def load_node_files(folder: Path) -> dict[str, dict[str, np.ndarray]]:
+    out = {}
+    for path in sorted(folder.glob("*.npz")):
+        with np.load(path) as f:
+            out[path.stem] = {k: f[k] for k in f.files}
+    return out
+
+
+def hop_samples(files: dict[str, dict[str, np.ndarray]], uses_dynamics: bool) -> dict[str, np.ndarray]:
+    """Raw latency samples (ns) of each hop of one run."""
+    joints = [files[f"joint{j}"] for j in range(1, 7)]
+    plant = files["plant"]
+    hops = {
+        "sample": np.stack([jf["sample_latency_ns"] for jf in joints], axis=1),
+        "command": plant["cmd_latency_ns"],
+        "sample_to_applied": np.where(
+            plant["applied_ns"] >= 0, plant["applied_ns"] - plant["publish_ns"][:, None], -1
+        ),
+    }
+    if uses_dynamics:
+        dyn = files["dynamics"]
+        hops["state"] = dyn["state_latency_ns"]
+        hops["torque"] = np.stack([jf["torque_latency_ns"] for jf in joints], axis=1)
+        hops["dynamics_compute"] = np.where(
+            dyn["publish_ns"] >= 0, dyn["publish_ns"] - dyn["complete_ns"], -1
+        )
+    return hops
+
+
+def assemble(
+    folder: Path, scheme: Scheme, trajectory: str, period: float, settle_ticks: int, runtime: RuntimeConfig
+) -> tuple[SchemeRun, dict[str, Any], dict[str, np.ndarray]]:
+    """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`."""
+    files = load_node_files(folder)
+    missing = [n for n in ("plant", *(f"joint{j}" for j in range(1, 7))) if n not in files]
+    if scheme.uses_dynamics_server and "dynamics" not in files:
+        missing.append("dynamics")
+    if missing:
+        raise FileNotFoundError(f"{folder}: no telemetry from {', '.join(missing)}")
+    plant = files["plant"]
+    joints = [files[f"joint{j}"] for j in range(1, 7)]
+    n = plant["q"].shape[0]
+    stack = lambda name: np.stack([jf[name] for jf in joints], axis=1)  # noqa: E731
+    series = {name: np.zeros((n, 6)) for name in SERIES}
+    series["q"], series["v"], series["q_meas"], series["tau"] = (
+        plant["q"],
+        plant["v"],
+        plant["q_meas"],
+        plant["tau"],
+    )
+    for name in ("v_hat", "q_d", "v_d", "a_d", "u", "saturated"):
+        series[name] = stack(name)
+    if scheme.uses_dynamics_server:
+        dyn = files["dynamics"]
+        for name in ("tau_inertial", "tau_velocity", "tau_gravity"):
+            series[name] = dyn[name]
+    else:
+        series["tau_inertial"] = stack("tau_ijc")
+    k = np.arange(n)
+    run = SchemeRun(scheme.name, trajectory, k, (k - settle_ticks) * period, series)
+    hops = hop_samples(files, scheme.uses_dynamics_server)
+    fallbacks = int(np.nansum(stack("fallback")))
+    plant_late = int(np.nansum(plant["late"]))
+    budget = 0
+    if scheme.uses_dynamics_server:
+        compute = hops["dynamics_compute"]
+        budget = int(((compute >= 0) & (compute > runtime.dynamics_budget * 1e9)).sum())
+    stats = {
+        "ticks": int(n),
+        "deadline_misses": {
+            "joint_fallbacks": fallbacks,
+            "late_at_plant": plant_late,
+            "dynamics_budget": budget,
+            "total": fallbacks + plant_late,
+        },
+        "deadline_miss_rate": round((fallbacks + plant_late) / (6 * n), 6),
+        "overruns": int(np.nansum(plant["overrun"])),
+        "message_counts": {h: int((v >= 0).sum()) for h, v in hops.items() if h != "dynamics_compute"},
+        "latency_us": {h: percentiles_us(v) for h, v in hops.items()},
+    }
+    if scheme.uses_dynamics_server:
+        stats["dynamics_compute_only_us"] = percentiles_us(files["dynamics"]["compute_ns"])
+    return run, stats, hops
