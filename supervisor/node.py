@@ -153,8 +153,11 @@ class SupervisorNode(Node):
         # Activate the plant last: its first sample must find every joint already ACTIVE.
         others = [n for n in NODES if n != "plant"]
         self.send("activate", run_index=run_index, nodes=others)
-        self.pump(lambda: all(self.acks.get(n) == ("activate", run_index) for n in others), 30.0,
-                  f"{scheme.name}: activate")
+        self.pump(
+            lambda: all(self.acks.get(n) == ("activate", run_index) for n in others),
+            30.0,
+            f"{scheme.name}: activate",
+        )
         self.send("activate", run_index=run_index, nodes=["plant"])
         self.pump(self.all_acked("activate", run_index), 30.0, f"{scheme.name}: activate the plant")
         budget = 60.0 + n_ticks * self.sim.period * (30.0 if self.runtime.clock == "lockstep" else 3.0)

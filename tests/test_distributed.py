@@ -1,0 +1,94 @@
+"""The distributed runtime against the in-process reference (nine processes over zenoh, lockstep)."""
+
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from deploy.launch import LaunchFailed, run_distributed
+from deploy.reference import run_scheme
+from dynamics_server.model import InverseDynamics
+from supervisor.report import read_mcap
+from supervisor.trajectory import load_trajectory
+
+T1 = load_trajectory("T1")
+SIM = SimConfig()
+
+
+def ddarm_processes_with(marker: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "ddarm"], capture_output=True, text=True, timeout=10)
+    return [line for line in out.stdout.splitlines() if marker in line and "pgrep" not in line]
+
+
+def reference(scheme: str, sim: SimConfig = SIM):
+    return run_scheme(T1, Scheme.parse(scheme), sim, InverseDynamics(sim.mismatch, sim.mismatch_seed))
+
+
+@pytest.mark.timeout(600)
+def test_lockstep_nine_schemes_reproduce_the_reference(tmp_path):
+    schemes = [Scheme.parse(s) for s in ALL_SCHEMES]
+    run_dir, summary = run_distributed(
+        "T1", schemes, SIM, RuntimeConfig(clock="lockstep"), out_base=tmp_path, quiet=True
+    )
+    runs = read_mcap(run_dir / "timeseries.mcap")
+    for entry in summary["schemes"]:
+        name = entry["scheme"]
+        ref = reference(name)
+        dist = runs[name]
+        assert dist["q"].shape == ref["q"].shape
+        err = np.abs(dist["q"] - ref["q"]).max()
+        assert err <= 1e-9, f"{name}: distributed run differs from the reference by {err:.3g} rad"
+        np.testing.assert_allclose(dist["tau"], ref["tau"], atol=1e-9)
+        ticks = entry["ticks"]
+        assert ticks == len(ref.t)
+        uses_dyn = Scheme.parse(name).uses_dynamics_server
+        expected_hops = {"sample", "command", "sample_to_applied"} | (
+            {"state", "torque"} if uses_dyn else set()
+        )
+        assert set(entry["message_counts"]) == expected_hops
+        for hop, count in entry["message_counts"].items():
+            assert count == 6 * ticks, (
+                f"{name}: hop {hop} carried {count} messages for {ticks} ticks × 6 joints"
+            )
+        assert entry["deadline_misses"]["total"] == 0
+    for key in ("ticks", "deadline_misses", "latency_us"):
+        assert key in summary
+    for hop in ("sample", "state", "torque", "command", "sample_to_applied"):
+        assert set(summary["latency_us"][hop]) >= {"p50", "p90", "p99", "p999", "max"}
+    assert not ddarm_processes_with(str(run_dir))
+
+
+@pytest.mark.timeout(300)
+def test_negative_control_one_tick_of_delay_on_one_link_breaks_the_match(tmp_path):
+    runtime = RuntimeConfig(clock="lockstep", sim_latency={"command": SIM.period})
+    run_dir, summary = run_distributed(
+        "T1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True
+    )
+    dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
+    err = np.abs(dist["q"] - reference("CT3")["q"]).max()
+    assert err > 1e-6, f"a tick of extra delay should change the trajectory, but it differs by only {err:.3g}"
+    assert not ddarm_processes_with(str(run_dir))
+
+
+@pytest.mark.timeout(300)
+def test_killed_process_fails_the_run_fast_with_its_name(tmp_path):
+    started = time.monotonic()
+    with pytest.raises(LaunchFailed) as err:
+        run_distributed(
+            "T1",
+            [Scheme.parse("CT3")],
+            SIM,
+            RuntimeConfig(clock="lockstep"),
+            out_base=tmp_path,
+            kill_after=("joint3", 6.0),
+            quiet=True,
+        )
+    detected = time.monotonic() - started - 6.0
+    assert "joint3" in str(err.value) and "SIGKILL" in str(err.value)
+    assert detected < 1.0, f"the run failed {detected:.2f} s after the kill"
+    run_dirs = list(tmp_path.iterdir())
+    assert len(run_dirs) == 1
+    time.sleep(0.2)
+    assert not ddarm_processes_with(str(run_dirs[0]))
