@@ -186,6 +186,7 @@ class RuntimeConfig:
       (counted apart: deadlines run from the sample actually published).
     sim_latency: simulated latency added on a hop in lockstep, s, by hop name (sample, state,
       torque, command). Used to show that a tick of extra delay changes the result.
+    knobs: operating-system real-time knobs (RealtimeKnobs).
     """
 
     clock: str = "lockstep"
@@ -195,6 +196,7 @@ class RuntimeConfig:
     lockstep_timeout: float = 10.0
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
+    knobs: RealtimeKnobs = field(default_factory=lambda: RealtimeKnobs())
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -219,7 +221,41 @@ class RuntimeConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RuntimeConfig:
+        data = dict(data)
         try:
-            return cls(**data)
+            knobs = RealtimeKnobs(**data.pop("knobs", {}))
+            return cls(knobs=knobs, **data)
         except TypeError as e:
             raise ConfigError(f"bad runtime configuration: {e}") from None
+
+
+@dataclass(frozen=True)
+class RealtimeKnobs:
+    """Operating-system knobs for the realtime clock, applied by each process at start.
+
+    cpu_affinity: node name (plant, dynamics, supervisor, joint1..joint6) or "joints" → CPUs it
+      may run on; unnamed nodes keep the default (all CPUs).
+    gc_mode: "default", or "freeze": gc.freeze() + gc.disable() while ACTIVE (a full collection
+      here takes 4-150 ms), collected and re-enabled at deactivate.
+    sched_fifo: SCHED_FIFO priority for every node (1-99), 0 = the normal scheduler. Note that
+      on a 2-core host nine FIFO processes can starve the kernel's own threads.
+    timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
+    """
+
+    cpu_affinity: dict[str, list[int]] = field(default_factory=dict)
+    gc_mode: str = "default"
+    sched_fifo: int = 0
+    timer_slack_ns: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.gc_mode not in ("default", "freeze"):
+            raise ConfigError(f"gc_mode must be default or freeze, not {self.gc_mode!r}")
+        if not 0 <= self.sched_fifo <= 99:
+            raise ConfigError("sched_fifo must be 0 (off) or a priority 1..99")
+
+    def cpus_for(self, node: str) -> list[int] | None:
+        if node in self.cpu_affinity:
+            return self.cpu_affinity[node]
+        if node.startswith("joint") and "joints" in self.cpu_affinity:
+            return self.cpu_affinity["joints"]
+        return None

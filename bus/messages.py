@@ -16,18 +16,20 @@ Every message starts with the same 32-byte header (little-endian):
 then the type's payload. Floats stay float64 end to end, so a lockstep run reproduces the
 in-process reference bit for bit.
 
-| type | key | from → to | payload |
+| type | key (prefix ddarm/) | from → to | payload |
 | --- | --- | --- | --- |
-| SAMPLE | ddarm/wiring/sample/{j} | plant → joint j | counts i64, q_meas f64 rad, v_meas f64 rad/s (NaN: no sensor) |
-| JOINT_STATE | ddarm/fieldbus/state/{j} | joint j → dynamics server | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
-| TORQUE | ddarm/fieldbus/torque | dynamics server → joints | τ 6×f64 N·m, compute_ns i64 |
-| COMMAND | ddarm/wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
-| SEGMENT | ddarm/fieldbus/segment/{j} | supervisor → joint j | index u16, count u16, t_start f64 s, duration f64 s, c0..c5 f64 |
-| CONTROL | ddarm/control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
-| STATUS | ddarm/status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
+| SAMPLE | wiring/sample | plant → joints | 6 counts i64, 6 q_meas f64 rad, 6 v_meas f64 rad/s (NaN: none) |
+| JOINT_STATE | fieldbus/state/{j} | joint j → dynamics | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
+| TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 |
+| COMMAND | wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
+| SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
+| CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
+| STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
 
-{j} in keys is the 1-based joint number, as people count joints. The prefix "ddarm" can be
-changed (KeySpace) so that several runs can share one network.
+{j} in keys is the 1-based joint number, as people count joints. The six encoder readings of
+a sample travel in one message: each zenoh put costs ~100 µs of CPU here, and six puts in a
+row would delay the sixth joint's sample by ~0.5 ms (a CAN wiring link would send a frame per
+joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share one network.
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ class MessageType(IntEnum):
 
 
 PAYLOADS = {
-    MessageType.SAMPLE: struct.Struct("<qdd"),
+    MessageType.SAMPLE: struct.Struct("<6q6d6d"),
     MessageType.JOINT_STATE: struct.Struct("<ddd"),
     MessageType.TORQUE: struct.Struct("<6dq"),
     MessageType.COMMAND: struct.Struct("<dB"),
@@ -81,10 +83,12 @@ class Header:
 
 @dataclass(frozen=True)
 class Sample:
+    """All six encoder readings of sample k (v_meas NaN when the arm has no velocity sensor)."""
+
     header: Header
-    counts: int
-    q_meas: float
-    v_meas: float  # NaN when the arm has no velocity sensor
+    counts: tuple[int, ...]
+    q_meas: tuple[float, ...]
+    v_meas: tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -133,18 +137,11 @@ def _header(t: MessageType, joint: int, k: int, sample_time: float, sim_time: fl
 
 
 def encode_sample(
-    j: int,
-    k: int,
-    sample_time: float,
-    sim_time: float,
-    send_ns: int,
-    counts: int,
-    q_meas: float,
-    v_meas: float,
+    k: int, sample_time: float, sim_time: float, send_ns: int, counts: Any, q_meas: Any, v_meas: Any
 ) -> bytes:
-    return _header(MessageType.SAMPLE, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
+    return _header(MessageType.SAMPLE, ALL_JOINTS, k, sample_time, sim_time, send_ns) + PAYLOADS[
         MessageType.SAMPLE
-    ].pack(counts, q_meas, v_meas)
+    ].pack(*(int(c) for c in counts), *(float(x) for x in q_meas), *(float(x) for x in v_meas))
 
 
 def encode_joint_state(
@@ -212,11 +209,11 @@ def decode(payload: bytes) -> Message:
     layout = PAYLOADS[mtype]
     if len(body) != layout.size:
         raise ProtocolError(f"{mtype.name}: payload of {len(body)} bytes, expected {layout.size}")
-    if joint >= 6 and not (mtype == MessageType.TORQUE and joint == ALL_JOINTS):
+    if joint >= 6 and not (mtype in (MessageType.TORQUE, MessageType.SAMPLE) and joint == ALL_JOINTS):
         raise ProtocolError(f"{mtype.name}: joint index {joint} out of range")
     v = layout.unpack(body)
     if mtype == MessageType.SAMPLE:
-        return Sample(head, v[0], v[1], v[2])
+        return Sample(head, tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]))
     if mtype == MessageType.JOINT_STATE:
         return JointStateMsg(head, v[0], v[1], v[2])
     if mtype == MessageType.TORQUE:
@@ -240,8 +237,9 @@ class KeySpace:
 
     prefix: str = "ddarm"
 
-    def sample(self, j: int) -> str:
-        return f"{self.prefix}/wiring/sample/{j + 1}"
+    @property
+    def sample(self) -> str:
+        return f"{self.prefix}/wiring/sample"
 
     def command(self, j: int) -> str:
         return f"{self.prefix}/wiring/command/{j + 1}"

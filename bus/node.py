@@ -9,13 +9,15 @@ Lifecycle (ros2_control's, with physical meaning), driven by the supervisor's CO
 `TRANSITIONS` is that table; a command not in it for the current state is refused (reported
 in STATUS, state unchanged). Each node publishes STATUS on `ddarm/status/{node}` every
 `heartbeat_period` (the heartbeat, from a thread of its own) and at once after each transition
-(with "ack": the command). Everything else runs in one thread: `serve()` takes messages from a
-single inbox filled by the transport's callbacks, stamped with CLOCK_MONOTONIC at arrival, so a
-role's handlers never need a lock.
+(with "ack": the command). A role's handlers run in the transport's callback threads, one at
+a time under the node's lock (so they never need locks of their own); `serve()`'s thread runs
+the role's timed work (deadlines, the realtime plant's clock) under the same lock.
 """
 
 from __future__ import annotations
 
+import gc
+import math
 import os
 import queue
 import threading
@@ -28,9 +30,6 @@ import numpy as np
 
 from bus.messages import Json, KeySpace, Message, MessageType, decode, encode_json
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
-
-#: Below this many seconds to a deadline, serve() polls the inbox instead of a timed lock wait.
-SPIN_BELOW = 0.0003
 
 
 class State(StrEnum):
@@ -57,6 +56,14 @@ class Node:
     """Base of a role's process. Subclasses implement the on_* hooks; `serve()` runs it."""
 
     heartbeat_period = 0.05  # s
+    #: Below this many seconds to a deadline, serve() polls the inbox instead of a timed lock
+    #: wait (coarser by ~100 µs). Only the clock owner (the realtime plant) should spin: six
+    #: joints spinning would eat a 2-core host.
+    spin_below = 0.0
+    #: Queue messages for the node's own loop instead of handling them in callback threads.
+    use_inbox = False
+    #: "default", or "freeze"/"disable": gc.freeze() + gc.disable() while ACTIVE (set by deploy).
+    gc_mode = "default"
 
     def __init__(self, name: str, transport: Transport, keys: KeySpace | None = None):
         self.name = name
@@ -71,18 +78,41 @@ class Node:
         self._seq = 0
         self._stop = threading.Event()
         self._heartbeat = threading.Thread(target=self._beat, name=f"{name}-heartbeat", daemon=True)
+        self._lock = threading.RLock()
+        self._wakeup = threading.Condition(self._lock)
+        self._wake_at = math.inf
+        self._cpu0, self._wall0 = time.process_time(), time.monotonic()
         self.listen(self.keys.control)
 
     # -- plumbing ------------------------------------------------------------------------------
 
     def listen(self, key_expr: str) -> None:
-        """Deliver messages on key_expr to the inbox (stamped at arrival)."""
-        inbox = self.inbox
+        """Deliver messages on key_expr (stamped with CLOCK_MONOTONIC at arrival).
 
-        def on_message(key: str, payload: bytes) -> None:
-            inbox.put((key, payload, time.monotonic_ns()))
+        Direct dispatch (the default): the handler runs at once in the transport's callback
+        thread, under the node's lock: no hand-off to another thread on the tick path (each
+        costs a wake-up, ~40 µs of CPU and more of latency on a loaded 2-core host). Nodes with
+        `use_inbox` (the supervisor) get the messages queued for their own loop instead.
+        """
+        if self.use_inbox:
+            inbox = self.inbox
 
-        self.transport.subscribe(key_expr, on_message)
+            def to_inbox(key: str, payload: bytes) -> None:
+                inbox.put((key, payload, time.monotonic_ns()))
+
+            self.transport.subscribe(key_expr, to_inbox)
+        else:
+            self.transport.subscribe(key_expr, self._deliver)
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        recv_ns = time.monotonic_ns()
+        with self._lock:
+            if self.state == State.FINALIZED:
+                return
+            before = self._wake_at
+            self.handle(key, payload, recv_ns)
+            if self.next_deadline() < before:  # the loop sleeps too long now: wake it
+                self._wakeup.notify()
 
     def publish_status(self, **extra: Any) -> None:
         """STATUS now: node, state, seq, pid, counters, plus `extra`."""
@@ -110,52 +140,54 @@ class Node:
     # -- the loop ------------------------------------------------------------------------------
 
     def serve(self) -> None:
-        """Run until FINALIZED: messages to handlers, timeouts to on_timeout."""
+        """Run until FINALIZED: handlers run as messages arrive; this thread runs on_timeout
+        at the times `next_timeout()` asks for (spinning the last `spin_below` seconds)."""
         self._heartbeat.start()
         self.publish_status()
         try:
-            while self.state != State.FINALIZED:
-                timeout = self.next_timeout()
-                if timeout <= 0:
-                    self.on_timeout()
-                    continue
-                try:
-                    if timeout < SPIN_BELOW:  # a lock wait is too coarse this close: spin
-                        item = self._spin(timeout)
-                        if item is None:
-                            self.on_timeout()
-                            continue
-                        key, payload, recv_ns = item
-                    else:
-                        key, payload, recv_ns = self.inbox.get(timeout=timeout)
-                except queue.Empty:
-                    self.on_timeout()
-                    continue
-                try:
-                    msg = decode(payload)
-                except ProtocolVersionError as e:
-                    self.counters["wrong_version"] += 1
-                    self.fail(f"refusing peer on {key}: {e}")
-                    continue
-                except ProtocolError:
-                    self.counters["malformed"] += 1
-                    continue
-                if isinstance(msg, Json) and msg.header.type == MessageType.CONTROL:
-                    self._control(msg.body)
-                else:
-                    self.on_message(key, msg, recv_ns)
+            with self._lock:
+                while self.state != State.FINALIZED:
+                    deadline = self.next_deadline()
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        self.on_timeout()
+                        continue
+                    if remaining > self.spin_below:
+                        self._wake_at = deadline
+                        self._wakeup.wait(timeout=remaining - self.spin_below)
+                        self._wake_at = math.inf
+                        continue
+                    self._lock.release()  # spin without the lock: handlers may run meanwhile
+                    try:
+                        while time.monotonic() < deadline:
+                            time.sleep(0)  # yield the GIL to callback threads while spinning
+                    finally:
+                        self._lock.acquire()
+                    if self.next_deadline() <= time.monotonic():
+                        self.on_timeout()
         finally:
             self._stop.set()
             self._heartbeat.join(timeout=1.0)
 
-    def _spin(self, timeout: float) -> tuple[str, bytes, int] | None:
-        end = time.perf_counter() + timeout
-        while True:
-            try:
-                return self.inbox.get_nowait()
-            except queue.Empty:
-                if time.perf_counter() >= end:
-                    return None
+    def next_deadline(self) -> float:
+        """Absolute CLOCK_MONOTONIC time (s) of the next on_timeout."""
+        return time.monotonic() + self.next_timeout()
+
+    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """Decode one message and dispatch it: CONTROL to the lifecycle, the rest to on_message."""
+        try:
+            msg = decode(payload)
+        except ProtocolVersionError as e:
+            self.counters["wrong_version"] += 1
+            self.fail(f"refusing peer on {key}: {e}")
+            return
+        except ProtocolError:
+            self.counters["malformed"] += 1
+            return
+        if isinstance(msg, Json) and msg.header.type == MessageType.CONTROL:
+            self._control(msg.body)
+        else:
+            self.on_message(key, msg, recv_ns)
 
     def _control(self, body: dict[str, Any]) -> None:
         command = str(body.get("command", ""))
@@ -166,6 +198,12 @@ class Node:
         if nxt is None:
             self.publish_status(ack=command, refused=f"{command} not allowed in state {self.state.value}")
             return
+        if command == "activate":
+            self._cpu0, self._wall0 = time.process_time(), time.monotonic()
+            if self.gc_mode in ("freeze", "disable"):
+                gc.collect()
+                gc.freeze()  # what exists now is never scanned again
+                gc.disable()  # no collection pauses while torque is enabled
         try:
             getattr(self, f"on_{command}")(body)
         except Exception as e:
@@ -173,6 +211,16 @@ class Node:
             return
         self.state = nxt
         self.publish_status(ack=command, run=body.get("run_index"), **self.status_extra())
+
+    def activity_meta(self) -> dict[str, float]:
+        """CPU seconds used and wall seconds elapsed since the last activate (for telemetry)."""
+        return {"cpu_s": time.process_time() - self._cpu0, "active_wall_s": time.monotonic() - self._wall0}
+
+    def end_of_activity(self) -> None:
+        """Called by roles at deactivate: re-enable the garbage collector if it was held off."""
+        if self.gc_mode in ("freeze", "disable"):
+            gc.enable()
+            gc.unfreeze()
 
     def fail(self, reason: str, detail: str = "") -> None:
         """Enter ERROR and say why (the supervisor fails the run with this reason)."""

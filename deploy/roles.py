@@ -28,6 +28,34 @@ def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
     return SimConfig.from_dict(data.get("sim", {})), RuntimeConfig.from_dict(data.get("runtime", {}))
 
 
+def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
+    """Apply CPU affinity, SCHED_FIFO and timer slack to this process; say what took effect."""
+    import ctypes
+    import os
+
+    applied = {}
+    cpus = knobs.cpus_for(node)
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            applied["cpus"] = ",".join(map(str, cpus))
+        except OSError as e:
+            applied["cpus"] = f"not applied: {e}"
+    if knobs.sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(knobs.sched_fifo))
+            applied["sched_fifo"] = str(knobs.sched_fifo)
+        except (OSError, PermissionError) as e:
+            applied["sched_fifo"] = f"not applied: {e}"
+    if knobs.timer_slack_ns is not None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        ok = libc.prctl(29, ctypes.c_ulong(knobs.timer_slack_ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+        applied["timer_slack_ns"] = str(knobs.timer_slack_ns) if ok else "not applied"
+    if knobs.gc_mode != "default":
+        applied["gc"] = knobs.gc_mode
+    return applied
+
+
 def _terminate(signum: int, frame: Any) -> None:
     raise SystemExit(128 + signum)
 
@@ -43,7 +71,17 @@ def main(
 ) -> int:
     """Run one role until it is told to shut down (or, for the supervisor, until the run ends)."""
     signal.signal(signal.SIGTERM, _terminate)
+    # A thread holding the GIL keeps a transport callback waiting up to the switch interval
+    # (5 ms by default): far too long for a 2 ms tick.
+    sys.setswitchinterval(0.0002)
     sim, runtime = load_run_config(config_path)
+    node_name = f"joint{joint}" if role == "joint" else role
+    applied = apply_knobs(runtime.knobs, node_name)
+    if applied:
+        print(f"{node_name}: real-time knobs: {applied}", file=sys.stderr, flush=True)
+    from bus.node import Node
+
+    Node.gc_mode = runtime.knobs.gc_mode
     telemetry = Path(run_dir) / "telemetry"
     with open_transport(transport_config) as transport:
         if role == "supervisor":
@@ -105,9 +143,7 @@ def run_supervisor(
         node.wait_ready()
         for i, scheme in enumerate(schemes):
             label = node.run_scheme(trajectory, scheme, i)
-            run, stats, hops = assemble(
-                run_dir / "telemetry" / label, scheme, trajectory.name, sim.period, sim.settle_ticks, runtime
-            )
+            run, stats, hops = assemble(run_dir / "telemetry" / label, scheme, trajectory, sim, runtime)
             runs.append(run)
             entries.append({**tracking_accuracy(run), **stats})
             histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}

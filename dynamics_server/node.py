@@ -84,7 +84,9 @@ class DynamicsNode(Node):
             self.rec.save(
                 self.telemetry_dir / self.run_label / "dynamics.npz",
                 mismatch=str(self.model.mismatch_record()),
+                **self.activity_meta(),
             )
+        self.end_of_activity()
 
     def status_extra(self) -> dict[str, Any]:
         return {"mismatch": self.model.mismatch_record()["mismatch"]}

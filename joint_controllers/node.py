@@ -1,6 +1,6 @@
 """A joint controller board as a process (one of six): the TMS-320's role behind the bus.
 
-Inputs:  SAMPLE on ddarm/wiring/sample/{j}       encoder reading of tick k
+Inputs:  SAMPLE on ddarm/wiring/sample            encoder readings of tick k (all six)
          TORQUE on ddarm/fieldbus/torque         the dynamics server's τ(k), all joints (CT, RCT)
          SEGMENT on ddarm/fieldbus/segment/{j}   this joint's trajectory, sent ahead of time
 Outputs: JOINT_STATE on ddarm/fieldbus/state/{j} (q, v̂, u of tick k; CT and RCT only)
@@ -76,7 +76,7 @@ class JointNode(Node):
         self.telemetry_dir = Path(telemetry_dir)
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
-        self.listen(self.keys.sample(joint))
+        self.listen(self.keys.sample)
         self.listen(self.keys.torque)
         self.listen(self.keys.segment(joint))
         self.segments: dict[int, Segment] = {}
@@ -109,7 +109,8 @@ class JointNode(Node):
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         if self.rec is not None:
-            self.rec.save(self.telemetry_dir / self.run_label / f"{self.name}.npz")
+            self.rec.save(self.telemetry_dir / self.run_label / f"{self.name}.npz", **self.activity_meta())
+        self.end_of_activity()
         self.controller = None
         self.pending = None
 
@@ -140,8 +141,9 @@ class JointNode(Node):
         if self.pending is not None:  # the previous tick never got its torque: fall back now
             self._fallback()
         self.counters["samples"] += 1
-        v_meas = None if math.isnan(msg.v_meas) else msg.v_meas
-        st = self.controller.update(k, msg.q_meas, v_meas)
+        j = self.joint
+        v_meas = None if math.isnan(msg.v_meas[j]) else msg.v_meas[j]
+        st = self.controller.update(k, msg.q_meas[j], v_meas)
         rec = self.rec
         rec["q"][k], rec["q_hat"][k], rec["v_hat"][k] = st.q, st.q_hat, st.v_hat
         rec["q_d"][k], rec["v_d"][k], rec["a_d"][k], rec["u"][k] = st.q_d, st.v_d, st.a_d, st.u

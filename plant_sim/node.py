@@ -1,7 +1,7 @@
 """The plant as a process: publishes encoder samples, takes amplifier commands, keeps the clock.
 
 Inputs:  COMMAND on ddarm/wiring/command/{j} (joint j's torque for tick k, N·m)
-Outputs: SAMPLE on ddarm/wiring/sample/{j} (encoder counts, q_meas rad, v_meas rad/s; tick k)
+Outputs: SAMPLE on ddarm/wiring/sample (six encoder counts, q_meas rad, v_meas rad/s; tick k)
 
 The plant owns time. Two clocks, one code path into Plant.advance():
 
@@ -58,6 +58,8 @@ PLANT_FIELDS: dict[str, tuple[int, ...]] = {
 class PlantNode(Node):
     """The MuJoCo arm behind the bus. See the module docstring for the two clocks."""
 
+    spin_below = 0.0002  # the plant owns the clock: spin the last 200 µs before a sample
+
     def __init__(
         self,
         transport: Transport,
@@ -72,7 +74,7 @@ class PlantNode(Node):
         self.plant = Plant(sim)
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
-        self.sample_pubs = [transport.publisher(self.keys.sample(j)) for j in range(6)]
+        self.sample_pub = transport.publisher(self.keys.sample)
         for j in range(6):
             self.listen(self.keys.command(j))
         self.k = 0
@@ -105,7 +107,10 @@ class PlantNode(Node):
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         if self.rec is not None:
-            self.rec.save(self.telemetry_dir / self.run_label / "plant.npz", ticks=self.k)
+            self.rec.save(
+                self.telemetry_dir / self.run_label / "plant.npz", ticks=self.k, **self.activity_meta()
+            )
+        self.end_of_activity()
 
     def status_extra(self) -> dict[str, Any]:
         return {"tick": self.k, "n_ticks": self.n_ticks, "done": self.done}
@@ -123,12 +128,7 @@ class PlantNode(Node):
         sim_time = sample_time + self.runtime.latency("sample")
         v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
         now = time.monotonic_ns()
-        for j in range(6):
-            self.sample_pubs[j].put(
-                encode_sample(
-                    j, k, sample_time, sim_time, now, int(s.counts[j]), float(s.q_meas[j]), float(v_meas[j])
-                )
-            )
+        self.sample_pub.put(encode_sample(k, sample_time, sim_time, now, s.counts, s.q_meas, v_meas))
         rec["publish_ns"][k] = now
         self.got[:] = False
         self.wait_started = time.monotonic()

@@ -72,8 +72,10 @@ def tracking_accuracy(run: SchemeRun) -> dict[str, Any]:
     s = run.scored
     pos = np.abs(run["q_d"][s] - run["q"][s]).max(axis=0)
     vel = np.abs(run["v_d"][s] - run["v"][s]).max(axis=0)
-    pos_est = np.abs(run["q_d"][s] - run["q_meas"][s]).max(axis=0)
-    vel_est = np.abs(run["v_d"][s] - run["v_hat"][s]).max(axis=0)
+    # The joints' own estimates can be missing in a realtime run (a sample lost or late): skip those.
+    with np.errstate(invalid="ignore"):
+        pos_est = np.nanmax(np.abs(run["q_d"][s] - run["q_meas"][s]), axis=0)
+        vel_est = np.nanmax(np.abs(run["v_d"][s] - run["v_hat"][s]), axis=0)
     return {
         "scheme": run.scheme,
         "trajectory": run.trajectory,
@@ -81,6 +83,7 @@ def tracking_accuracy(run: SchemeRun) -> dict[str, Any]:
         "max_vel_error": vel.tolist(),
         "max_pos_error_vs_estimate": pos_est.tolist(),
         "max_vel_error_vs_estimate": vel_est.tolist(),
-        "saturation_counts": run["saturated"].sum(axis=0).astype(int).tolist(),
+        "saturation_counts": np.nansum(run["saturated"], axis=0).astype(int).tolist(),
+        "missing_estimates": int(np.isnan(run["v_hat"][s]).sum()),
         "scored_ticks": int(s.sum()),
     }

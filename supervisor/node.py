@@ -44,6 +44,7 @@ class SupervisorNode(Node):
     """Drives the other eight nodes through each scheme's run."""
 
     heartbeat_timeout = 2.0  # s without a STATUS from a node that was seen → the run fails
+    use_inbox = True  # the supervisor runs its own loop (pump), not the callback dispatch
 
     def __init__(
         self,

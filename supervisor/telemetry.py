@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from bus.config import RuntimeConfig, Scheme
+from bus.config import RuntimeConfig, Scheme, SimConfig
 from supervisor.evaluation import SERIES, SchemeRun
+from supervisor.trajectory import Trajectory
 
 HOP_NAMES = ("sample", "state", "torque", "command", "dynamics_compute", "sample_to_applied")
 
@@ -93,7 +94,7 @@ def hop_samples(files: dict[str, dict[str, np.ndarray]], uses_dynamics: bool) ->
 
 
 def assemble(
-    folder: Path, scheme: Scheme, trajectory: str, period: float, settle_ticks: int, runtime: RuntimeConfig
+    folder: Path, scheme: Scheme, trajectory: Trajectory, sim: SimConfig, runtime: RuntimeConfig
 ) -> tuple[SchemeRun, dict[str, Any], dict[str, np.ndarray]]:
     """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`."""
     files = load_node_files(folder)
@@ -113,16 +114,21 @@ def assemble(
         plant["q_meas"],
         plant["tau"],
     )
-    for name in ("v_hat", "q_d", "v_d", "a_d", "u", "saturated"):
+    for name in ("v_hat", "u", "saturated"):
         series[name] = stack(name)
+    # Desired values from the trajectory itself, by the same evaluator and tick times the joints
+    # use (so identical in lockstep, and defined even where a realtime joint missed a sample).
+    t = np.array([sim.tick_time(int(i)) for i in range(n)])
+    for j, table in enumerate(trajectory.tables()):
+        for i, ti in enumerate(t):
+            series["q_d"][i, j], series["v_d"][i, j], series["a_d"][i, j] = table.evaluate(float(ti))
     if scheme.uses_dynamics_server:
         dyn = files["dynamics"]
         for name in ("tau_inertial", "tau_velocity", "tau_gravity"):
             series[name] = dyn[name]
     else:
         series["tau_inertial"] = stack("tau_ijc")
-    k = np.arange(n)
-    run = SchemeRun(scheme.name, trajectory, k, (k - settle_ticks) * period, series)
+    run = SchemeRun(scheme.name, trajectory.name, np.arange(n), t, series)
     hops = hop_samples(files, scheme.uses_dynamics_server)
     fallbacks = int(np.nansum(stack("fallback")))
     plant_late = int(np.nansum(plant["late"]))
@@ -141,6 +147,8 @@ def assemble(
         "deadline_miss_rate": round((fallbacks + plant_late) / (6 * n), 6),
         "overruns": int(np.nansum(plant["overrun"])),
         "message_counts": {h: int((v >= 0).sum()) for h, v in hops.items() if h != "dynamics_compute"},
+        "cpu_s": {name: float(f["meta_cpu_s"]) for name, f in files.items() if "meta_cpu_s" in f},
+        "active_wall_s": float(plant["meta_active_wall_s"]) if "meta_active_wall_s" in plant else None,
         "latency_us": {h: percentiles_us(v) for h, v in hops.items()},
     }
     if scheme.uses_dynamics_server:
