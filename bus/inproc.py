@@ -136,7 +136,7 @@ class InProcTransport(Transport):
         super().__init__(config)
         self._hub = _attach(config.hub)
 
-    def _publisher(self, key: str) -> Publisher:
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
         return InProcPublisher(self._hub, key)
 
     def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:

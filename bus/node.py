@@ -74,7 +74,7 @@ class Node:
         self.counters: dict[str, int] = {"malformed": 0, "wrong_version": 0}
         self.last_error = ""
         self._status_lock = threading.Lock()
-        self._status_pub = transport.publisher(self.keys.status(name))
+        self._status_pub = transport.publisher(self.keys.status(name), reliable=True)
         self._seq = 0
         self._stop = threading.Event()
         self._heartbeat = threading.Thread(target=self._beat, name=f"{name}-heartbeat", daemon=True)

@@ -97,6 +97,8 @@ class TransportConfig:
         or router listens on ``tcp/127.0.0.1:0`` (loopback, ephemeral port), a client on nothing.
     multicast_scouting: zenoh UDP multicast discovery; off for deterministic runs.
     express: zenoh publishers send each message at once instead of batching.
+    drop_when_congested: tick-path publishers drop a message rather than wait when the link is
+      congested (realtime); False waits (lockstep, where a lost message stalls the run).
     realtime_priority: zenoh publishers use ``Priority.REAL_TIME`` (else the default priority).
     low_latency: zenoh ``transport/unicast/lowlatency: true`` with ``qos/enabled: false`` (which
         that mode requires; priorities are then not carried).
@@ -111,6 +113,7 @@ class TransportConfig:
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
     express: bool = True
+    drop_when_congested: bool = True
     realtime_priority: bool = True
     low_latency: bool = False
     hub: str = "default"
@@ -252,11 +255,18 @@ class Transport(ABC):
     def closed(self) -> bool:
         return self._closed
 
-    def publisher(self, key: str) -> Publisher:
-        """Declare a publisher on the concrete `key`. Not for the loop: declare in configure."""
+    def publisher(self, key: str, reliable: bool | None = None) -> Publisher:
+        """Declare a publisher on the concrete `key`. Not for the loop: declare in configure.
+
+        reliable: True = never drop a message under congestion (wait instead: the control plane,
+        and lockstep runs, which stall on a lost message); False = drop it (realtime tick data:
+        a late sample is worth less than none); None = the config's `drop_when_congested`.
+        """
         check_key_expr(key, wildcards=False)
         self._check_open()
-        return self._adopt(self._publisher(key))
+        if reliable is None:
+            reliable = not self.config.drop_when_congested
+        return self._adopt(self._publisher(key, reliable))
 
     def subscribe(self, key_expr: str, callback: Callback) -> Subscription:
         """Call ``callback(key, payload)`` for every sample whose key matches `key_expr`.
@@ -295,7 +305,7 @@ class Transport(ABC):
         return None
 
     @abstractmethod
-    def _publisher(self, key: str) -> Publisher:
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
         """Backend hook: declare a publisher on a checked, concrete key."""
 
     @abstractmethod
@@ -407,6 +417,13 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="zenoh transport/unicast/lowlatency (disables QoS; every process must agree)",
     )
+    group.add_argument(
+        "--reliable",
+        dest="drop_when_congested",
+        action="store_false",
+        default=None,
+        help="tick-path publishers wait instead of dropping under congestion (lockstep runs need it)",
+    )
 
 
 def transport_config_from_args(
@@ -425,7 +442,7 @@ def transport_config_from_args(
         changes["listen"] = tuple(args.listen)
     if getattr(args, "zenoh_config", None) is not None:
         changes["config_file"] = args.zenoh_config
-    for name in ("express", "realtime_priority", "low_latency"):
+    for name in ("express", "realtime_priority", "low_latency", "drop_when_congested"):
         value = getattr(args, name, None)
         if value is not None:
             changes[name] = value

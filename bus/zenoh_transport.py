@@ -176,13 +176,15 @@ class ZenohTransport(Transport):
     def peer_count(self) -> int | None:
         return len(self.peer_ids())
 
-    def _publisher(self, key: str) -> Publisher:
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
         try:
             pub = self._session.declare_publisher(
                 key,
                 express=self.config.express,
                 priority=self._priority,
-                congestion_control=zenoh.CongestionControl.DROP,
+                congestion_control=zenoh.CongestionControl.BLOCK
+                if reliable
+                else zenoh.CongestionControl.DROP,
             )
         except zenoh.ZError as err:
             raise BusError(f"zenoh: cannot declare a publisher on {key!r}: {_clean(err)}") from err

@@ -147,6 +147,8 @@ def run_distributed(
         common.append("--no-realtime-priority")
     if transport.low_latency:
         common.append("--low-latency")
+    if runtime.clock == "lockstep" or not transport.drop_when_congested:
+        common.append("--reliable")  # lockstep stalls on a lost message: never drop one
     scheme_arg = ",".join(s.name for s in schemes)
     started = time.monotonic()
     with ProcessGroup() as group:

@@ -58,8 +58,8 @@ class SupervisorNode(Node):
         super().__init__("supervisor", transport, keys)
         self.sim, self.runtime = sim, runtime
         self.telemetry_dir = Path(telemetry_dir)
-        self.control_pub = transport.publisher(self.keys.control)
-        self.segment_pubs = [transport.publisher(self.keys.segment(j)) for j in range(6)]
+        self.control_pub = transport.publisher(self.keys.control, reliable=True)
+        self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
         self.listen(f"{self.keys.prefix}/status/*")
         self.status: dict[str, dict[str, Any]] = {}
         self.last_seen: dict[str, float] = {}

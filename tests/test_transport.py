@@ -388,7 +388,7 @@ def test_zenoh_two_sessions_exchange_100_messages_in_order():
         assert isinstance(a, ZenohTransport)
         b.subscribe("test/**", on_sample)
         probe = a.publisher("test/probe")
-        data = a.publisher("test/data/7")
+        data = a.publisher("test/data/7", reliable=True)  # a burst of 100: not to be dropped
         wait_linked(probe, probes.is_set)
         assert data.matching
         sent = [i.to_bytes(4, "little") + bytes(range(256)) * 4 for i in range(100)]

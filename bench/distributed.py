@@ -1,0 +1,203 @@
+"""Benchmark: CT3 in realtime on the nine-process runtime, beside the machine's own figures.
+
+For each period (default 2 ms and 1 ms):
+
+ 1. the system's baselines, in the same run: a bare Python timer loop and a raw zenoh
+    ping-pong paced at the period (bench/baseline.py);
+ 2. CT3 on T1 repeated (default 10×, 30 s + settling) in realtime: per-hop and end-to-end
+    latency percentiles, dynamics compute time, deadline misses and their rate, host overruns,
+    CPU per process;
+ 3. the same run in lockstep, and the realtime run's tracking error against it;
+ 4. the targets: deadline-miss rate ≤ 2× the bare loop's late rate; p50 sample → applied ≤ 1.5×
+    the sum of its hops' raw zenoh cost (4 one-way hops of CT, each half the ping-pong p50);
+    dynamics decode + inverse dynamics + encode p99 ≤ 10 µs (timed in isolation, and in the run).
+
+The run directories (with raw latency histograms) are kept under --out.
+
+Usage: .venv/bin/python bench/distributed.py [--periods 2ms,1ms] [--repeats 10]
+           [--baseline-seconds 20] [--knobs default|tuned] [--out runs/bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench import baseline  # noqa: E402
+from bus.config import RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.messages import decode, encode_joint_state, encode_torque  # noqa: E402
+from deploy.cli import parse_duration  # noqa: E402
+from deploy.launch import run_distributed  # noqa: E402
+from dynamics_server.model import InverseDynamics  # noqa: E402
+from supervisor.report import read_mcap  # noqa: E402
+
+TUNED = RealtimeKnobs(gc_mode="freeze", timer_slack_ns=1000)
+
+
+def repeated_t1(path: Path, repeats: int) -> Path:
+    """T1 (supervisor/trajectories/t1.toml) repeated back to back, 3 s each."""
+    lines = [f'name = "T1x{repeats}"', "blend = 0.5", ""]
+    for i in range(repeats):
+        for t, q2 in ((0.5, 0.0), (1.25, 1.5), (2.0, 1.5), (2.75, 0.0)):
+            lines += ["[[waypoint]]", f"t = {t + 3.0 * i}", f"q = [0.0, {q2}, 0.0, 0.0, 0.0, 0.0]", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+def dynamics_microbench(n: int = 20000) -> dict[str, float]:
+    """Decode the six JOINT_STATE inputs of a tick + CT inverse dynamics + encode τ, timed alone."""
+    model = InverseDynamics(0.1, 0)
+    rng = np.random.default_rng(0)
+    payloads = [
+        [encode_joint_state(j, k, 0.0, 0.0, 0, *rng.normal(size=3)) for j in range(6)] for k in range(64)
+    ]
+    q, v, u = np.zeros(6), np.zeros(6), np.zeros(6)
+    samples = np.empty(n)
+    for i in range(n):
+        batch = payloads[i % 64]
+        t0 = time.perf_counter_ns()
+        for j, p in enumerate(batch):
+            m = decode(p)
+            q[j], v[j], u[j] = m.q, m.v_hat, m.u  # type: ignore[union-attr]
+        tau = model.compute("CT", q, v, u)[0]
+        encode_torque(i, 0.0, 0.0, 0, tau, 0)
+        samples[i] = time.perf_counter_ns() - t0
+    return baseline.percentiles_us(samples)
+
+
+def cpu_table(stats: dict) -> dict[str, float]:
+    wall = stats.get("active_wall_s") or float("nan")
+    return {name: round(100 * cpu / wall, 1) for name, cpu in sorted(stats.get("cpu_s", {}).items())}
+
+
+def bench_period(period: float, repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path) -> dict:
+    print(f"\n=== period {period * 1e3:g} ms ===", file=sys.stderr, flush=True)
+    base = baseline.main(period, baseline_s, "timer,zenoh")
+    traj = repeated_t1(out / f"t1x{repeats}.toml", repeats)
+    sim = SimConfig(period=period, physics_substep=min(0.0005, period))
+    ct3 = [Scheme.parse("CT3")]
+    print("realtime run ...", file=sys.stderr, flush=True)
+    rt_dir, rt = run_distributed(
+        str(traj), ct3, sim, RuntimeConfig(clock="realtime", knobs=knobs), out_base=out, quiet=True
+    )
+    print("lockstep run ...", file=sys.stderr, flush=True)
+    ls_dir, ls = run_distributed(
+        str(traj), ct3, sim, RuntimeConfig(clock="lockstep"), out_base=out, quiet=True
+    )
+    q_rt = read_mcap(rt_dir / "timeseries.mcap")["CT3"]["q"]
+    q_ls = read_mcap(ls_dir / "timeseries.mcap")["CT3"]["q"]
+    rtt = base["zenoh"]["rtt_us"]["p50"]
+    hop_cost = 4 * rtt / 2
+    miss_rate = rt["deadline_miss_rate"]
+    bare_rate = base["timer"]["late_rate"]
+    micro = dynamics_microbench()
+    s2a = rt["latency_us"]["sample_to_applied"]["p50"]
+    return {
+        "period_ms": period * 1e3,
+        "ticks": rt["ticks"],
+        "baseline": base,
+        "realtime_run_dir": str(rt_dir),
+        "lockstep_run_dir": str(ls_dir),
+        "latency_us": rt["latency_us"],
+        "dynamics_compute_only_us": rt.get("dynamics_compute_only_us"),
+        "dynamics_decode_id_encode_us": micro,
+        "deadline_misses": rt["deadline_misses_by_kind"],
+        "deadline_miss_rate": miss_rate,
+        "overruns": rt["overruns"],
+        "cpu_percent": cpu_table(rt),
+        "max_pos_error_realtime": rt["max_pos_error"],
+        "max_pos_error_lockstep": ls["max_pos_error"],
+        "max_abs_q_realtime_vs_lockstep": np.abs(q_rt - q_ls).max(axis=0).tolist(),
+        "targets": {
+            "miss_rate_le_2x_bare_loop": {
+                "value": miss_rate,
+                "limit": 2 * bare_rate,
+                "met": miss_rate <= 2 * bare_rate,
+            },
+            "p50_sample_to_applied_le_1.5x_hops": {
+                "value_us": s2a,
+                "limit_us": 1.5 * hop_cost,
+                "met": s2a <= 1.5 * hop_cost,
+            },
+            "dynamics_p99_le_10us": {"value_us": micro["p99"], "limit_us": 10.0, "met": micro["p99"] <= 10.0},
+        },
+    }
+
+
+def print_report(r: dict) -> None:
+    print(f"\n## CT3 realtime, T = {r['period_ms']:g} ms, {r['ticks']} ticks\n")
+    print("| hop | p50 | p90 | p99 | p99.9 | max (µs) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for hop, v in r["latency_us"].items():
+        print(f"| {hop} | {v['p50']} | {v['p90']} | {v['p99']} | {v['p999']} | {v['max']} |")
+    b = r["baseline"]
+    z, t = b["zenoh"]["rtt_us"], b["timer"]
+    print(
+        f"| raw zenoh ping-pong RTT (baseline) | {z['p50']} | {z['p90']} | {z['p99']} "
+        f"| {z['p999']} | {z['max']} |"
+    )
+    m = r["dynamics_decode_id_encode_us"]
+    print(
+        f"\ndynamics decode+ID+encode, alone: p50 {m['p50']} µs, p99 {m['p99']} µs; in the run "
+        f"(ID+encode): {r['dynamics_compute_only_us']}"
+    )
+    d = r["deadline_misses"]
+    print(
+        f"deadline misses: {d} → rate {r['deadline_miss_rate']:.4f} per command; "
+        f"bare timer loop late rate {t['late_rate']:.4f} (lateness p99 {t['lateness_us']['p99']} µs); "
+        f"host overruns {r['overruns']}"
+    )
+    print(f"CPU per process (% of one core, while active): {r['cpu_percent']}")
+    print(
+        "max |q_realtime − q_lockstep| per joint (rad): "
+        f"{np.round(r['max_abs_q_realtime_vs_lockstep'], 5).tolist()}"
+    )
+    print(f"max pos error realtime: {np.round(r['max_pos_error_realtime'], 5).tolist()}")
+    print(f"max pos error lockstep: {np.round(r['max_pos_error_lockstep'], 5).tolist()}")
+    for name, tgt in r["targets"].items():
+        print(
+            f"target {name}: {'MET' if tgt['met'] else 'NOT MET'} "
+            f"({ {k: v for k, v in tgt.items() if k != 'met'} })"
+        )
+
+
+def main(
+    periods: list[float], repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path
+) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    results = [bench_period(p, repeats, baseline_s, knobs, out) for p in periods]
+    for r in results:
+        print_report(r)
+    path = out / f"bench-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.json"
+    path.write_text(json.dumps(results, indent=2, default=float))
+    print(f"\nresults: {path}")
+    return results
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--periods", default="2ms,1ms", help="comma-separated control periods")
+    p.add_argument("--repeats", type=int, default=10, help="T1 repetitions (3 s each)")
+    p.add_argument("--baseline-seconds", type=float, default=20.0)
+    p.add_argument(
+        "--knobs",
+        choices=("default", "tuned"),
+        default="default",
+        help="tuned: gc frozen and disabled while active, 1 µs timer slack",
+    )
+    p.add_argument("--out", default="runs/bench")
+    a = p.parse_args()
+    main(
+        [parse_duration(x) for x in a.periods.split(",")],
+        a.repeats,
+        a.baseline_seconds,
+        TUNED if a.knobs == "tuned" else RealtimeKnobs(),
+        Path(a.out),
+    )
