@@ -159,6 +159,7 @@ def run_distributed(
             bus = ["--connect", hub, "--listen", "tcp/127.0.0.1:0", *common]
             group.start(name, role_argv(name, config_path, run_dir, bus), run_dir / "logs" / f"{name}.log")
         killed = False
+        finished: list[str] = []
         while True:
             time.sleep(0.02)
             if kill_after and not killed and time.monotonic() - started >= kill_after[1]:
@@ -167,13 +168,10 @@ def run_distributed(
             rc = group.procs["supervisor"].poll()
             if rc is not None:
                 break
-            dead = group.first_dead(ignore=("supervisor",))
-            if dead is not None and dead[1] == 0:  # a clean exit: the supervisor sent SHUTDOWN
-                try:
-                    rc = group.procs["supervisor"].wait(timeout=2.0)
-                    break
-                except subprocess.TimeoutExpired:
-                    pass
+            dead = group.first_dead(ignore=("supervisor", *finished))
+            if dead is not None and dead[1] == 0:  # a clean exit: it was told to SHUT DOWN
+                finished.append(dead[0])
+                continue
             if dead is not None:
                 name, code = dead
                 raise LaunchFailed(
