@@ -92,3 +92,22 @@ def test_killed_process_fails_the_run_fast_with_its_name(tmp_path):
     assert len(run_dirs) == 1
     time.sleep(0.2)
     assert not ddarm_processes_with(str(run_dirs[0]))
+
+
+@pytest.mark.timeout(300)
+def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path):
+    """Behaviour, not timing (this VM stalls): the realtime clock runs the whole trajectory,
+    every deadline miss is counted and declared, and no process outlives the run."""
+    run_dir, summary = run_distributed(
+        "T1", [Scheme.parse("CT3")], SIM, RuntimeConfig(clock="realtime"), out_base=tmp_path, quiet=True
+    )
+    assert summary["clock"] == "realtime"
+    assert summary["ticks"] == len(reference("CT3").t)
+    kinds = summary["deadline_misses_by_kind"]
+    assert kinds["total"] == kinds["joint_fallbacks"] + kinds["late_at_plant"] == summary["deadline_misses"]
+    for hop in ("sample", "command", "sample_to_applied"):
+        assert summary["latency_us"][hop]["n"] > 0
+    assert set(summary["cpu_s"]) == {"plant", "dynamics", *(f"joint{j}" for j in range(1, 7))}
+    run = read_mcap(run_dir / "timeseries.mcap")["CT3"]
+    assert np.isfinite(run["q"]).all()
+    assert not ddarm_processes_with(str(run_dir))
