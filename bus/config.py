@@ -135,6 +135,11 @@ class SimConfig:
     def settle_ticks(self) -> int:
         return round(self.settle_time / self.period)
 
+    def tick_count(self, t_end: float) -> int:
+        """Ticks in a run of a trajectory ending at t_end (s): the settling period, then
+        t = 0 .. t_end + tail_time inclusive."""
+        return self.settle_ticks + math.floor((t_end + self.tail_time) / self.period + 1e-9) + 1
+
     def tick_time(self, k: int) -> float:
         """Trajectory time of tick k, s: t = (k − settle_ticks)·T (negative while settling)."""
         return (k - self.settle_ticks) * self.period

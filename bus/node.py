@@ -24,10 +24,12 @@ import threading
 import time
 import traceback
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bus.config import RuntimeConfig, SimConfig
 from bus.messages import Json, KeySpace, Message, MessageType, decode, encode_json
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
 
@@ -262,6 +264,23 @@ class Node:
 
     def on_shutdown(self, body: dict[str, Any]) -> None:
         pass
+
+
+class RoleNode(Node):
+    """A node of the run: it has the run's configuration and a telemetry folder."""
+
+    def __init__(
+        self,
+        name: str,
+        transport: Transport,
+        sim: SimConfig,
+        runtime: RuntimeConfig,
+        telemetry_dir: str | os.PathLike[str],
+        keys: KeySpace | None = None,
+    ):
+        super().__init__(name, transport, keys)
+        self.sim, self.runtime = sim, runtime
+        self.telemetry_dir = Path(telemetry_dir)
 
 
 class Recorder:

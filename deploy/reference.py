@@ -13,7 +13,6 @@ control and physics code with them (joint_controllers, dynamics_server, plant_si
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -26,12 +25,6 @@ from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
 
 ProgressFn = Callable[[int, int], None]
-
-
-def tick_count(trajectory: Trajectory, config: SimConfig) -> int:
-    """Ticks in a run: the settling period, then t = 0 .. t_end + tail inclusive."""
-    scored = math.floor((trajectory.t_end + config.tail_time) / config.period + 1e-9) + 1
-    return config.settle_ticks + scored
 
 
 def run_scheme(
@@ -54,7 +47,7 @@ def run_scheme(
     joints = [JointController(j, scheme, config, tables[j], float(q0[j])) for j in range(6)]
     if scheme.uses_dynamics_server and dynamics is None:
         dynamics = InverseDynamics(config.mismatch, config.mismatch_seed)
-    n = tick_count(trajectory, config)
+    n = config.tick_count(trajectory.t_end)
     rec = {name: np.zeros((n, 6)) for name in SERIES}
     q_meas, v_hat, u = np.zeros(6), np.zeros(6), np.zeros(6)
     tau_applied = np.zeros(6)

@@ -22,7 +22,7 @@ import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import JointStateMsg, KeySpace, Message, encode_torque
-from bus.node import Node, Recorder, State
+from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
 
@@ -48,7 +48,7 @@ class _Slot:
         self.sample_time = 0.0
 
 
-class DynamicsNode(Node):
+class DynamicsNode(RoleNode):
     """Inverse dynamics for CT and RCT on the estimated model, per tick, on the bus."""
 
     def __init__(
@@ -59,9 +59,7 @@ class DynamicsNode(Node):
         telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__("dynamics", transport, keys)
-        self.sim, self.runtime = sim, runtime
-        self.telemetry_dir = Path(telemetry_dir)
+        super().__init__("dynamics", transport, sim, runtime, telemetry_dir, keys)
         self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
         self.torque_pub = transport.publisher(self.keys.torque)
         for j in range(6):

@@ -33,7 +33,7 @@ from bus.messages import (
     encode_command,
     encode_joint_state,
 )
-from bus.node import Node, Recorder, State
+from bus.node import Recorder, RoleNode, State
 from bus.segments import Segment, SegmentTable
 from bus.transport import Transport
 from joint_controllers.controller import JointController
@@ -59,7 +59,7 @@ JOINT_FIELDS: dict[str, tuple[int, ...]] = {
 }
 
 
-class JointNode(Node):
+class JointNode(RoleNode):
     """Joint `joint` (0-based) as a bus node."""
 
     def __init__(
@@ -71,9 +71,8 @@ class JointNode(Node):
         telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__(f"joint{joint + 1}", transport, keys)
-        self.joint, self.sim, self.runtime = joint, sim, runtime
-        self.telemetry_dir = Path(telemetry_dir)
+        super().__init__(f"joint{joint + 1}", transport, sim, runtime, telemetry_dir, keys)
+        self.joint = joint
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
         self.listen(self.keys.sample)

@@ -32,7 +32,7 @@ import numpy as np
 
 from bus.config import RuntimeConfig, SimConfig
 from bus.messages import FLAG_FALLBACK, FLAG_SATURATED, Command, KeySpace, Message, encode_sample
-from bus.node import Node, Recorder, State
+from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from plant_sim.plant import Plant
 
@@ -55,7 +55,7 @@ PLANT_FIELDS: dict[str, tuple[int, ...]] = {
 }
 
 
-class PlantNode(Node):
+class PlantNode(RoleNode):
     """The MuJoCo arm behind the bus. See the module docstring for the two clocks."""
 
     spin_below = 0.0002  # the plant owns the clock: spin the last 200 µs before a sample
@@ -68,9 +68,7 @@ class PlantNode(Node):
         telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__("plant", transport, keys)
-        self.sim, self.runtime = sim, runtime
-        self.telemetry_dir = Path(telemetry_dir)
+        super().__init__("plant", transport, sim, runtime, telemetry_dir, keys)
         self.plant = Plant(sim)
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)

@@ -13,7 +13,6 @@ naming the node and the reason.
 
 from __future__ import annotations
 
-import math
 import queue
 import sys
 import time
@@ -23,7 +22,7 @@ from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
-from bus.node import Node
+from bus.node import RoleNode
 from bus.transport import ProtocolError, Transport
 from supervisor.trajectory import Trajectory
 
@@ -34,13 +33,7 @@ class RunFailed(RuntimeError):
     """The distributed run cannot go on; the message names the node and the reason."""
 
 
-def tick_count(trajectory: Trajectory, sim: SimConfig) -> int:
-    """Ticks in a run: the settling period, then t = 0 .. t_end + tail inclusive."""
-    scored = math.floor((trajectory.t_end + sim.tail_time) / sim.period + 1e-9) + 1
-    return sim.settle_ticks + scored
-
-
-class SupervisorNode(Node):
+class SupervisorNode(RoleNode):
     """Drives the other eight nodes through each scheme's run."""
 
     heartbeat_timeout = 2.0  # s without a STATUS from a node that was seen → the run fails
@@ -55,9 +48,7 @@ class SupervisorNode(Node):
         keys: KeySpace | None = None,
         progress: Callable[[str, int, int], None] | None = None,
     ):
-        super().__init__("supervisor", transport, keys)
-        self.sim, self.runtime = sim, runtime
-        self.telemetry_dir = Path(telemetry_dir)
+        super().__init__("supervisor", transport, sim, runtime, telemetry_dir, keys)
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
         self.listen(f"{self.keys.prefix}/status/*")
@@ -130,7 +121,7 @@ class SupervisorNode(Node):
     def run_scheme(self, trajectory: Trajectory, scheme: Scheme, run_index: int) -> str:
         """One scheme, start to end; returns the telemetry label (its subfolder)."""
         label = f"{run_index:02d}-{scheme.name}"
-        n_ticks = tick_count(trajectory, self.sim)
+        n_ticks = self.sim.tick_count(trajectory.t_end)
         counts = [len(segs) for segs in trajectory.segments]
         self.send(
             "configure",
