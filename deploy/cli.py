@@ -157,6 +157,14 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
 
     data = dict(base or {})
     data["clock"] = args.clock
+    knobs = dict(data.get("knobs", {}))
+    if getattr(args, "gc", None):
+        knobs["gc_mode"] = args.gc
+    if getattr(args, "sched_fifo", None) is not None:
+        knobs["sched_fifo"] = args.sched_fifo
+    if getattr(args, "timer_slack_ns", None) is not None:
+        knobs["timer_slack_ns"] = args.timer_slack_ns
+    data["knobs"] = knobs
     for name in ("torque_wait", "apply_deadline", "dynamics_budget"):
         value = getattr(args, name, None)
         if value is not None:
@@ -279,6 +287,24 @@ def build_parser() -> argparse.ArgumentParser:
         dest="dynamics_budget",
         type=parse_duration,
         help="the dynamics server's budget from inputs complete to τ published (1ms)",
+    )
+    p.add_argument(
+        "--gc",
+        choices=("default", "freeze"),
+        help="freeze: gc.freeze() + gc.disable() in every process while the arm is active",
+    )
+    p.add_argument(
+        "--sched-fifo",
+        dest="sched_fifo",
+        type=int,
+        metavar="PRIO",
+        help="run every process SCHED_FIFO at this priority (root; 0 = off)",
+    )
+    p.add_argument(
+        "--timer-slack-ns",
+        dest="timer_slack_ns",
+        type=int,
+        help="prctl(PR_SET_TIMERSLACK) for every process (kernel default 50000)",
     )
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
