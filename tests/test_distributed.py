@@ -111,3 +111,34 @@ def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path)
     run = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     assert np.isfinite(run["q"]).all()
     assert not ddarm_processes_with(str(run_dir))
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_stops_every_process(tmp_path):
+    import signal
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "run", "--scheme", "CT3", "--out", str(tmp_path)],
+        cwd=root,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while len(ddarm_processes_with(str(tmp_path))) < 9 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(ddarm_processes_with(str(tmp_path))) == 9, "the nine processes did not start"
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 130 and "interrupted" in err
+    time.sleep(0.2)
+    assert not ddarm_processes_with(str(tmp_path))

@@ -1,0 +1,64 @@
+"""The tick messages' codecs: round trips, float64 kept, versions and malformed input refused."""
+
+import math
+import struct
+
+import pytest
+
+from bus import messages as m
+from bus.segments import Segment
+from bus.transport import ProtocolError, ProtocolVersionError
+
+
+def test_every_message_round_trips_exactly():
+    q = (0.1, -0.2, 1 / 3, 1e-300, -0.0, math.pi)
+    s = m.decode(m.encode_sample(7, 0.014, 0.0145, 123, range(6), q, (math.nan,) * 6))
+    assert isinstance(s, m.Sample) and s.q_meas == q and s.counts == tuple(range(6))
+    assert s.header == m.Header(m.MessageType.SAMPLE, m.ALL_JOINTS, 7, 0.014, 0.0145, 123)
+    assert all(math.isnan(v) for v in s.v_meas)
+    js = m.decode(m.encode_joint_state(4, 9, 0.018, 0.018, 5, 1 / 7, 2 / 7, 3 / 7))
+    assert isinstance(js, m.JointStateMsg) and (js.q, js.v_hat, js.u) == (1 / 7, 2 / 7, 3 / 7)
+    assert js.header.joint == 4
+    t = m.decode(m.encode_torque(9, 0.018, 0.018, 5, q, 42))
+    assert isinstance(t, m.Torque) and t.tau == q and t.compute_ns == 42
+    c = m.decode(m.encode_command(5, 9, 0.018, 0.019, 6, -12.5, m.FLAG_FALLBACK | m.FLAG_SATURATED))
+    assert isinstance(c, m.Command) and c.tau == -12.5 and c.flags == 3
+    seg = Segment(2, 0.25, 0.5, (0.0, 1.0, 0.0, 8.0, -8.0, 0.0))
+    sm = m.decode(m.encode_segment(seg, 3, 10, 7))
+    assert isinstance(sm, m.SegmentMsg) and sm.segment == seg and (sm.index, sm.count) == (3, 10)
+    j = m.decode(m.encode_json(m.MessageType.CONTROL, {"command": "activate", "nodes": ["plant"]}, 1))
+    assert isinstance(j, m.Json) and j.body["nodes"] == ["plant"]
+
+
+def test_another_protocol_version_is_refused_with_a_message_saying_so():
+    payload = bytearray(m.encode_command(0, 1, 0.0, 0.0, 0, 1.0, 0))
+    payload[0] = m.PROTOCOL_VERSION + 1
+    with pytest.raises(ProtocolVersionError, match=f"v{m.PROTOCOL_VERSION + 1}.*v{m.PROTOCOL_VERSION}"):
+        m.decode(bytes(payload))
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        bytes([m.PROTOCOL_VERSION]) + b"\x00" * 5,  # shorter than the header
+        m.encode_command(0, 1, 0.0, 0.0, 0, 1.0, 0)[:-1],  # payload one byte short
+        m.encode_command(0, 1, 0.0, 0.0, 0, 1.0, 0) + b"\x00",  # one byte long
+        m.HEADER.pack(m.PROTOCOL_VERSION, 99, 0, 0, 0.0, 0.0, 0),  # unknown type
+        m.HEADER.pack(m.PROTOCOL_VERSION, m.MessageType.COMMAND, 9, 0, 0.0, 0.0, 0)
+        + struct.pack("<dB", 1.0, 0),
+        m.HEADER.pack(m.PROTOCOL_VERSION, m.MessageType.STATUS, 0, 0, 0.0, 0.0, 0) + b"{not json",
+        m.HEADER.pack(m.PROTOCOL_VERSION, m.MessageType.STATUS, 0, 0, 0.0, 0.0, 0) + b"[1, 2]",
+        m.HEADER.pack(m.PROTOCOL_VERSION, m.MessageType.SEGMENT, 0, 0, 0.0, 0.0, 0)
+        + struct.pack("<HHdd6d", 0, 1, math.nan, 1.0, 0, 0, 0, 0, 0, 0),
+    ],
+)
+def test_malformed_messages_raise_protocol_error(payload):
+    with pytest.raises(ProtocolError):
+        m.decode(payload)
+
+
+def test_keys_name_joints_from_one():
+    k = m.KeySpace()
+    assert k.command(0) == "ddarm/wiring/command/1" and k.joint_state(5) == "ddarm/fieldbus/state/6"
+    assert m.KeySpace("lab2").torque == "lab2/fieldbus/torque"

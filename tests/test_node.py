@@ -1,0 +1,108 @@
+"""The node lifecycle as a table, tested exhaustively, over the in-process transport."""
+
+import threading
+import time
+
+import pytest
+
+from bus.messages import KeySpace, MessageType, decode, encode_command, encode_json
+from bus.node import TRANSITIONS, Node, State
+from bus.transport import TransportConfig, open_transport
+
+COMMANDS = ("configure", "activate", "deactivate", "cleanup", "shutdown")
+
+
+class Probe(Node):
+    def __init__(self, transport):
+        super().__init__("joint1", transport)
+        self.calls = []
+        self.messages = []
+
+    def on_message(self, key, msg, recv_ns):
+        self.messages.append(msg)
+
+    def on_configure(self, body):
+        self.calls.append("configure")
+
+    def on_activate(self, body):
+        self.calls.append("activate")
+
+    def on_deactivate(self, body):
+        self.calls.append("deactivate")
+
+    def on_cleanup(self, body):
+        self.calls.append("cleanup")
+
+    def on_shutdown(self, body):
+        self.calls.append("shutdown")
+
+
+@pytest.fixture
+def bus():
+    with open_transport(TransportConfig(backend="inproc", hub=f"test-node-{time.monotonic_ns()}")) as t:
+        yield t
+
+
+def statuses(bus):
+    got = []
+    bus.subscribe("ddarm/status/*", lambda k, p: got.append(decode(p).body))
+    return got
+
+
+@pytest.mark.parametrize("state", list(State))
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_state_and_command(bus, state, command):
+    node = Probe(bus)
+    seen = statuses(bus)
+    node.state = state
+    ctl = bus.publisher(KeySpace().control)
+    ctl.put(encode_json(MessageType.CONTROL, {"command": command, "run_index": 3}, 0))
+    expected = TRANSITIONS.get((state, command))
+    if state == State.FINALIZED:  # a finalized node handles nothing more
+        assert node.state == State.FINALIZED and node.calls == [] and seen == []
+    elif expected is None:
+        assert node.state == state and node.calls == []
+        assert seen[-1]["ack"] == command and "refused" in seen[-1]
+    else:
+        assert node.state == expected and node.calls == [command]
+        assert seen[-1]["ack"] == command and seen[-1]["run"] == 3 and seen[-1]["state"] == expected.value
+
+
+def test_control_for_other_nodes_is_ignored(bus):
+    node = Probe(bus)
+    bus.publisher(KeySpace().control).put(
+        encode_json(MessageType.CONTROL, {"command": "configure", "nodes": ["plant"]}, 0)
+    )
+    assert node.state == State.UNCONFIGURED and node.calls == []
+
+
+def test_peer_with_another_protocol_version_puts_the_node_in_error_saying_why(bus):
+    node = Probe(bus)
+    seen = statuses(bus)
+    payload = bytearray(encode_command(0, 1, 0.0, 0.0, 0, 1.0, 0))
+    payload[0] += 1
+    bus.subscribe("x/**", lambda k, p: None)
+    node.listen("x/cmd")
+    bus.publisher("x/cmd").put(bytes(payload))
+    assert node.state == State.ERROR
+    assert "protocol v2" in seen[-1]["error"] and "v1" in seen[-1]["error"]
+
+
+def test_malformed_message_is_counted_and_dropped(bus):
+    node = Probe(bus)
+    node.listen("x/cmd")
+    bus.publisher("x/cmd").put(b"\x01garbage")
+    assert node.counters["malformed"] == 1 and node.messages == [] and node.state == State.UNCONFIGURED
+
+
+def test_serve_heartbeats_and_stops_on_shutdown(bus):
+    node = Probe(bus)
+    node.heartbeat_period = 0.01
+    seen = statuses(bus)
+    thread = threading.Thread(target=node.serve)
+    thread.start()
+    time.sleep(0.1)
+    bus.publisher(KeySpace().control).put(encode_json(MessageType.CONTROL, {"command": "shutdown"}, 0))
+    thread.join(timeout=5)
+    assert not thread.is_alive() and node.state == State.FINALIZED
+    assert len([s for s in seen if "ack" not in s]) >= 3  # heartbeats while serving
