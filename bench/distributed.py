@@ -21,6 +21,7 @@ Usage: .venv/bin/python bench/distributed.py [--periods 2ms,1ms] [--repeats 10]
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -32,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import baseline  # noqa: E402
 from bus.config import RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
-from bus.messages import decode, encode_joint_state, encode_torque  # noqa: E402
+from bus.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import run_distributed  # noqa: E402
 from dynamics_server.model import InverseDynamics  # noqa: E402
@@ -52,7 +53,9 @@ def repeated_t1(path: Path, repeats: int) -> Path:
 
 
 def dynamics_microbench(n: int = 20000) -> dict[str, float]:
-    """Decode the six JOINT_STATE inputs of a tick + CT inverse dynamics + encode τ, timed alone."""
+    """Decode the six JOINT_STATE inputs of a tick + CT inverse dynamics + encode τ, timed alone
+    (the dynamics server's own code path: messages.decode_joint_state, InverseDynamics.compute,
+    messages.encode_torque)."""
     model = InverseDynamics(0.1, 0)
     rng = np.random.default_rng(0)
     payloads = [
@@ -63,9 +66,8 @@ def dynamics_microbench(n: int = 20000) -> dict[str, float]:
     for i in range(n):
         batch = payloads[i % 64]
         t0 = time.perf_counter_ns()
-        for j, p in enumerate(batch):
-            m = decode(p)
-            q[j], v[j], u[j] = m.q, m.v_hat, m.u  # type: ignore[union-attr]
+        for p in batch:
+            j, _, _, _, _, q[j], v[j], u[j] = decode_joint_state(p)  # type: ignore[misc]
         tau = model.compute("CT", q, v, u)[0]
         encode_torque(i, 0.0, 0.0, 0, tau, 0)
         samples[i] = time.perf_counter_ns() - t0
@@ -98,6 +100,14 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
     miss_rate = rt["deadline_miss_rate"]
     bare_rate = base["timer"]["late_rate"]
     micro = dynamics_microbench()
+    gc.collect()
+    gc.freeze()
+    gc.disable()  # as `--gc freeze` runs the nodes
+    try:
+        micro_gc_frozen = dynamics_microbench()
+    finally:
+        gc.enable()
+        gc.unfreeze()
     s2a = rt["latency_us"]["sample_to_applied"]["p50"]
     return {
         "period_ms": period * 1e3,
@@ -108,6 +118,7 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
         "latency_us": rt["latency_us"],
         "dynamics_compute_only_us": rt.get("dynamics_compute_only_us"),
         "dynamics_decode_id_encode_us": micro,
+        "dynamics_decode_id_encode_gc_frozen_us": micro_gc_frozen,
         "deadline_misses": rt["deadline_misses_by_kind"],
         "deadline_miss_rate": miss_rate,
         "overruns": rt["overruns"],
@@ -126,7 +137,11 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
                 "limit_us": 1.5 * hop_cost,
                 "met": s2a <= 1.5 * hop_cost,
             },
-            "dynamics_p99_le_10us": {"value_us": micro["p99"], "limit_us": 10.0, "met": micro["p99"] <= 10.0},
+            "dynamics_p99_le_10us (gc frozen)": {
+                "value_us": micro_gc_frozen["p99"],
+                "limit_us": 10.0,
+                "met": micro_gc_frozen["p99"] <= 10.0,
+            },
         },
     }
 
@@ -144,6 +159,8 @@ def print_report(r: dict) -> None:
         f"| {z['p999']} | {z['max']} |"
     )
     m = r["dynamics_decode_id_encode_us"]
+    mf = r["dynamics_decode_id_encode_gc_frozen_us"]
+    print(f"dynamics decode+ID+encode, alone, gc frozen: p50 {mf['p50']} µs, p99 {mf['p99']} µs")
     print(
         f"\ndynamics decode+ID+encode, alone: p50 {m['p50']} µs, p99 {m['p99']} µs; in the run "
         f"(ID+encode): {r['dynamics_compute_only_us']}"

@@ -152,12 +152,42 @@ def encode_joint_state(
     ].pack(q, v_hat, u)
 
 
+_TORQUE_MESSAGE = struct.Struct("<BBHIddq6dq")
+_STATE_MESSAGE = struct.Struct("<BBHIddqddd")
+
+
+def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
+    """Fast path for the dynamics server's hot input: (joint, k, sample_time, sim_time, send_ns,
+    q, v_hat, u) of a well-formed JOINT_STATE of this protocol version, else None (then use
+    `decode` for the reason). No objects are built: ~0.3 µs instead of ~3 µs."""
+    if len(payload) != _STATE_MESSAGE.size:
+        return None
+    ver, t, joint, k, sample_time, sim_time, send_ns, q, v_hat, u = _STATE_MESSAGE.unpack(payload)
+    if ver != PROTOCOL_VERSION or t != MessageType.JOINT_STATE or joint >= 6:
+        return None
+    return joint, k, sample_time, sim_time, send_ns, q, v_hat, u
+
+
 def encode_torque(
     k: int, sample_time: float, sim_time: float, send_ns: int, tau: Any, compute_ns: int
 ) -> bytes:
-    return _header(MessageType.TORQUE, ALL_JOINTS, k, sample_time, sim_time, send_ns) + PAYLOADS[
-        MessageType.TORQUE
-    ].pack(*(float(x) for x in tau), compute_ns)
+    t0, t1, t2, t3, t4, t5 = tau.tolist() if hasattr(tau, "tolist") else (float(x) for x in tau)
+    return _TORQUE_MESSAGE.pack(
+        PROTOCOL_VERSION,
+        MessageType.TORQUE,
+        ALL_JOINTS,
+        k,
+        sample_time,
+        sim_time,
+        send_ns,
+        t0,
+        t1,
+        t2,
+        t3,
+        t4,
+        t5,
+        compute_ns,
+    )
 
 
 def encode_command(

@@ -74,15 +74,16 @@ class InverseDynamics:
         for RCT the velocity part is zero and τ = M̃u + g̃.
         """
         m, d = self.model, self.data
-        gravity = pin.computeGeneralizedGravity(m, d, q).copy()
-        inertial = pin.rnea(m, d, q, self._zero, u) - gravity
         if torque_law == "CT":
-            velocity = pin.nonLinearEffects(m, d, q, v) - gravity
-        elif torque_law == "RCT":
-            velocity = np.zeros(m.nv)
-        else:
-            raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
-        return inertial + velocity + gravity, inertial, velocity, gravity
+            tau = pin.rnea(m, d, q, v, u).copy()  # M̃u + C̃v + g̃ in one pass
+            gravity = pin.computeGeneralizedGravity(m, d, q).copy()
+            nle = pin.nonLinearEffects(m, d, q, v)  # C̃v + g̃ (pinocchio's data.nle)
+            return tau, tau - nle, nle - gravity, gravity
+        if torque_law == "RCT":
+            tau = pin.rnea(m, d, q, self._zero, u).copy()  # M̃u + g̃
+            gravity = pin.computeGeneralizedGravity(m, d, q).copy()
+            return tau, tau - gravity, self._zero.copy(), gravity
+        raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M̃(q), symmetric (6, 6), kg·m²."""

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import JointStateMsg, KeySpace, Message, encode_torque
+from bus.messages import JointStateMsg, KeySpace, Message, decode_joint_state, encode_torque
 from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
@@ -89,24 +89,48 @@ class DynamicsNode(RoleNode):
     def status_extra(self) -> dict[str, Any]:
         return {"mismatch": self.model.mismatch_record()["mismatch"]}
 
+    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """JOINT_STATE by the fast path (no objects built); anything else the general way."""
+        fast = decode_joint_state(payload)
+        if fast is None:
+            super().handle(key, payload, recv_ns)
+        else:
+            self._on_state(*fast, recv_ns)
+
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if not isinstance(msg, JointStateMsg) or self.state != State.ACTIVE or self.rec is None:
+        if isinstance(msg, JointStateMsg):  # (the fast path takes these; kept for completeness)
+            h = msg.header
+            self._on_state(
+                h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u, recv_ns
+            )
+
+    def _on_state(
+        self,
+        j: int,
+        k: int,
+        sample_time: float,
+        sim_time: float,
+        send_ns: int,
+        q: float,
+        v_hat: float,
+        u: float,
+        recv_ns: int,
+    ) -> None:
+        if self.state != State.ACTIVE or self.rec is None:
             return
-        h = msg.header
-        if not self.scheme.uses_dynamics_server or not 0 <= h.k < self.n_ticks:
+        if not self.scheme.uses_dynamics_server or not 0 <= k < self.n_ticks:
             self.counters["stray"] += 1
             return
-        slot = self.slots.get(h.k)
+        slot = self.slots.get(k)
         if slot is None:
-            slot = self.slots[h.k] = _Slot()
-        j = h.joint
-        slot.q[j], slot.v[j], slot.u[j] = msg.q, msg.v_hat, msg.u
+            slot = self.slots[k] = _Slot()
+        slot.q[j], slot.v[j], slot.u[j] = q, v_hat, u
         slot.have[j] = True
-        slot.sim_time = max(slot.sim_time, h.sim_time)
-        slot.sample_time = h.sample_time
-        self.rec["state_latency_ns"][h.k, j] = recv_ns - h.send_ns
+        slot.sim_time = max(slot.sim_time, sim_time)
+        slot.sample_time = sample_time
+        self.rec["state_latency_ns"][k, j] = recv_ns - send_ns
         if slot.have.all():
-            self._compute(h.k, slot, recv_ns)
+            self._compute(k, slot, recv_ns)
 
     def _compute(self, k: int, slot: _Slot, complete_ns: int) -> None:
         assert self.rec is not None
