@@ -19,9 +19,9 @@ in-process reference bit for bit.
 | type | key (prefix ddarm/) | from → to | payload |
 | --- | --- | --- | --- |
 | SAMPLE | wiring/sample | plant → joints | 6 counts i64, 6 q_meas f64 rad, 6 v_meas f64 rad/s (NaN: none) |
-| JOINT_STATE | fieldbus/state/{j} | joint j → dynamics | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
+| JOINT_STATE | fieldbus/state/{j} | joint j → dynamics (one subscription: state/*) | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
 | TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 |
-| COMMAND | wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
+| COMMAND | wiring/command/{j} | joint j → plant (one subscription: command/*) | τ f64 N·m, flags u8 (FLAG_*) |
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
@@ -276,6 +276,14 @@ class KeySpace:
 
     def joint_state(self, j: int) -> str:
         return f"{self.prefix}/fieldbus/state/{j + 1}"
+
+    @property
+    def joint_state_all(self) -> str:
+        return f"{self.prefix}/fieldbus/state/*"
+
+    @property
+    def command_all(self) -> str:
+        return f"{self.prefix}/wiring/command/*"
 
     @property
     def torque(self) -> str:

@@ -62,8 +62,7 @@ class DynamicsNode(RoleNode):
         super().__init__("dynamics", transport, sim, runtime, telemetry_dir, keys)
         self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
         self.torque_pub = transport.publisher(self.keys.torque)
-        for j in range(6):
-            self.listen(self.keys.joint_state(j))
+        self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
         self.slots: dict[int, _Slot] = {}
         self.rec: Recorder | None = None
         self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0)

@@ -73,8 +73,7 @@ class PlantNode(RoleNode):
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
         self.sample_pub = transport.publisher(self.keys.sample)
-        for j in range(6):
-            self.listen(self.keys.command(j))
+        self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.k = 0
         self.n_ticks = 0
         self.done = False
