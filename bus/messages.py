@@ -19,17 +19,19 @@ in-process reference bit for bit.
 | type | key (prefix ddarm/) | from → to | payload |
 | --- | --- | --- | --- |
 | SAMPLE | wiring/sample | plant → joints | 6 counts i64, 6 q_meas f64 rad, 6 v_meas f64 rad/s (NaN: none) |
-| JOINT_STATE | fieldbus/state/{j} | joint j → dynamics (one subscription: state/*) | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
+| JOINT_STATE | fieldbus/state/{j} | joint j → dynamics | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
 | TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 |
-| COMMAND | wiring/command/{j} | joint j → plant (one subscription: command/*) | τ f64 N·m, flags u8 (FLAG_*) |
+| COMMAND | wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
 
-{j} in keys is the 1-based joint number, as people count joints. The six encoder readings of
-a sample travel in one message: each zenoh put costs ~100 µs of CPU here, and six puts in a
-row would delay the sixth joint's sample by ~0.5 ms (a CAN wiring link would send a frame per
-joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share one network.
+{j} in keys is the 1-based joint number, as people count joints. The plant and the dynamics
+server read the six joints' keys with one wildcard subscription each (one callback thread).
+The six encoder readings of a sample travel in one message: each zenoh put costs CPU here,
+and six puts in a row would delay the sixth joint's sample (a CAN wiring link would send a
+frame per joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share
+one network.
 """
 
 from __future__ import annotations
