@@ -183,6 +183,7 @@ def run_supervisor(
     from supervisor import report
 
     report.write_mcap(run_dir / "timeseries.mcap", runs, {"kind": "distributed"})
+    report.write_figures(run_dir / "figures", runs)
     node.close()
     return 0
 

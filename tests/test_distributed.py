@@ -55,6 +55,14 @@ def test_lockstep_nine_schemes_reproduce_the_reference(tmp_path):
         assert entry["deadline_misses"]["total"] == 0
     for key in ("ticks", "deadline_misses", "latency_us"):
         assert key in summary
+    for name in (
+        "summary.json",
+        "provenance.json",
+        "timeseries.mcap",
+        "latency_histograms.json",
+        "figures/fig20_torque_components_CT3_joint3.png",
+    ):
+        assert (run_dir / name).exists(), name
     for hop in ("sample", "state", "torque", "command", "sample_to_applied"):
         assert set(summary["latency_us"][hop]) >= {"p50", "p90", "p99", "p999", "max"}
     assert not ddarm_processes_with(str(run_dir))
