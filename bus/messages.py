@@ -20,7 +20,7 @@ in-process reference bit for bit.
 | --- | --- | --- | --- |
 | SAMPLE | wiring/sample | plant → joints | 6 counts i64, 6 q_meas f64 rad, 6 v_meas f64 rad/s (NaN: none) |
 | JOINT_STATE | fieldbus/state/{j} | joint j → dynamics | q f64 rad, v_hat f64 rad/s, u f64 rad/s² |
-| TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 |
+| TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 (its inverse dynamics) |
 | COMMAND | wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |

@@ -11,7 +11,6 @@ Logs of each process: <run dir>/logs/<name>.log.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -179,7 +178,12 @@ def run_distributed(
                     f"during the run; see {run_dir / 'logs' / (name + '.log')}"
                 )
         if rc != 0:
-            raise LaunchFailed(f"the supervisor {describe_exit(rc)}; run directory {run_dir}")
+            reason = ""
+            log = run_dir / "logs" / "supervisor.log"
+            if log.exists():
+                failed = [ln for ln in log.read_text(errors="replace").splitlines() if "run failed" in ln]
+                reason = f": {failed[-1]}" if failed else ""
+            raise LaunchFailed(f"the supervisor {describe_exit(rc)}{reason}; run directory {run_dir}")
         end = time.monotonic() + 5.0  # the others got SHUTDOWN: let them exit cleanly
         while time.monotonic() < end and any(p.poll() is None for p in group.procs.values()):
             time.sleep(0.02)
@@ -188,14 +192,3 @@ def run_distributed(
     summary["wall_time_s"] = round(time.monotonic() - started, 2)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return run_dir, summary
-
-
-def pids_alive(pids: list[int]) -> list[int]:
-    alive = []
-    for pid in pids:
-        try:
-            os.kill(pid, 0)
-            alive.append(pid)
-        except ProcessLookupError:
-            pass
-    return alive

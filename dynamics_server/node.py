@@ -135,9 +135,10 @@ class DynamicsNode(RoleNode):
         assert self.rec is not None
         t0 = time.perf_counter_ns()
         tau, inertial, velocity, gravity = self.model.compute(self.scheme.torque_law, slot.q, slot.v, slot.u)
+        id_ns = time.perf_counter_ns() - t0
         sim_time = slot.sim_time + self.runtime.latency("torque")
-        payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, 0)
-        compute_ns = time.perf_counter_ns() - t0
+        payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, id_ns)
+        compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
         rec = self.rec

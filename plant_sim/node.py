@@ -78,7 +78,7 @@ class PlantNode(RoleNode):
         self.n_ticks = 0
         self.done = False
         self.rec: Recorder | None = None
-        self.counters.update(commands=0, stale_commands=0, late_commands=0, overruns=0, lockstep_waits=0)
+        self.counters.update(commands=0, stale_commands=0, late_commands=0, overruns=0)
 
     # -- lifecycle -----------------------------------------------------------------------------
 
