@@ -219,6 +219,60 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_deploy(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.launch import LaunchFailed, recorded_status, run_distributed, stop_recorded
+    from deploy.topology import load_topology
+
+    topology = load_topology(args.topology)
+    state = Path(args.out) / f"deploy-{topology.name}.json"
+    if args.action == "down":
+        for line in stop_recorded(state):
+            print(f"stopped {line}")
+        print(f"ddarm deploy down: nothing of {topology.name} is running")
+        return 0
+    if args.action == "status":
+        rows = recorded_status(state)
+        if not rows:
+            print(f"{topology.name}: not running (no {state})")
+        for node, host, pid, alive in rows:
+            print(f"{node:10s} {host:12s} pid {pid:7d} {'running' if alive else 'gone'}")
+        return 0
+    if state.exists() and any(alive for *_, alive in recorded_status(state)):
+        print(
+            f"ddarm deploy up: {topology.name} is already running (ddarm deploy down first)", file=sys.stderr
+        )
+        return 1
+    from supervisor.trajectory import load_trajectory
+
+    config, runtime = config_from_args(args), runtime_from_args(args)
+    load_trajectory(args.trajectory)
+    try:
+        run_dir, summary = run_distributed(
+            args.trajectory,
+            parse_schemes(args.scheme),
+            config,
+            runtime,
+            out_base=args.out,
+            quiet=args.json,
+            topology=topology,
+            state_file=state,
+        )
+    except LaunchFailed as e:
+        stop_recorded(state)
+        print(f"ddarm deploy up: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        from supervisor.report import format_table2
+
+        print(format_table2(summary["schemes"]))
+        print(f"\nrun directory: {run_dir}")
+    return 0
+
+
 def cmd_role(args: argparse.Namespace) -> int:
     from bus.transport import transport_config_from_args
     from deploy.roles import main as role_main
@@ -310,6 +364,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.set_defaults(func=cmd_run, scheme="CT3,RCT3,IJC3")
+
+    p = sub.add_parser(
+        "deploy",
+        help="run on several hosts from a topology file (up, down, status)",
+        description="up: start the roles on their hosts (deploy/topology.py documents the file), run, "
+        "bring the run directory together, stop everything; down: stop whatever a run of this "
+        "topology left (idempotent); status: what is running.",
+    )
+    p.add_argument("action", choices=("up", "down", "status"))
+    p.add_argument("--topology", required=True, help="topology TOML: hosts, how to reach them, roles → hosts")
+    add_sim_arguments(p)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--out", default="runs", help="base folder of run directories and deploy state")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout")
+    p.set_defaults(func=cmd_deploy, scheme="CT3")
 
     p = sub.add_parser(
         "role",

@@ -21,6 +21,7 @@ from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.transport import TransportConfig
+from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
 
 ROLE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
@@ -121,12 +122,16 @@ def run_distributed(
     transport: TransportConfig | None = None,
     kill_after: tuple[str, float] | None = None,
     quiet: bool = False,
+    topology: Topology | None = None,
+    state_file: Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
     """Run the schemes as nine processes; return (run_dir, summary). Raises LaunchFailed.
 
     kill_after=(name, seconds) SIGKILLs that process that long after start (for tests and
-    demonstrations of the fail-fast path).
+    demonstrations of the fail-fast path). topology places each role on a host (default: all
+    on this machine, loopback); each process is started through its host's exec prefix.
     """
+    topology = topology or Topology.local()
     transport = transport or TransportConfig()
     if transport.backend != "zenoh":
         raise LaunchFailed(
@@ -134,11 +139,12 @@ def run_distributed(
             "cannot connect them (use zenoh)"
         )
     names = "-".join(s.name for s in schemes) if len(schemes) < 9 else "all"
-    run_dir = new_run_dir(out_base, f"run-{runtime.clock}-{Path(trajectory).stem}-{names}")
+    run_dir = new_run_dir(out_base, f"run-{runtime.clock}-{Path(trajectory).stem}-{names}").resolve()
     (run_dir / "logs").mkdir()
     config_path = run_dir / "config.json"
     config_path.write_text(json.dumps({"sim": sim.to_dict(), "runtime": runtime.to_dict()}, indent=2))
-    hub = f"tcp/127.0.0.1:{free_port()}"
+    sup_host = topology.host_of("supervisor")
+    hub = f"tcp/{sup_host.address}:{topology.zenoh_port or free_port()}"
     common = []
     if not transport.express:
         common.append("--no-express")
@@ -152,11 +158,50 @@ def run_distributed(
     started = time.monotonic()
     with ProcessGroup() as group:
         sup = role_argv("supervisor", config_path, run_dir, ["--listen", hub, *common])
-        sup += ["--trajectory", trajectory, "--schemes", scheme_arg]
-        group.start("supervisor", sup, None if not quiet else run_dir / "logs" / "supervisor.log")
+        sup += [
+            "--trajectory",
+            str(Path(trajectory).resolve()) if Path(trajectory).exists() else trajectory,
+            "--schemes",
+            scheme_arg,
+        ]
+
+        def record() -> None:
+            """Write down every process started so far: pids.json, and the deploy state file
+            that `ddarm deploy down` reads should this launcher itself die."""
+            text = json.dumps(
+                {
+                    "run_dir": str(run_dir),
+                    "processes": {
+                        n: {
+                            "pid": p.pid,
+                            "host": topology.placement[n],
+                            "exec": list(topology.host_of(n).exec_prefix),
+                        }
+                        for n, p in group.procs.items()
+                    },
+                },
+                indent=2,
+            )
+            (run_dir / "pids.json").write_text(text)
+            if state_file is not None:
+                state_file.parent.mkdir(parents=True, exist_ok=True)
+                state_file.write_text(text)
+
+        group.start(
+            "supervisor",
+            [*sup_host.exec_prefix, *sup],
+            None if not quiet else run_dir / "logs" / "supervisor.log",
+        )
+        record()
         for name in ROLE_NAMES[1:]:
-            bus = ["--connect", hub, "--listen", "tcp/127.0.0.1:0", *common]
-            group.start(name, role_argv(name, config_path, run_dir, bus), run_dir / "logs" / f"{name}.log")
+            host = topology.host_of(name)
+            bus = ["--connect", hub, "--listen", f"tcp/{host.address}:0", *common]
+            group.start(
+                name,
+                [*host.exec_prefix, *role_argv(name, config_path, run_dir, bus)],
+                run_dir / "logs" / f"{name}.log",
+            )
+            record()
         killed = False
         finished: list[str] = []
         while True:
@@ -187,8 +232,58 @@ def run_distributed(
         end = time.monotonic() + 5.0  # the others got SHUTDOWN: let them exit cleanly
         while time.monotonic() < end and any(p.poll() is None for p in group.procs.values()):
             time.sleep(0.02)
+    if state_file is not None:
+        state_file.unlink(missing_ok=True)
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["run_dir"] = str(run_dir)
     summary["wall_time_s"] = round(time.monotonic() - started, 2)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return run_dir, summary
+
+
+def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
+    """`ddarm deploy down`: stop every process a (possibly dead) launcher recorded in state_file,
+    on its host (through the host's exec prefix), SIGTERM then SIGKILL. Idempotent: a missing file
+    or processes already gone are fine. Returns what it did, a line per process."""
+    if not state_file.exists():
+        return []
+    recorded = json.loads(state_file.read_text()).get("processes", {})
+    done = []
+
+    def remote(proc: dict[str, Any], *argv: str) -> bool:
+        cmd = [*proc["exec"], *argv]
+        return subprocess.run(cmd, capture_output=True, timeout=15).returncode == 0
+
+    alive = {}
+    for name, proc in recorded.items():
+        # only a process that is still ours (pids are reused): its command line names ddarm
+        if not remote(proc, "grep", "-qa", "ddarm", f"/proc/{proc['pid']}/cmdline"):
+            continue
+        if remote(proc, "kill", "-TERM", str(proc["pid"])):
+            alive[name] = proc
+            done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGTERM")
+    end = time.monotonic() + grace
+    while alive and time.monotonic() < end:
+        alive = {n: p for n, p in alive.items() if remote(p, "kill", "-0", str(p["pid"]))}
+        time.sleep(0.1)
+    for name, proc in alive.items():
+        remote(proc, "kill", "-KILL", str(proc["pid"]))
+        done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGKILL")
+    state_file.unlink(missing_ok=True)
+    return done
+
+
+def recorded_status(state_file: Path) -> list[tuple[str, str, int, bool]]:
+    """(node, host, pid, alive) of every process recorded in state_file."""
+    if not state_file.exists():
+        return []
+    out = []
+    for name, proc in json.loads(state_file.read_text()).get("processes", {}).items():
+        ok = (
+            subprocess.run(
+                [*proc["exec"], "kill", "-0", str(proc["pid"])], capture_output=True, timeout=15
+            ).returncode
+            == 0
+        )
+        out.append((name, proc["host"], int(proc["pid"]), ok))
+    return out

@@ -1,0 +1,104 @@
+"""Topology files: which role runs on which host, and how to reach each host.
+
+    name = "three-hosts"
+
+    [hosts.arm]                          # a host: how to run a command there, where peers reach it
+    exec = "ip netns exec ddarm-arm"     # command prefix (default "ssh {host}"; "" = this machine)
+    address = "10.77.0.1"                # its IP for zenoh endpoints (default 127.0.0.1)
+
+    [hosts.marinco]
+    exec = "ip netns exec ddarm-marinco"
+    address = "10.77.0.2"
+
+    [hosts.console]
+    exec = "ip netns exec ddarm-console"
+    address = "10.77.0.3"
+
+    [roles]                              # role → host; "joints" places all six at once
+    plant = "arm"
+    dynamics = "marinco"
+    supervisor = "console"
+    joints = "console"                   # or joint1 = "...", ..., joint6 = "..."
+
+Every role must be placed. The supervisor listens on `address:zenoh_port` of its host (the hub
+peer; `zenoh_port` top-level, default: a free port); every other role connects to it and listens
+on an ephemeral port of its own host's address. The run directory must be on a file system all
+hosts share (true for network namespaces on one machine; on real machines, an NFS mount or the
+like — copying results back over ssh is not done yet).
+"""
+
+from __future__ import annotations
+
+import shlex
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bus.config import ConfigError
+
+NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    exec_prefix: tuple[str, ...]
+    address: str = "127.0.0.1"
+
+
+@dataclass(frozen=True)
+class Topology:
+    name: str
+    hosts: dict[str, Host]
+    placement: dict[str, str]  # node name → host name
+    zenoh_port: int | None = None
+    source: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def host_of(self, node: str) -> Host:
+        return self.hosts[self.placement[node]]
+
+    @classmethod
+    def local(cls) -> Topology:
+        """Everything on this machine, on loopback (what `ddarm run` uses)."""
+        host = Host("localhost", ())
+        return cls("local", {"localhost": host}, {n: "localhost" for n in NODE_NAMES})
+
+
+def load_topology(path: str | Path) -> Topology:
+    """Parse and check a topology file; ConfigError with one clear line on any problem."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: {e}") from None
+    unknown = set(data) - {"name", "hosts", "roles", "zenoh_port"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown keys {sorted(unknown)}")
+    hosts = {}
+    for hname, h in (data.get("hosts") or {}).items():
+        if not isinstance(h, dict) or set(h) - {"exec", "address"}:
+            raise ConfigError(f"{path}: host {hname!r}: only 'exec' and 'address' are allowed")
+        prefix = h.get("exec", f"ssh {hname}")
+        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), str(h.get("address", "127.0.0.1")))
+    if not hosts:
+        raise ConfigError(f"{path}: no [hosts.NAME] tables")
+    placement: dict[str, str] = {}
+    for role, hname in (data.get("roles") or {}).items():
+        if hname not in hosts:
+            raise ConfigError(f"{path}: role {role!r} is placed on unknown host {hname!r}")
+        if role == "joints":
+            for j in range(1, 7):
+                placement.setdefault(f"joint{j}", hname)
+        elif role in NODE_NAMES:
+            placement[role] = hname
+        else:
+            raise ConfigError(f"{path}: unknown role {role!r} (roles: {', '.join(NODE_NAMES)}, joints)")
+    missing = [n for n in NODE_NAMES if n not in placement]
+    if missing:
+        raise ConfigError(f"{path}: roles not placed on any host: {', '.join(missing)}")
+    port = data.get("zenoh_port")
+    if port is not None and not (isinstance(port, int) and 0 < port < 65536):
+        raise ConfigError(f"{path}: zenoh_port must be a TCP port number")
+    return Topology(str(data.get("name", Path(path).stem)), hosts, placement, port, str(path))

@@ -1,0 +1,172 @@
+"""Deployment across hosts: three network-namespace hosts on this machine, zenoh over TCP."""
+
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus.config import ConfigError, RuntimeConfig, Scheme, SimConfig
+from deploy.launch import run_distributed
+from deploy.netns import create_hosts, delete_hosts, host_exec
+from deploy.reference import run_scheme
+from deploy.topology import load_topology
+from supervisor.report import read_mcap
+from supervisor.trajectory import load_trajectory
+
+HOSTS = {"arm": "10.77.0.1", "marinco": "10.77.0.2", "console": "10.77.0.3"}
+PREFIX = f"ddt{os.getpid() % 10000}"
+
+TOPOLOGY = """
+name = "three-namespaces"
+[hosts.arm]
+exec = "{arm}"
+address = "10.77.0.1"
+[hosts.marinco]
+exec = "{marinco}"
+address = "10.77.0.2"
+[hosts.console]
+exec = "{console}"
+address = "10.77.0.3"
+[roles]
+plant = "arm"
+dynamics = "marinco"
+supervisor = "console"
+joints = "console"
+"""
+
+
+def can_make_namespaces() -> bool:
+    try:
+        out = subprocess.run(["ip", "netns", "list"], capture_output=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return out.returncode == 0 and os.geteuid() == 0
+
+
+@pytest.fixture
+def three_hosts(tmp_path):
+    if not can_make_namespaces():
+        pytest.skip("needs root and iproute2 to create network namespaces")
+    create_hosts(HOSTS, prefix=PREFIX)
+    try:
+        path = tmp_path / "topology.toml"
+        path.write_text(TOPOLOGY.format(**{h: host_exec(h, PREFIX) for h in HOSTS}))
+        yield path
+    finally:
+        delete_hosts(HOSTS, prefix=PREFIX)
+
+
+def netns_inode(pid: int) -> int:
+    return os.stat(f"/proc/{pid}/ns/net").st_ino
+
+
+@pytest.mark.timeout(300)
+def test_three_namespace_hosts_reproduce_the_reference(three_hosts, tmp_path):
+    topology = load_topology(three_hosts)
+    sim = SimConfig()
+    run_dir, summary = run_distributed(
+        "T1",
+        [Scheme.parse("CT3")],
+        sim,
+        RuntimeConfig(),
+        out_base=tmp_path / "runs",
+        quiet=True,
+        topology=topology,
+    )
+    dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
+    ref = run_scheme(load_trajectory("T1"), Scheme.parse("CT3"), sim)
+    err = np.abs(dist["q"] - ref["q"]).max()
+    assert err <= 1e-9, f"across three hosts the run differs from the reference by {err:.3g} rad"
+    assert summary["deadline_misses"] == 0
+    # each role ran in its host's namespace: the plant's network namespace is arm's, not ours
+    import json
+
+    pids = json.loads((run_dir / "pids.json").read_text())["processes"]
+    assert {p["host"] for p in pids.values()} == set(HOSTS)
+    assert pids["plant"]["exec"][-1] == f"{PREFIX}-arm"
+    log = (run_dir / "logs" / "plant.log").read_text()
+    assert "Traceback" not in log
+
+
+def test_topology_errors_are_one_clear_line(tmp_path):
+    bad = tmp_path / "t.toml"
+    bad.write_text('[hosts.a]\naddress = "10.0.0.1"\n[roles]\nplant = "b"\n')
+    with pytest.raises(ConfigError, match="unknown host 'b'"):
+        load_topology(bad)
+    bad.write_text('[hosts.a]\n[roles]\nplant = "a"\n')
+    with pytest.raises(ConfigError, match="not placed.*supervisor"):
+        load_topology(bad)
+    good = tmp_path / "g.toml"
+    good.write_text(
+        '[hosts.a]\nexec = ""\n[roles]\nplant = "a"\ndynamics = "a"\nsupervisor = "a"\njoints = "a"\n'
+    )
+    topo = load_topology(good)
+    assert topo.host_of("joint4").name == "a" and topo.host_of("joint4").exec_prefix == ()
+    assert Path(topo.source) == good
+
+
+def ddarm_processes_with(marker: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "ddarm"], capture_output=True, text=True, timeout=10)
+    return [line for line in out.stdout.splitlines() if marker in line and "pgrep" not in line]
+
+
+@pytest.mark.timeout(300)
+def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_path):
+    """The launcher of `deploy up` dies (SIGKILL, so it cannot clean up): its nine processes on three
+    hosts live on; `deploy down` stops them all, and a second `down` finds nothing to do."""
+    import signal
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "runs"
+    cli = [sys.executable, "-m", "deploy.cli", "deploy"]
+    up = subprocess.Popen(
+        [*cli, "up", "--topology", str(three_hosts), "--out", str(out), "--json"],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while len(ddarm_processes_with(str(out))) < 9 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(ddarm_processes_with(str(out))) == 9, "the nine processes did not start"
+        up.send_signal(signal.SIGKILL)
+        up.wait(timeout=10)
+        time.sleep(0.5)
+        assert len(ddarm_processes_with(str(out))) == 9, "the roles should outlive a killed launcher"
+        status = subprocess.run(
+            [*cli, "status", "--topology", str(three_hosts), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert status.stdout.count("running") == 9, status.stdout
+        down = subprocess.run(
+            [*cli, "down", "--topology", str(three_hosts), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert down.returncode == 0 and down.stdout.count("stopped") == 9, down.stdout + down.stderr
+        time.sleep(0.3)
+        assert not ddarm_processes_with(str(out))
+        again = subprocess.run(
+            [*cli, "down", "--topology", str(three_hosts), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert again.returncode == 0 and "stopped" not in again.stdout
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        for line in ddarm_processes_with(str(out)):  # never leave a process behind, even on failure
+            subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
