@@ -103,6 +103,9 @@ class TransportConfig:
     low_latency: zenoh ``transport/unicast/lowlatency: true`` with ``qos/enabled: false`` (which
         that mode requires; priorities are then not carried).
     hub: inproc backend only: transports with the same hub name in one process see each other.
+    tls_dir, tls_identity: mutual TLS with the certificates in tls_dir (deploy/certs.sh), as
+      identity (its CN: plant, dynamics, supervisor, joint); endpoints must then be tls/...
+    access_control: apply bus.security's policy to what this peer receives (needs TLS).
     config_file: a zenoh JSON5 configuration to start from; the fields above are written over it
         (connect and listen only when non-empty).
     """
@@ -118,6 +121,9 @@ class TransportConfig:
     low_latency: bool = False
     hub: str = "default"
     config_file: str | None = None
+    tls_dir: str | None = None
+    tls_identity: str = ""
+    access_control: bool = False
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -418,6 +424,19 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         help="zenoh transport/unicast/lowlatency (disables QoS; every process must agree)",
     )
     group.add_argument(
+        "--tls-dir", dest="tls_dir", default=None, help="mutual TLS: folder of deploy/certs.sh"
+    )
+    group.add_argument(
+        "--tls-identity", dest="tls_identity", default=None, help="this peer's certificate name"
+    )
+    group.add_argument(
+        "--access-control",
+        dest="access_control",
+        action="store_true",
+        default=None,
+        help="accept puts only from the roles bus/security.py allows (needs --tls-dir)",
+    )
+    group.add_argument(
         "--reliable",
         dest="drop_when_congested",
         action="store_false",
@@ -442,7 +461,15 @@ def transport_config_from_args(
         changes["listen"] = tuple(args.listen)
     if getattr(args, "zenoh_config", None) is not None:
         changes["config_file"] = args.zenoh_config
-    for name in ("express", "realtime_priority", "low_latency", "drop_when_congested"):
+    for name in (
+        "express",
+        "realtime_priority",
+        "low_latency",
+        "drop_when_congested",
+        "tls_dir",
+        "tls_identity",
+        "access_control",
+    ):
         value = getattr(args, name, None)
         if value is not None:
             changes[name] = value

@@ -104,6 +104,17 @@ def build_zenoh_config(config: TransportConfig) -> zenoh.Config:
         settings["transport/unicast/lowlatency"] = True
         settings["transport/unicast/qos/enabled"] = False
         settings["scouting/gossip/autoconnect_strategy"] = LOW_LATENCY_GOSSIP_STRATEGY
+    if config.tls_dir:
+        from bus.security import access_control, tls_settings
+
+        try:
+            settings["transport/link/tls"] = tls_settings(config.tls_dir, config.tls_identity)
+        except FileNotFoundError as err:
+            raise TransportUnavailable(str(err)) from None
+        if config.access_control:
+            settings["access_control"] = access_control()
+    elif config.access_control:
+        raise ValueError("access_control needs mutual TLS (tls_dir): identities come from certificates")
     for key, value in settings.items():
         try:
             zconf.insert_json5(key, json.dumps(value))

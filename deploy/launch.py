@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.security import identity_of
 from bus.transport import TransportConfig
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
@@ -144,7 +145,8 @@ def run_distributed(
     config_path = run_dir / "config.json"
     config_path.write_text(json.dumps({"sim": sim.to_dict(), "runtime": runtime.to_dict()}, indent=2))
     sup_host = topology.host_of("supervisor")
-    hub = f"tcp/{sup_host.address}:{topology.zenoh_port or free_port()}"
+    proto = "tls" if transport.tls_dir else "tcp"
+    hub = f"{proto}/{sup_host.address}:{topology.zenoh_port or free_port()}"
     common = []
     if not transport.express:
         common.append("--no-express")
@@ -157,7 +159,16 @@ def run_distributed(
     scheme_arg = ",".join(s.name for s in schemes)
     started = time.monotonic()
     with ProcessGroup() as group:
-        sup = role_argv("supervisor", config_path, run_dir, ["--listen", hub, *common])
+
+        def security(name: str) -> list[str]:
+            if not transport.tls_dir:
+                return []
+            args = ["--tls-dir", str(Path(transport.tls_dir).resolve()), "--tls-identity", identity_of(name)]
+            return [*args, "--access-control"] if transport.access_control else args
+
+        sup = role_argv(
+            "supervisor", config_path, run_dir, ["--listen", hub, *common, *security("supervisor")]
+        )
         sup += [
             "--trajectory",
             str(Path(trajectory).resolve()) if Path(trajectory).exists() else trajectory,
@@ -195,7 +206,7 @@ def run_distributed(
         record()
         for name in ROLE_NAMES[1:]:
             host = topology.host_of(name)
-            bus = ["--connect", hub, "--listen", f"tcp/{host.address}:0", *common]
+            bus = ["--connect", hub, "--listen", f"{proto}/{host.address}:0", *common, *security(name)]
             group.start(
                 name,
                 [*host.exec_prefix, *role_argv(name, config_path, run_dir, bus)],
