@@ -196,6 +196,11 @@ class Node:
         target = body.get("nodes")
         if target is not None and self.name not in target:
             return
+        if command == "clock":  # a clock probe, not a transition: answer with our clock at once
+            self.publish_status(
+                clock_seq=body.get("seq"), clock_t0=body.get("t0"), clock_node=time.monotonic_ns()
+            )
+            return
         nxt = TRANSITIONS.get((self.state, command))
         if nxt is None:
             self.publish_status(ack=command, refused=f"{command} not allowed in state {self.state.value}")

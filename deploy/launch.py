@@ -143,7 +143,11 @@ def run_distributed(
     run_dir = new_run_dir(out_base, f"run-{runtime.clock}-{Path(trajectory).stem}-{names}").resolve()
     (run_dir / "logs").mkdir()
     config_path = run_dir / "config.json"
-    config_path.write_text(json.dumps({"sim": sim.to_dict(), "runtime": runtime.to_dict()}, indent=2))
+    config_path.write_text(
+        json.dumps(
+            {"sim": sim.to_dict(), "runtime": runtime.to_dict(), "placement": topology.placement}, indent=2
+        )
+    )
     sup_host = topology.host_of("supervisor")
     proto = "tls" if transport.tls_dir else "tcp"
     hub = f"{proto}/{sup_host.address}:{topology.zenoh_port or free_port()}"

@@ -28,6 +28,11 @@ def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
     return SimConfig.from_dict(data.get("sim", {})), RuntimeConfig.from_dict(data.get("runtime", {}))
 
 
+def load_placement(path: str | Path) -> dict[str, str]:
+    """node → host name, as the launcher wrote it into config.json (empty: all on one host)."""
+    return dict(json.loads(Path(path).read_text()).get("placement", {}))
+
+
 def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
     """Apply CPU affinity, SCHED_FIFO and timer slack to this process; say what took effect."""
     import ctypes
@@ -86,7 +91,13 @@ def main(
     with open_transport(transport_config) as transport:
         if role == "supervisor":
             return run_supervisor(
-                transport, sim, runtime, Path(run_dir), trajectory or "T1", schemes or "CT3"
+                transport,
+                sim,
+                runtime,
+                Path(run_dir),
+                trajectory or "T1",
+                schemes or "CT3",
+                load_placement(config_path),
             )
         node: Any
         if role == "plant":
@@ -118,6 +129,7 @@ def run_supervisor(
     run_dir: Path,
     trajectory_spec: str,
     scheme_list: str,
+    placement: dict[str, str] | None = None,
 ) -> int:
     """Orchestrate every scheme, assemble and score the runs, write the run directory."""
     from supervisor.evaluation import tracking_accuracy
@@ -141,9 +153,17 @@ def run_supervisor(
     all_hops: dict[str, list[Any]] = {}
     try:
         node.wait_ready()
+        # Clock offsets correct the hop latencies only between nodes on different hosts: on one
+        # host CLOCK_MONOTONIC is shared, and an estimate (± half a round trip) would add noise.
+        here = (placement or {}).get("supervisor")
+        offsets = {
+            n: off for n, (off, _) in node.clock_offsets.items() if (placement or {}).get(n, here) != here
+        }
         for i, scheme in enumerate(schemes):
             label = node.run_scheme(trajectory, scheme, i)
-            run, stats, hops = assemble(run_dir / "telemetry" / label, scheme, trajectory, sim, runtime)
+            run, stats, hops = assemble(
+                run_dir / "telemetry" / label, scheme, trajectory, sim, runtime, offsets
+            )
             runs.append(run)
             entries.append({**tracking_accuracy(run), **stats})
             histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}
@@ -167,6 +187,14 @@ def run_supervisor(
 
     merged = {h: percentiles_us(np.concatenate(v)) for h, v in all_hops.items()}
     summary = distributed_summary(trajectory.name, entries, runtime, type(transport).__name__, merged)
+    summary["time_base"] = {
+        "clock": "CLOCK_MONOTONIC of the supervisor's host; other hosts' offsets by round trip "
+        "(smallest of 8), applied only between nodes on different hosts",
+        "offsets_us": {
+            n: {"offset": round(o / 1e3, 1), "rtt": round(r / 1e3, 1), "applied": n in offsets}
+            for n, (o, r) in sorted(node.clock_offsets.items())
+        },
+    }
     write_json(run_dir / "summary.json", summary)
     write_json(run_dir / "latency_histograms.json", histograms)
     write_json(

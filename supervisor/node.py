@@ -56,6 +56,9 @@ class SupervisorNode(RoleNode):
         self.last_seen: dict[str, float] = {}
         self.acks: dict[str, tuple[str, Any]] = {}
         self.progress = progress
+        self.clock_offsets: dict[str, tuple[int, int]] = {}
+        self._clock_replies: dict[str, tuple[int, int]] = {}
+        self._clock_seq: int | None = None
 
     # -- bus plumbing --------------------------------------------------------------------------
 
@@ -97,6 +100,8 @@ class SupervisorNode(RoleNode):
             self.last_seen[node] = time.monotonic()
             if "ack" in body:
                 self.acks[node] = (body["ack"], body.get("run"))
+            if body.get("clock_seq") is not None and body["clock_seq"] == getattr(self, "_clock_seq", None):
+                self._clock_replies[node] = (int(body["clock_node"]), time.monotonic_ns())
             if body.get("state") == "error":
                 raise RunFailed(f"{node}: {body.get('error') or 'entered ERROR'}")
 
@@ -117,6 +122,23 @@ class SupervisorNode(RoleNode):
             return all(c is None or c >= n_peers for c in counts)
 
         self.pump(meshed, timeout, "all nodes to come up with direct links to each other")
+        self.measure_clocks()
+
+    def measure_clocks(self, probes: int = 8) -> None:
+        """Estimate each node's CLOCK_MONOTONIC offset from ours by round trips (NTP's way):
+        offset = t_node − (t_sent + t_back)/2, from the probe with the smallest round trip; its
+        error is at most half that round trip. Stored in `clock_offsets` (node → offset_ns, rtt_ns)."""
+        self.clock_offsets = {}
+        for seq in range(probes):
+            t0 = time.monotonic_ns()
+            self._clock_replies = {}
+            self._clock_seq = seq
+            self.send("clock", seq=seq, t0=t0)
+            self.pump(lambda: len(self._clock_replies) == len(NODES), 10.0, "clock probe replies")
+            for node, (t_node, t_back) in self._clock_replies.items():
+                rtt, offset = t_back - t0, t_node - (t0 + t_back) // 2
+                if node not in self.clock_offsets or rtt < self.clock_offsets[node][1]:
+                    self.clock_offsets[node] = (offset, rtt)
 
     def run_scheme(self, trajectory: Trajectory, scheme: Scheme, run_index: int) -> str:
         """One scheme, start to end; returns the telemetry label (its subfolder)."""

@@ -72,21 +72,41 @@ def load_node_files(folder: Path) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def hop_samples(files: dict[str, dict[str, np.ndarray]], uses_dynamics: bool) -> dict[str, np.ndarray]:
-    """Raw latency samples (ns) of each hop of one run."""
+def hop_samples(
+    files: dict[str, dict[str, np.ndarray]], uses_dynamics: bool, offsets_ns: dict[str, int] | None = None
+) -> dict[str, np.ndarray]:
+    """Raw latency samples (ns) of each hop of one run.
+
+    offsets_ns: node → its clock's offset from the supervisor's (measured by round trips) for
+    nodes on other hosts; a hop's latency is then (recv − offset_receiver) − (send − offset_sender).
+    Nodes not in it share the supervisor's clock (offset 0)."""
+    off = offsets_ns or {}
     joints = [files[f"joint{j}"] for j in range(1, 7)]
     plant = files["plant"]
+
+    def corrected(lat: np.ndarray, sender: str | list[str], receiver: str | list[str]) -> np.ndarray:
+        s = np.array([off.get(n, 0) for n in sender]) if isinstance(sender, list) else off.get(sender, 0)
+        r = (
+            np.array([off.get(n, 0) for n in receiver])
+            if isinstance(receiver, list)
+            else off.get(receiver, 0)
+        )
+        return np.where(lat >= 0, lat - r + s, -1) if off else lat
+
+    names = [f"joint{j}" for j in range(1, 7)]
     hops = {
-        "sample": np.stack([jf["sample_latency_ns"] for jf in joints], axis=1),
-        "command": plant["cmd_latency_ns"],
+        "sample": corrected(np.stack([jf["sample_latency_ns"] for jf in joints], axis=1), "plant", names),
+        "command": corrected(plant["cmd_latency_ns"], names, "plant"),
         "sample_to_applied": np.where(
             plant["applied_ns"] >= 0, plant["applied_ns"] - plant["publish_ns"][:, None], -1
         ),
     }
     if uses_dynamics:
         dyn = files["dynamics"]
-        hops["state"] = dyn["state_latency_ns"]
-        hops["torque"] = np.stack([jf["torque_latency_ns"] for jf in joints], axis=1)
+        hops["state"] = corrected(dyn["state_latency_ns"], names, "dynamics")
+        hops["torque"] = corrected(
+            np.stack([jf["torque_latency_ns"] for jf in joints], axis=1), "dynamics", names
+        )
         hops["dynamics_compute"] = np.where(
             dyn["publish_ns"] >= 0, dyn["publish_ns"] - dyn["complete_ns"], -1
         )
@@ -94,7 +114,12 @@ def hop_samples(files: dict[str, dict[str, np.ndarray]], uses_dynamics: bool) ->
 
 
 def assemble(
-    folder: Path, scheme: Scheme, trajectory: Trajectory, sim: SimConfig, runtime: RuntimeConfig
+    folder: Path,
+    scheme: Scheme,
+    trajectory: Trajectory,
+    sim: SimConfig,
+    runtime: RuntimeConfig,
+    offsets_ns: dict[str, int] | None = None,
 ) -> tuple[SchemeRun, dict[str, Any], dict[str, np.ndarray]]:
     """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`."""
     files = load_node_files(folder)
@@ -129,7 +154,7 @@ def assemble(
     else:
         series["tau_inertial"] = stack("tau_ijc")
     run = SchemeRun(scheme.name, trajectory.name, np.arange(n), t, series)
-    hops = hop_samples(files, scheme.uses_dynamics_server)
+    hops = hop_samples(files, scheme.uses_dynamics_server, offsets_ns)
     fallbacks = int(np.nansum(stack("fallback")))
     plant_late = int(np.nansum(plant["late"]))
     budget = 0

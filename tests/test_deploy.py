@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from bus.config import ConfigError, RuntimeConfig, Scheme, SimConfig
+from bus.transport import TransportConfig
 from deploy.launch import run_distributed
 from deploy.netns import create_hosts, delete_hosts, host_exec
 from deploy.reference import run_scheme
@@ -64,8 +65,20 @@ def netns_inode(pid: int) -> int:
 
 @pytest.mark.timeout(300)
 def test_three_namespace_hosts_reproduce_the_reference(three_hosts, tmp_path):
+    """Plant, dynamics server and console (supervisor + joints) on three hosts, zenoh over mutual
+    TLS with access control between them; lockstep CT3 on T1 is the reference's to 1e-9 rad."""
+    certs = tmp_path / "certs"
+    made = subprocess.run(
+        ["bash", "deploy/certs.sh", str(certs), *HOSTS.values()],
+        cwd=Path(__file__).resolve().parent.parent,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert made.returncode == 0, made.stderr
     topology = load_topology(three_hosts)
     sim = SimConfig()
+    transport = TransportConfig(tls_dir=str(certs), access_control=True)
     run_dir, summary = run_distributed(
         "T1",
         [Scheme.parse("CT3")],
@@ -74,12 +87,16 @@ def test_three_namespace_hosts_reproduce_the_reference(three_hosts, tmp_path):
         out_base=tmp_path / "runs",
         quiet=True,
         topology=topology,
+        transport=transport,
     )
     dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     ref = run_scheme(load_trajectory("T1"), Scheme.parse("CT3"), sim)
     err = np.abs(dist["q"] - ref["q"]).max()
     assert err <= 1e-9, f"across three hosts the run differs from the reference by {err:.3g} rad"
     assert summary["deadline_misses"] == 0
+    offsets = summary["time_base"]["offsets_us"]
+    assert offsets["plant"]["applied"] and offsets["dynamics"]["applied"] and not offsets["joint1"]["applied"]
+    assert all(abs(o["offset"]) <= o["rtt"] for o in offsets.values())  # one kernel: offsets ≈ 0
     # each role ran in its host's namespace: the plant's network namespace is arm's, not ours
     import json
 
