@@ -222,6 +222,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_deploy(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from bus.transport import transport_config_from_args
     from deploy.launch import LaunchFailed, recorded_status, run_distributed, stop_recorded
     from deploy.topology import load_topology
 
@@ -258,6 +259,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             quiet=args.json,
             topology=topology,
             state_file=state,
+            transport=transport_config_from_args(args),
         )
     except LaunchFailed as e:
         stop_recorded(state)
@@ -375,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=("up", "down", "status"))
     p.add_argument("--topology", required=True, help="topology TOML: hosts, how to reach them, roles → hosts")
     add_sim_arguments(p)
+    add_bus_arguments(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--out", default="runs", help="base folder of run directories and deploy state")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout")
