@@ -290,36 +290,10 @@ def cmd_role(args: argparse.Namespace) -> int:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of every command that runs the nine processes (ddarm run, ddarm deploy up)."""
     from bus.transport import add_bus_arguments
 
-    parser = argparse.ArgumentParser(
-        prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    p = sub.add_parser(
-        "reference",
-        help="run the paper's experiment in one process (the oracle)",
-        description="Simulate the arm, its joint controllers and the dynamics server in "
-        "one process; print a Table-2-style comparison; write a run directory "
-        "(summary.json, provenance.json, timeseries.mcap, figures/).",
-    )
-    add_sim_arguments(p)
-    p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
-    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
-    p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.set_defaults(func=cmd_reference)
-
-    p = sub.add_parser(
-        "run",
-        help="run the experiment as nine processes over zenoh (the mission)",
-        description="Start the supervisor, the dynamics server, six joint controllers and "
-        "the plant as processes on this machine, run each scheme, gather "
-        "telemetry into a run directory (as `ddarm reference`, plus per-hop "
-        "latency and deadline statistics), and stop everything.",
-    )
-    add_sim_arguments(p)
     p.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),
@@ -365,6 +339,39 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from bus.transport import add_bus_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser(
+        "reference",
+        help="run the paper's experiment in one process (the oracle)",
+        description="Simulate the arm, its joint controllers and the dynamics server in "
+        "one process; print a Table-2-style comparison; write a run directory "
+        "(summary.json, provenance.json, timeseries.mcap, figures/).",
+    )
+    add_sim_arguments(p)
+    p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
+    p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=cmd_reference)
+
+    p = sub.add_parser(
+        "run",
+        help="run the experiment as nine processes over zenoh (the mission)",
+        description="Start the supervisor, the dynamics server, six joint controllers and "
+        "the plant as processes on this machine, run each scheme, gather "
+        "telemetry into a run directory (as `ddarm reference`, plus per-hop "
+        "latency and deadline statistics), and stop everything.",
+    )
+    add_sim_arguments(p)
+    add_distributed_arguments(p)
     p.set_defaults(func=cmd_run, scheme="CT3,RCT3,IJC3")
 
     p = sub.add_parser(
@@ -377,10 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("action", choices=("up", "down", "status"))
     p.add_argument("--topology", required=True, help="topology TOML: hosts, how to reach them, roles → hosts")
     add_sim_arguments(p)
-    add_bus_arguments(p)
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--out", default="runs", help="base folder of run directories and deploy state")
-    p.add_argument("--json", action="store_true", help="print summary.json to stdout")
+    add_distributed_arguments(p)
     p.set_defaults(func=cmd_deploy, scheme="CT3")
 
     p = sub.add_parser(
