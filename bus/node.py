@@ -42,6 +42,10 @@ class State(StrEnum):
     ERROR = "error"
 
 
+#: The nodes of a run, by name: the supervisor (listed first: it is started first, as the hub
+#: peer), the plant, the dynamics server and the six joint boards.
+NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+
 #: (state, command) -> next state. "shutdown" is allowed from every state.
 TRANSITIONS: dict[tuple[State, str], State] = {
     (State.UNCONFIGURED, "configure"): State.INACTIVE,

@@ -20,12 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.node import NODE_NAMES
 from bus.security import identity_of
 from bus.transport import TransportConfig
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
-
-ROLE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
 
 
 class LaunchFailed(RuntimeError):
@@ -208,7 +207,7 @@ def run_distributed(
             None if not quiet else run_dir / "logs" / "supervisor.log",
         )
         record()
-        for name in ROLE_NAMES[1:]:
+        for name in NODE_NAMES[1:]:
             host = topology.host_of(name)
             bus = ["--connect", hub, "--listen", f"{proto}/{host.address}:0", *common, *security(name)]
             group.start(

@@ -36,8 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.config import ConfigError
-
-NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+from bus.node import NODE_NAMES
 
 
 @dataclass(frozen=True)

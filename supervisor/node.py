@@ -22,11 +22,11 @@ from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
-from bus.node import RoleNode
+from bus.node import NODE_NAMES, RoleNode
 from bus.transport import ProtocolError, Transport
 from supervisor.trajectory import Trajectory
 
-NODES = ("plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 
 
 class RunFailed(RuntimeError):
