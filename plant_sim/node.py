@@ -156,11 +156,7 @@ class PlantNode(RoleNode):
         self.newest_cmd_tick[j] = kc
         self.counters["commands"] += 1
         rec = self.rec
-        tau = (
-            float(min(max(msg.tau, -self.plant.tau_max[j]), self.plant.tau_max[j]))
-            if math.isfinite(msg.tau)
-            else 0.0
-        )
+        tau = self.plant.clamp_one(j, msg.tau)
         rec["tau"][kc, j] = tau
         rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
         rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0

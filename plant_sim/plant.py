@@ -104,6 +104,11 @@ class Plant:
         tau = np.where(np.isfinite(tau_cmd), tau_cmd, 0.0)
         return np.clip(tau, -self.tau_max, self.tau_max)
 
+    def clamp_one(self, joint: int, tau: float) -> float:
+        """One amplifier's limit: clip(τ, −tau_max[j], tau_max[j]); non-finite → 0 N·m."""
+        lim = float(self.tau_max[joint])
+        return min(max(tau, -lim), lim) if math.isfinite(tau) else 0.0
+
     def step(self, tau_cmd: np.ndarray) -> np.ndarray:
         """Apply τ(k) after the compute delay, integrate one period, advance to tick k+1.
 
@@ -126,14 +131,13 @@ class Plant:
         n = self.config.substeps_per_tick
         ctrl = self.data.ctrl
         held = self._tau_held
-        lim = self.tau_max
         pending = [list(e) for e in events]
         for i in range(n):
             for j in range(6):
                 ev = pending[j]
                 while ev and ev[0][0] <= i:
                     tau = ev.pop(0)[1]
-                    held[j] = min(max(tau, -lim[j]), lim[j]) if math.isfinite(tau) else 0.0
+                    held[j] = self.clamp_one(j, tau)
             ctrl[:] = held
             mujoco.mj_step(self.model, self.data)
         self.k += 1
