@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import JointStateMsg, KeySpace, Message, decode_joint_state, encode_torque
+from bus.messages import KeySpace, decode_joint_state, encode_torque
 from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
@@ -95,13 +95,6 @@ class DynamicsNode(RoleNode):
             super().handle(key, payload, recv_ns)
         else:
             self._on_state(*fast, recv_ns)
-
-    def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if isinstance(msg, JointStateMsg):  # (the fast path takes these; kept for completeness)
-            h = msg.header
-            self._on_state(
-                h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u, recv_ns
-            )
 
     def _on_state(
         self,

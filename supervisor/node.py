@@ -23,7 +23,7 @@ from typing import Any
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
 from bus.node import NODE_NAMES, RoleNode
-from bus.transport import ProtocolError, Transport
+from bus.transport import ProtocolError, ProtocolVersionError, Transport
 from supervisor.trajectory import Trajectory
 
 NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
@@ -85,10 +85,11 @@ class SupervisorNode(RoleNode):
                 continue
             try:
                 msg = decode(payload)
-            except ProtocolError as e:
+            except ProtocolVersionError as e:
+                self.counters["wrong_version"] += 1
+                raise RunFailed(f"refusing peer on {key}: {e}") from None
+            except ProtocolError:
                 self.counters["malformed"] += 1
-                if "protocol v" in str(e):
-                    raise RunFailed(f"refusing peer on {key}: {e}") from None
                 continue
             if not isinstance(msg, Json) or msg.header.type != MessageType.STATUS:
                 continue
