@@ -10,10 +10,9 @@ from typing import Any
 from bus.config import Scheme, SimConfig
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics
-from supervisor import report
 from supervisor.evaluation import SchemeRun, tracking_accuracy
 from supervisor.feasibility import saturation_report
-from supervisor.rundir import new_run_dir, provenance, write_json
+from supervisor.rundir import new_run_dir, provenance, write_run_directory
 from supervisor.trajectory import Trajectory
 
 SchemeProgress = Callable[[str, int, int, int, int], None]  # scheme, i, n_schemes, tick, n_ticks
@@ -78,9 +77,5 @@ def run_reference_experiment(
             "estimated_model": dynamics.mismatch_record(),
         },
     )
-    write_json(run_dir / "summary.json", summary)
-    write_json(run_dir / "provenance.json", prov)
-    report.write_mcap(run_dir / "timeseries.mcap", runs, {"provenance": prov})
-    if figures:
-        report.write_figures(run_dir / "figures", runs)
+    write_run_directory(run_dir, summary, prov, runs, {"provenance": prov}, figures=figures)
     return run_dir, summary

@@ -134,7 +134,7 @@ def run_supervisor(
     """Orchestrate every scheme, assemble and score the runs, write the run directory."""
     from supervisor.evaluation import tracking_accuracy
     from supervisor.node import RunFailed, SupervisorNode
-    from supervisor.rundir import provenance, write_json
+    from supervisor.rundir import provenance, write_json, write_run_directory
     from supervisor.telemetry import assemble, histogram
     from supervisor.trajectory import load_trajectory
 
@@ -195,10 +195,10 @@ def run_supervisor(
             for n, (o, r) in sorted(node.clock_offsets.items())
         },
     }
-    write_json(run_dir / "summary.json", summary)
     write_json(run_dir / "latency_histograms.json", histograms)
-    write_json(
-        run_dir / "provenance.json",
+    write_run_directory(
+        run_dir,
+        summary,
         provenance(
             {"sim": sim.to_dict(), "runtime": runtime.to_dict()},
             {
@@ -207,11 +207,9 @@ def run_supervisor(
                 "seeds": {"mismatch_seed": sim.mismatch_seed, "noise_seed": sim.noise_seed},
             },
         ),
+        runs,
+        {"kind": "distributed"},
     )
-    from supervisor import report
-
-    report.write_mcap(run_dir / "timeseries.mcap", runs, {"kind": "distributed"})
-    report.write_figures(run_dir / "figures", runs)
     node.close()
     return 0
 

@@ -75,3 +75,22 @@ def provenance(config: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def write_run_directory(
+    run_dir: Path,
+    summary: dict[str, Any],
+    provenance_record: dict[str, Any],
+    runs: list[Any],
+    mcap_metadata: dict[str, Any],
+    figures: bool = True,
+) -> None:
+    """The files every run directory has: summary.json, provenance.json, timeseries.mcap and
+    (unless figures=False) figures/*.png."""
+    from supervisor import report
+
+    write_json(run_dir / "summary.json", summary)
+    write_json(run_dir / "provenance.json", provenance_record)
+    report.write_mcap(run_dir / "timeseries.mcap", runs, mcap_metadata)
+    if figures:
+        report.write_figures(run_dir / "figures", runs)
