@@ -255,33 +255,37 @@ def run_distributed(
     return run_dir, summary
 
 
+def _recorded(state_file: Path) -> dict[str, dict[str, Any]]:
+    """The processes a launcher recorded (node → pid, host, exec prefix); {} without a file."""
+    if not state_file.exists():
+        return {}
+    return dict(json.loads(state_file.read_text()).get("processes", {}))
+
+
+def _on_host(proc: dict[str, Any], *argv: str) -> bool:
+    """Run a command on the process's host (through its exec prefix); did it succeed?"""
+    return subprocess.run([*proc["exec"], *argv], capture_output=True, timeout=15).returncode == 0
+
+
 def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
     """`ddarm deploy down`: stop every process a (possibly dead) launcher recorded in state_file,
     on its host (through the host's exec prefix), SIGTERM then SIGKILL. Idempotent: a missing file
     or processes already gone are fine. Returns what it did, a line per process."""
-    if not state_file.exists():
-        return []
-    recorded = json.loads(state_file.read_text()).get("processes", {})
     done = []
-
-    def remote(proc: dict[str, Any], *argv: str) -> bool:
-        cmd = [*proc["exec"], *argv]
-        return subprocess.run(cmd, capture_output=True, timeout=15).returncode == 0
-
     alive = {}
-    for name, proc in recorded.items():
+    for name, proc in _recorded(state_file).items():
         # only a process that is still ours (pids are reused): its command line names ddarm
-        if not remote(proc, "grep", "-qa", "ddarm", f"/proc/{proc['pid']}/cmdline"):
+        if not _on_host(proc, "grep", "-qa", "ddarm", f"/proc/{proc['pid']}/cmdline"):
             continue
-        if remote(proc, "kill", "-TERM", str(proc["pid"])):
+        if _on_host(proc, "kill", "-TERM", str(proc["pid"])):
             alive[name] = proc
             done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGTERM")
     end = time.monotonic() + grace
     while alive and time.monotonic() < end:
-        alive = {n: p for n, p in alive.items() if remote(p, "kill", "-0", str(p["pid"]))}
+        alive = {n: p for n, p in alive.items() if _on_host(p, "kill", "-0", str(p["pid"]))}
         time.sleep(0.1)
     for name, proc in alive.items():
-        remote(proc, "kill", "-KILL", str(proc["pid"]))
+        _on_host(proc, "kill", "-KILL", str(proc["pid"]))
         done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGKILL")
     state_file.unlink(missing_ok=True)
     return done
@@ -289,15 +293,7 @@ def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
 
 def recorded_status(state_file: Path) -> list[tuple[str, str, int, bool]]:
     """(node, host, pid, alive) of every process recorded in state_file."""
-    if not state_file.exists():
-        return []
-    out = []
-    for name, proc in json.loads(state_file.read_text()).get("processes", {}).items():
-        ok = (
-            subprocess.run(
-                [*proc["exec"], "kill", "-0", str(proc["pid"])], capture_output=True, timeout=15
-            ).returncode
-            == 0
-        )
-        out.append((name, proc["host"], int(proc["pid"]), ok))
-    return out
+    return [
+        (name, proc["host"], int(proc["pid"]), _on_host(proc, "kill", "-0", str(proc["pid"])))
+        for name, proc in _recorded(state_file).items()
+    ]

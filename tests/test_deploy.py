@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import ddarm_processes_with
 
 from bus.config import ConfigError, RuntimeConfig, Scheme, SimConfig
 from bus.transport import TransportConfig
@@ -124,11 +125,6 @@ def test_topology_errors_are_one_clear_line(tmp_path):
     assert Path(topo.source) == good
 
 
-def ddarm_processes_with(marker: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", "ddarm"], capture_output=True, text=True, timeout=10)
-    return [line for line in out.stdout.splitlines() if marker in line and "pgrep" not in line]
-
-
 @pytest.mark.timeout(300)
 def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_path):
     """The launcher of `deploy up` dies (SIGKILL, so it cannot clean up): its nine processes on three
@@ -140,6 +136,16 @@ def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_p
     root = Path(__file__).resolve().parent.parent
     out = tmp_path / "runs"
     cli = [sys.executable, "-m", "deploy.cli", "deploy"]
+
+    def deploy(action: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [*cli, action, "--topology", str(three_hosts), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
     up = subprocess.Popen(
         [*cli, "up", "--topology", str(three_hosts), "--out", str(out), "--json"],
         cwd=root,
@@ -155,31 +161,13 @@ def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_p
         up.wait(timeout=10)
         time.sleep(0.5)
         assert len(ddarm_processes_with(str(out))) == 9, "the roles should outlive a killed launcher"
-        status = subprocess.run(
-            [*cli, "status", "--topology", str(three_hosts), "--out", str(out)],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        status = deploy("status")
         assert status.stdout.count("running") == 9, status.stdout
-        down = subprocess.run(
-            [*cli, "down", "--topology", str(three_hosts), "--out", str(out)],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        down = deploy("down")
         assert down.returncode == 0 and down.stdout.count("stopped") == 9, down.stdout + down.stderr
         time.sleep(0.3)
         assert not ddarm_processes_with(str(out))
-        again = subprocess.run(
-            [*cli, "down", "--topology", str(three_hosts), "--out", str(out)],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        again = deploy("down")
         assert again.returncode == 0 and "stopped" not in again.stdout
     finally:
         if up.poll() is None:

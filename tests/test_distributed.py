@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+from processes import ddarm_processes_with
 
 from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
 from deploy.launch import LaunchFailed, run_distributed
@@ -15,11 +16,6 @@ from supervisor.trajectory import load_trajectory
 
 T1 = load_trajectory("T1")
 SIM = SimConfig()
-
-
-def ddarm_processes_with(marker: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", "ddarm"], capture_output=True, text=True, timeout=10)
-    return [line for line in out.stdout.splitlines() if marker in line and "pgrep" not in line]
 
 
 def reference(scheme: str, sim: SimConfig = SIM):
