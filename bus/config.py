@@ -191,6 +191,11 @@ class RuntimeConfig:
       (counted apart: deadlines run from the sample actually published).
     sim_latency: simulated latency added on a hop in lockstep, s, by hop name (sample, state,
       torque, command). Used to show that a tick of extra delay changes the result.
+    links: what each link rides, by name: "fieldbus" (supervisor, dynamics server, joints) and
+      "wiring" (joints ↔ plant), each "zenoh" or a CAN link such as "can:socketcan:vcan0",
+      "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.can_transport). CAN frames
+      carry no time, so a CAN link refuses sim_latency; classic CAN wiring carries no
+      tachometer and CAN carries 16 bit/rev encoders only (check_links).
     knobs: operating-system real-time knobs (RealtimeKnobs).
     """
 
@@ -201,6 +206,7 @@ class RuntimeConfig:
     lockstep_timeout: float = 10.0
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
+    links: dict[str, str] = field(default_factory=lambda: {"fieldbus": "zenoh", "wiring": "zenoh"})
     knobs: RealtimeKnobs = field(default_factory=lambda: RealtimeKnobs())
 
     def __post_init__(self) -> None:
@@ -214,9 +220,39 @@ class RuntimeConfig:
                 raise ConfigError(f"sim_latency.{name} must be a finite latency ≥ 0 s")
         if self.sim_latency and any(self.sim_latency.values()) and self.clock == "realtime":
             raise ConfigError("sim_latency applies to the lockstep clock only")
+        unknown_links = set(self.links) - {"fieldbus", "wiring"}
+        if unknown_links:
+            raise ConfigError(f"links: unknown links {sorted(unknown_links)}; links are fieldbus, wiring")
+        object.__setattr__(self, "links", {"fieldbus": "zenoh", "wiring": "zenoh", **self.links})
+        for name, spec in self.links.items():
+            if spec == "zenoh":
+                continue
+            parts = spec.split(":")
+            if len(parts) not in (3, 4) or parts[0] not in ("can", "canfd"):
+                raise ConfigError(
+                    f"links.{name} = {spec!r}: expected zenoh or can|canfd:INTERFACE:CHANNEL[:PORT]"
+                )
+            if any(self.sim_latency.values()):
+                raise ConfigError(
+                    f"links.{name} rides CAN, whose frames carry no time: sim_latency needs zenoh links"
+                )
         for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0")
+
+    def check_links(self, sim: SimConfig) -> None:
+        """ConfigError if the sim config needs what a CAN link cannot carry."""
+        wiring = self.links.get("wiring", "zenoh")
+        if self.links.get("fieldbus", "zenoh") == "zenoh" and wiring == "zenoh":
+            return
+        if wiring != "zenoh" and sim.encoder_bits != 16:
+            raise ConfigError(
+                f"CAN wiring carries 16 bit/rev encoder counts; encoder_bits is {sim.encoder_bits}"
+            )
+        if wiring.startswith("can:") and sim.velocity_sensor:
+            raise ConfigError(
+                "classic CAN wiring carries no tachometer reading: use canfd or velocity_sensor=false"
+            )
 
     def latency(self, hop: str) -> float:
         return float(self.sim_latency.get(hop, 0.0))

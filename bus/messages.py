@@ -134,6 +134,16 @@ class Json:
 Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json
 
 
+LATENCY_NOT_MEASURED = -2
+"""A hop latency recorded for a message that arrived without a send time (CAN frames carry
+none: send_ns = 0). Telemetry counts the message and leaves it out of the latency figures."""
+
+
+def hop_latency_ns(recv_ns: int, send_ns: int) -> int:
+    """recv_ns − send_ns, or LATENCY_NOT_MEASURED when the message had no send time."""
+    return recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+
+
 def _header(t: MessageType, joint: int, k: int, sample_time: float, sim_time: float, send_ns: int) -> bytes:
     return HEADER.pack(PROTOCOL_VERSION, t, joint, k, sample_time, sim_time, send_ns)
 

@@ -225,7 +225,15 @@ class Node:
 
     def activity_meta(self) -> dict[str, float]:
         """CPU seconds used and wall seconds elapsed since the last activate (for telemetry)."""
-        return {"cpu_s": time.process_time() - self._cpu0, "active_wall_s": time.monotonic() - self._wall0}
+        meta: dict[str, float] = {
+            "cpu_s": time.process_time() - self._cpu0,
+            "active_wall_s": time.monotonic() - self._wall0,
+        }
+        can_stats = getattr(self.transport, "can_stats", None)
+        if can_stats is not None:  # a LinkRouter with CAN links: their frame counters
+            for link, stats in can_stats().items():
+                meta.update({f"can_{link}_{k}": v for k, v in stats.items() if isinstance(v, int)})
+        return meta
 
     def end_of_activity(self) -> None:
         """Called by roles at deactivate: re-enable the garbage collector if it was held off."""

@@ -45,7 +45,7 @@ class Segment:
 class SegmentTable:
     """The segments of one joint, in time order, evaluated at any trajectory time.
 
-    Segments must be contiguous (each starts where the previous ends, to 1e-9 s).
+    Segments must be contiguous (each starts where the previous ends, to 1 µs).
     `evaluate(t)` returns (q_d, v_d, a_d); it allocates nothing and is safe in the loop.
     """
 
@@ -54,7 +54,7 @@ class SegmentTable:
             raise ValueError("a joint needs at least one segment")
         self.segments = sorted(segments, key=lambda s: s.t_start)
         for prev, nxt in zip(self.segments, self.segments[1:], strict=False):
-            if abs(prev.t_end - nxt.t_start) > 1e-9:
+            if abs(prev.t_end - nxt.t_start) > 1e-6:  # 1 µs: float32 segment times on CAN
                 raise ValueError(
                     f"joint {prev.joint + 1}: segment at t={nxt.t_start} s does not start where "
                     f"the previous ends (t={prev.t_end} s)"

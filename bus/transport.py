@@ -75,8 +75,7 @@ class ProtocolVersionError(ProtocolError):
 BACKENDS: dict[str, tuple[str, str]] = {
     "zenoh": ("bus.zenoh_transport", "ZenohTransport"),
     "inproc": ("bus.inproc", "InProcTransport"),
-    # Room for CAN backends (python-can: "udp_multicast", "socketcan", "virtual"), registered the
-    # same way and mapping keys to arbitration ids. Not implemented yet.
+    "can": ("bus.can_transport", "CanTransport"),  # one CAN link (can_link); see bus.can_transport
 }
 """Backend name -> (module, class), imported lazily by `open_transport`."""
 
@@ -106,6 +105,8 @@ class TransportConfig:
     tls_dir, tls_identity: mutual TLS with the certificates in tls_dir (deploy/certs.sh), as
       identity (its CN: plant, dynamics, supervisor, joint); endpoints must then be tls/...
     access_control: apply bus.security's policy to what this peer receives (needs TLS).
+    can_link, can_period: can backend only: the link spec (bus.can_transport.CanLink) and the
+      tick period T, s (frames carry the tick; sample time is k·T).
     config_file: a zenoh JSON5 configuration to start from; the fields above are written over it
         (connect and listen only when non-empty).
     """
@@ -124,6 +125,8 @@ class TransportConfig:
     tls_dir: str | None = None
     tls_identity: str = ""
     access_control: bool = False
+    can_link: str = ""
+    can_period: float = 0.002
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

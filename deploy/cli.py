@@ -165,6 +165,12 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
     if getattr(args, "timer_slack_ns", None) is not None:
         knobs["timer_slack_ns"] = args.timer_slack_ns
     data["knobs"] = knobs
+    links = dict(data.get("links", {}))
+    for name in ("fieldbus", "wiring"):
+        if getattr(args, name, None):
+            links[name] = getattr(args, name)
+    if links:
+        data["links"] = links
     for name in ("torque_wait", "apply_deadline", "dynamics_budget"):
         value = getattr(args, name, None)
         if value is not None:
@@ -336,6 +342,16 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="prctl(PR_SET_TIMERSLACK) for every process (kernel default 50000)",
     )
+    links = p.add_argument_group(
+        "links",
+        "what the fieldbus (supervisor, dynamics server, joints) and the wiring (joints <-> plant) "
+        "ride: zenoh (default) or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], INTERFACE one of "
+        "socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; for kernels without "
+        "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
+        "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
+    )
+    links.add_argument("--fieldbus", metavar="LINK", help="e.g. can:socketcan:vcan0 (default zenoh)")
+    links.add_argument("--wiring", metavar="LINK", help="e.g. can:udp_multicast:239.74.163.2:43114")
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")

@@ -161,7 +161,8 @@ def run_distributed(
         common.append("--reliable")  # lockstep stalls on a lost message: never drop one
     scheme_arg = ",".join(s.name for s in schemes)
     started = time.monotonic()
-    with ProcessGroup() as group:
+    runtime.check_links(sim)
+    with ProcessGroup() as group, CanMonitor(runtime.links, run_dir / "can") as monitor:
 
         def security(name: str) -> list[str]:
             if not transport.tls_dir:
@@ -249,10 +250,66 @@ def run_distributed(
     if state_file is not None:
         state_file.unlink(missing_ok=True)
     summary = json.loads((run_dir / "summary.json").read_text())
+    if monitor.logs:
+        summary["can_bus_load"] = can_bus_load(monitor.logs, sim, summary, schemes)
     summary["run_dir"] = str(run_dir)
     summary["wall_time_s"] = round(time.monotonic() - started, 2)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return run_dir, summary
+
+
+class CanMonitor:
+    """candump of every CAN link for the length of a run: RUN_DIR/can/<link>.log (python-can's
+    CanutilsLogWriter: "(time) link ID#DATA", the format cantools' decoder reads)."""
+
+    def __init__(self, links: dict[str, str], folder: Path):
+        self.links = {name: spec for name, spec in links.items() if spec != "zenoh"}
+        self.folder = folder
+        self.logs: dict[str, tuple[Path, bool]] = {}
+        self._open: list[tuple[Any, Any, Any]] = []
+
+    def __enter__(self) -> CanMonitor:
+        import can
+
+        from bus.can_transport import CanLink
+
+        for name, spec in self.links.items():
+            link = CanLink.parse(spec)
+            self.folder.mkdir(parents=True, exist_ok=True)
+            path = self.folder / f"{name}.log"
+            bus = link.open_bus()
+            writer = can.CanutilsLogWriter(str(path), channel=name)
+            self._open.append((bus, can.Notifier(bus, [writer], timeout=0.05), writer))
+            self.logs[name] = (path, link.fd)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for bus, notifier, writer in self._open:
+            notifier.stop()
+            writer.stop()
+            bus.shutdown()
+        self._open.clear()
+
+
+def can_bus_load(
+    logs: dict[str, tuple[Path, bool]], sim: SimConfig, summary: dict[str, Any], schemes: list[Scheme]
+) -> dict[str, Any]:
+    """Per CAN link: the DBC's worst-case budget per scheme and the load measured from its log."""
+    from bus.can_frames import FrameCodec
+    from bus.can_load import budget, measured
+
+    out: dict[str, Any] = {}
+    for name, (path, fd) in logs.items():
+        codec = FrameCodec(fd, sim.period)
+        out[name] = {
+            "frames": "CAN FD, BRS 1/5 Mbit/s" if fd else "classic CAN, 1 Mbit/s",
+            "budget_per_tick": {
+                s.name: budget(codec, name, s.uses_dynamics_server, sim.period) for s in schemes
+            },
+            "measured": measured(path, codec, sim.period, int(summary.get("ticks", 0))),
+            "log": str(path),
+        }
+    return out
 
 
 def _recorded(state_file: Path) -> dict[str, dict[str, Any]]:

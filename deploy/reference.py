@@ -17,7 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from bus.can_frames import Quantizer
 from bus.config import Scheme, SimConfig
+from bus.segments import SegmentTable
 from dynamics_server.model import InverseDynamics
 from joint_controllers.controller import JointController
 from plant_sim.plant import Plant
@@ -33,23 +35,30 @@ def run_scheme(
     config: SimConfig,
     dynamics: InverseDynamics | None = None,
     progress: ProgressFn | None = None,
+    quantizer: Quantizer | None = None,
 ) -> SchemeRun:
     """Simulate `scheme` on `trajectory` in one process and record every tick.
 
     The arm starts at rest at the trajectory's first point and settles there under the scheme's
     own controller for config.settle_time before t = 0. `dynamics` may be shared between schemes
     (it holds no state between ticks); by default it is built from the config's mismatch.
+    quantizer: what CAN links do to the numbers (bus.can_frames.Quantizer, e.g. for_links of a
+    run's links): segments, joint states, torques and commands pass through the DBC's encode →
+    decode where a CAN run sends them, so a lockstep CAN run can be compared to this one.
     """
     q0 = trajectory.q[0]
     plant = Plant(config)
     plant.reset(q0)
     tables = trajectory.tables()
+    if quantizer is not None:
+        tables = [SegmentTable(quantizer.segments(table.segments)) for table in tables]
     joints = [JointController(j, scheme, config, tables[j], float(q0[j])) for j in range(6)]
     if scheme.uses_dynamics_server and dynamics is None:
         dynamics = InverseDynamics(config.mismatch, config.mismatch_seed)
     n = config.tick_count(trajectory.t_end)
     rec = {name: np.zeros((n, 6)) for name in SERIES}
     q_meas, v_hat, u = np.zeros(6), np.zeros(6), np.zeros(6)
+    q_sent, v_sent, u_sent = np.zeros(6), np.zeros(6), np.zeros(6)
     tau_applied = np.zeros(6)
     for k in range(n):
         sample = plant.sample()
@@ -57,11 +66,19 @@ def run_scheme(
             v_sensor = None if sample.v_meas is None else float(sample.v_meas[j])
             st = joint.update(k, float(sample.q_meas[j]), v_sensor)
             q_meas[j], v_hat[j], u[j] = st.q, st.v_hat, st.u
+            if quantizer is not None:
+                q_sent[j], v_sent[j], u_sent[j] = quantizer.state(j, k, st.q, st.v_hat, st.u)
             rec["q_d"][k, j], rec["v_d"][k, j], rec["a_d"][k, j] = st.q_d, st.v_d, st.a_d
             rec["tau_inertial"][k, j] = st.tau_ijc
         if scheme.uses_dynamics_server:
             assert dynamics is not None
-            tau_cmd, inertial, velocity, gravity = dynamics.compute(scheme.torque_law, q_meas, v_hat, u)
+            if quantizer is None:
+                tau_cmd, inertial, velocity, gravity = dynamics.compute(scheme.torque_law, q_meas, v_hat, u)
+            else:
+                tau_cmd, inertial, velocity, gravity = dynamics.compute(
+                    scheme.torque_law, q_sent, v_sent, u_sent
+                )
+                tau_cmd = quantizer.torque(k, tau_cmd)
             rec["tau_inertial"][k] = inertial
             rec["tau_velocity"][k] = velocity
             rec["tau_gravity"][k] = gravity
@@ -69,6 +86,8 @@ def run_scheme(
             tau_cmd = rec["tau_inertial"][k].copy()
         for j, joint in enumerate(joints):
             tau_applied[j], saturated = joint.torque_command(float(tau_cmd[j]))
+            if quantizer is not None:
+                tau_applied[j] = quantizer.command(j, k, float(tau_applied[j]))
             rec["saturated"][k, j] = 1.0 if saturated else 0.0
         rec["q"][k], rec["v"][k] = sample.q, sample.v
         rec["q_meas"][k], rec["v_hat"][k], rec["u"][k] = q_meas, v_hat, u

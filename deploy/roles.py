@@ -19,8 +19,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bus.can_transport import open_bus
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.transport import Transport, TransportConfig, open_transport
+from bus.transport import Transport, TransportConfig
 
 
 def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
@@ -88,7 +89,8 @@ def main(
 
     Node.gc_mode = runtime.knobs.gc_mode
     telemetry = Path(run_dir) / "telemetry"
-    with open_transport(transport_config) as transport:
+    runtime.check_links(sim)
+    with open_bus(transport_config, runtime.links, sim.period) as transport:
         if role == "supervisor":
             return run_supervisor(
                 transport,

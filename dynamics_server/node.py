@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import KeySpace, decode_joint_state, encode_torque
+from bus.messages import KeySpace, decode_joint_state, encode_torque, hop_latency_ns
 from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
@@ -120,7 +120,7 @@ class DynamicsNode(RoleNode):
         slot.have[j] = True
         slot.sim_time = max(slot.sim_time, sim_time)
         slot.sample_time = sample_time
-        self.rec["state_latency_ns"][k, j] = recv_ns - send_ns
+        self.rec["state_latency_ns"][k, j] = hop_latency_ns(recv_ns, send_ns)
         if slot.have.all():
             self._compute(k, slot, recv_ns)
 

@@ -32,6 +32,7 @@ from bus.messages import (
     Torque,
     encode_command,
     encode_joint_state,
+    hop_latency_ns,
 )
 from bus.node import Recorder, RoleNode, State
 from bus.segments import Segment, SegmentTable
@@ -148,7 +149,7 @@ class JointNode(RoleNode):
         rec["q_d"][k], rec["v_d"][k], rec["a_d"][k], rec["u"][k] = st.q_d, st.v_d, st.a_d, st.u
         rec["tau_ijc"][k] = st.tau_ijc
         rec["sample_recv_ns"][k] = recv_ns
-        rec["sample_latency_ns"][k] = recv_ns - msg.header.send_ns
+        rec["sample_latency_ns"][k] = hop_latency_ns(recv_ns, msg.header.send_ns)
         h = msg.header
         if not self.scheme.uses_dynamics_server:
             self._command(k, h.sample_time, h.sim_time, st.tau_ijc, 0)
@@ -171,7 +172,7 @@ class JointNode(RoleNode):
         _, sample_time, _, _ = self.pending
         assert self.rec is not None
         self.rec["torque_recv_ns"][k] = recv_ns
-        self.rec["torque_latency_ns"][k] = recv_ns - msg.header.send_ns
+        self.rec["torque_latency_ns"][k] = hop_latency_ns(recv_ns, msg.header.send_ns)
         deadline_sim = sample_time + self.runtime.torque_wait
         if self.runtime.clock == "lockstep" and msg.header.sim_time > deadline_sim + 1e-12:
             self.rec["late_torque"][k] = 1.0

@@ -31,7 +31,15 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, SimConfig
-from bus.messages import FLAG_FALLBACK, FLAG_SATURATED, Command, KeySpace, Message, encode_sample
+from bus.messages import (
+    FLAG_FALLBACK,
+    FLAG_SATURATED,
+    Command,
+    KeySpace,
+    Message,
+    encode_sample,
+    hop_latency_ns,
+)
 from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from plant_sim.plant import Plant
@@ -161,7 +169,7 @@ class PlantNode(RoleNode):
         rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
         rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0
         rec["cmd_recv_ns"][kc, j] = recv_ns
-        rec["cmd_latency_ns"][kc, j] = recv_ns - msg.header.send_ns
+        rec["cmd_latency_ns"][kc, j] = hop_latency_ns(recv_ns, msg.header.send_ns)
         if self.runtime.clock == "lockstep":
             t_apply = max(msg.header.sim_time, msg.header.sample_time + self.sim.compute_delay)
             substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.messages import LATENCY_NOT_MEASURED
 from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
 
@@ -62,6 +63,17 @@ def histogram(ns: np.ndarray) -> dict[str, list[float]]:
     edges = np.logspace(0, 7, 141)
     counts, _ = np.histogram(np.clip(x, edges[0], edges[-1]), bins=edges)
     return {"edges_us": [round(float(e), 3) for e in edges], "counts": counts.astype(int).tolist()}
+
+
+def can_counters(files: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, int]]:
+    """Per node, its CAN links' frame counters (meta_can_<link>_<counter>; see bus.can_frames),
+    as counted by the end of this scheme's run (cumulative over a process's life)."""
+    out: dict[str, dict[str, int]] = {}
+    for node, f in files.items():
+        counters = {k[len("meta_can_") :]: int(f[k]) for k in f if k.startswith("meta_can_")}
+        if counters:
+            out[node] = counters
+    return out
 
 
 def load_node_files(folder: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -171,7 +183,12 @@ def assemble(
         },
         "deadline_miss_rate": round((fallbacks + plant_late) / (6 * n), 6),
         "overruns": int(np.nansum(plant["overrun"])),
-        "message_counts": {h: int((v >= 0).sum()) for h, v in hops.items() if h != "dynamics_compute"},
+        "message_counts": {
+            h: int(((v >= 0) | (v == LATENCY_NOT_MEASURED)).sum())
+            for h, v in hops.items()
+            if h != "dynamics_compute"
+        },
+        "can": can_counters(files),
         "cpu_s": {name: float(f["meta_cpu_s"]) for name, f in files.items() if "meta_cpu_s" in f},
         "active_wall_s": float(plant["meta_active_wall_s"]) if "meta_active_wall_s" in plant else None,
         "latency_us": {h: percentiles_us(v) for h, v in hops.items()},

@@ -1,0 +1,326 @@
+"""CAN backend (python-can) and the link router that binds each link to its own transport.
+
+A CAN link is written ``can:INTERFACE:CHANNEL[:PORT]`` (classic frames, bus/can/ddarm.dbc) or
+``canfd:INTERFACE:CHANNEL[:PORT]`` (CAN FD, bus/can/ddarm_fd.dbc):
+
+    can:socketcan:vcan0                 SocketCAN: a vcan, or a real can0 (Linux with CONFIG_CAN)
+    can:udp_multicast:239.74.163.2      python-can over UDP multicast, for kernels without
+    can:udp_multicast:239.74.163.2:43114  SocketCAN; PORT (default 43113) keeps links apart
+    can:virtual:NAME                    python-can's in-process bus (unit tests)
+
+Each process opens one python-can bus per CAN link; a receive thread turns frames into ddarm
+messages (bus.can_frames.FrameAssembler) and calls the subscriptions whose key expression
+matches. Every frame a node puts is cut into frames by the DBC (bus.can_frames.FrameCodec).
+Nothing it receives can raise into the node: bad frames (unknown id, wrong length, a payload
+that does not decode, a wild tick, error frames) are dropped and counted (`stats()`); a bus-off
+error frame makes the transport reopen its bus (recovery), counted too.
+
+A run binds its links by name (RuntimeConfig.links): "fieldbus" (supervisor, dynamics server,
+joints: keys ddarm/fieldbus/**), "wiring" (joints ↔ plant: ddarm/wiring/**), each "zenoh" or a
+CAN link. The control plane (CONTROL, STATUS: JSON lifecycle and heartbeats) always stays on
+the zenoh session, like a CANopen device's configuration network: no heartbeat frame loads the
+fieldbus; a node's frames of every tick show it alive there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from bus.can_frames import FrameAssembler, FrameCodec
+from bus.inproc import key_matches
+from bus.transport import (
+    BusError,
+    Callback,
+    Publisher,
+    Subscription,
+    Transport,
+    TransportConfig,
+    TransportUnavailable,
+)
+
+log = logging.getLogger(__name__)
+
+CAN_INTERFACES = ("socketcan", "udp_multicast", "virtual")
+LINKS = ("fieldbus", "wiring")
+DEFAULT_UDP_PORT = 43113
+CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in an error frame's id (linux/can/error.h)
+
+
+@dataclass(frozen=True)
+class CanLink:
+    """A parsed CAN link spec (see the module docstring)."""
+
+    fd: bool
+    interface: str
+    channel: str
+    port: int | None = None
+
+    @classmethod
+    def parse(cls, spec: str) -> CanLink:
+        parts = spec.split(":")
+        if len(parts) not in (3, 4) or parts[0] not in ("can", "canfd"):
+            raise ValueError(
+                f"CAN link {spec!r} is not can|canfd:INTERFACE:CHANNEL[:PORT] "
+                "(e.g. can:socketcan:vcan0, can:udp_multicast:239.74.163.2)"
+            )
+        kind, interface, channel = parts[:3]
+        if interface not in CAN_INTERFACES:
+            raise ValueError(f"CAN link {spec!r}: interface must be one of {', '.join(CAN_INTERFACES)}")
+        if not channel:
+            raise ValueError(f"CAN link {spec!r}: empty channel")
+        port = None
+        if len(parts) == 4:
+            if interface != "udp_multicast" or not parts[3].isdigit() or not 0 < int(parts[3]) < 65536:
+                raise ValueError(f"CAN link {spec!r}: a PORT (1..65535) is for udp_multicast only")
+            port = int(parts[3])
+        return cls(kind == "canfd", interface, channel, port)
+
+    def __str__(self) -> str:
+        tail = f":{self.port}" if self.port is not None else ""
+        return f"{'canfd' if self.fd else 'can'}:{self.interface}:{self.channel}{tail}"
+
+    def open_bus(self) -> Any:
+        """A python-can bus on this link (receives every frame but its own)."""
+        import can
+
+        kwargs: dict[str, Any] = {"interface": self.interface, "channel": self.channel, "fd": self.fd}
+        if self.interface == "udp_multicast":
+            kwargs["port"] = self.port or DEFAULT_UDP_PORT
+        else:
+            kwargs["receive_own_messages"] = False
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError) as e:
+            raise TransportUnavailable(f"CAN link {self}: cannot open: {e}") from e
+
+
+def check_link_spec(spec: str) -> None:
+    """ValueError unless `spec` is "zenoh" or a CAN link."""
+    if spec != "zenoh":
+        CanLink.parse(spec)
+
+
+class CanPublisher(Publisher):
+    def __init__(self, transport: CanTransport, key: str) -> None:
+        super().__init__(key)
+        self.transport = transport
+        self.paced = "/segment/" in key  # trajectory segments: spread over ticks, not a burst
+
+    def put(self, payload: bytes) -> None:
+        if self._closed:
+            raise BusError(f"{self!r} is closed")
+        self.transport.send(payload, paced=self.paced)
+
+
+class CanSubscription(Subscription):
+    def __init__(self, transport: CanTransport, key_expr: str, callback: Callback) -> None:
+        super().__init__(key_expr)
+        self.chunks = tuple(key_expr.split("/"))
+        self.callback = callback
+        self.transport = transport
+
+    def _close(self) -> None:
+        self.transport._remove(self)
+
+
+class CanTransport(Transport):
+    """One CAN link (config.can_link) as a Transport; see the module docstring."""
+
+    def __init__(self, config: TransportConfig) -> None:
+        super().__init__(config)
+        self.link = CanLink.parse(config.can_link)
+        self.codec = FrameCodec(self.link.fd, config.can_period)
+        self.assembler = FrameAssembler(self.codec)
+        self.counters = self.assembler.counters
+        self.frames_sent = 0
+        self.pace_s = config.can_period / 4  # segment frames: at most 4 per period
+        self._subs: list[CanSubscription] = []
+        self._subs_lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._bus = self.link.open_bus()
+        self._stop = threading.Event()
+        self._rx = threading.Thread(target=self._receive, name=f"can-rx {self.link}", daemon=True)
+        self._rx.start()
+
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
+        return CanPublisher(self, key)
+
+    def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
+        sub = CanSubscription(self, key_expr, callback)
+        with self._subs_lock:
+            self._subs.append(sub)
+        return sub
+
+    def _remove(self, sub: CanSubscription) -> None:
+        with self._subs_lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    def send(self, payload: bytes, paced: bool = False) -> None:
+        """Cut one ddarm message into its DBC frames and send them (a failed send is counted)."""
+        import can
+
+        frames = self.codec.frames(payload)
+        self.counters.clipped = self.codec.clipped
+        with self._send_lock:
+            for frame in frames:
+                msg = can.Message(
+                    arbitration_id=frame.frame_id,
+                    data=frame.data,
+                    is_extended_id=False,
+                    is_fd=frame.fd,
+                    bitrate_switch=frame.fd,
+                )
+                try:
+                    self._bus.send(msg)
+                    self.frames_sent += 1
+                except (can.CanError, OSError) as e:
+                    self.counters.send_errors += 1
+                    log.warning("CAN link %s: send failed: %s", self.link, e)
+                if paced:
+                    time.sleep(self.pace_s)
+
+    def _receive(self) -> None:
+        import can
+
+        while not self._stop.is_set():
+            try:
+                msg = self._bus.recv(timeout=0.05)
+            except (can.CanError, OSError, ValueError) as e:
+                self.counters.bad_payload += 1
+                log.debug("CAN link %s: receive error: %s", self.link, e)
+                continue
+            if msg is None:
+                continue
+            if msg.is_error_frame:
+                self.counters.error_frames += 1
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.counters.bus_off += 1
+                    self._recover()
+                continue
+            if msg.is_remote_frame or msg.is_extended_id:
+                self.counters.frames += 1
+                self.counters.unknown_id += 1
+                continue
+            for key, payload in self.assembler.feed(msg.arbitration_id, bytes(msg.data)):
+                self._dispatch(key, payload)
+
+    def _dispatch(self, key: str, payload: bytes) -> None:
+        chunks = tuple(key.split("/"))
+        with self._subs_lock:
+            subs = [s for s in self._subs if key_matches(s.chunks, chunks)]
+        for sub in subs:
+            try:
+                sub.callback(key, payload)
+            except Exception:
+                log.exception("subscription %r callback failed", sub)
+
+    def _recover(self) -> None:
+        """Bus-off: close and reopen the python-can bus (as a controller's restart does)."""
+        log.warning("CAN link %s: bus-off; reopening the bus", self.link)
+        with self._send_lock:
+            try:
+                self._bus.shutdown()
+            except Exception:
+                log.debug("shutdown after bus-off failed", exc_info=True)
+            for attempt in range(50):
+                if self._stop.is_set():
+                    return
+                try:
+                    self._bus = self.link.open_bus()
+                    return
+                except TransportUnavailable:
+                    time.sleep(0.01 * (attempt + 1))
+        log.error("CAN link %s: could not reopen after bus-off", self.link)
+
+    def stats(self) -> dict[str, Any]:
+        return {"link": str(self.link), "frames_sent": self.frames_sent, **self.counters.as_dict()}
+
+    def _close(self) -> None:
+        self._stop.set()
+        self._rx.join(timeout=1.0)
+        try:
+            self._bus.shutdown()
+        except Exception:
+            log.debug("CAN bus shutdown failed", exc_info=True)
+
+
+class LinkRouter(Transport):
+    """One Transport to the node, several underneath: each key goes to its link's transport.
+
+    ddarm/fieldbus/** → links["fieldbus"], ddarm/wiring/** → links["wiring"], anything else →
+    the control transport (zenoh). A subscription is declared on every transport its key
+    expression can match.
+    """
+
+    def __init__(self, control: Transport, links: dict[str, Transport], prefix: str = "ddarm") -> None:
+        super().__init__(control.config)
+        self.control = control
+        self.links = links
+        self.prefix = prefix
+
+    def _route(self, key_expr: str) -> list[Transport]:
+        chunks = key_expr.split("/")
+        if len(chunks) >= 2 and chunks[0] == self.prefix and chunks[1] in self.links:
+            return [self.links[chunks[1]]]
+        if len(chunks) >= 2 and chunks[0] == self.prefix and chunks[1] in ("*", "**"):
+            return [self.control, *self.links.values()]
+        return [self.control]
+
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
+        return self._route(key)[0].publisher(key, reliable)
+
+    def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
+        subs = [t.subscribe(key_expr, callback) for t in self._route(key_expr)]
+        return subs[0] if len(subs) == 1 else _Subscriptions(key_expr, subs)
+
+    def peer_count(self) -> int | None:
+        return self.control.peer_count()
+
+    def can_stats(self) -> dict[str, Any]:
+        return {name: t.stats() for name, t in self.links.items() if isinstance(t, CanTransport)}
+
+    def _close(self) -> None:
+        for t in self.links.values():
+            t.close()
+        self.control.close()
+
+
+class _Subscriptions(Subscription):
+    def __init__(self, key_expr: str, subs: list[Subscription]) -> None:
+        super().__init__(key_expr)
+        self.subs = subs
+
+    def _close(self) -> None:
+        for s in self.subs:
+            s.close()
+
+
+def open_bus(
+    config: TransportConfig, links: dict[str, str] | None = None, period: float = 0.002
+) -> Transport:
+    """The transport a role uses: `config`'s own backend, with every link in `links` that is not
+    "zenoh" bound to its CAN link instead. Closing it closes them all."""
+    from bus.transport import open_transport
+
+    control = open_transport(config)
+    can_links = {name: spec for name, spec in (links or {}).items() if spec != "zenoh"}
+    if not can_links:
+        return control
+    opened: dict[str, Transport] = {}
+    try:
+        for name, spec in can_links.items():
+            opened[name] = CanTransport(
+                dataclasses.replace(config, backend="can", can_link=spec, can_period=period)
+            )
+    except BaseException:
+        for t in opened.values():
+            t.close()
+        control.close()
+        raise
+    return LinkRouter(control, opened)

@@ -1,0 +1,122 @@
+#!/usr/bin/env bash
+# Run pytest inside a small virtme-ng VM that has real SocketCAN (vcan0, vcan1).
+#
+# Usage: deploy/vcan_vm.sh [PYTEST ARGS...]        (default: -m vcan tests)
+#        deploy/vcan_vm.sh --help
+#
+# Why a VM: this machine's kernel has no CONFIG_CAN, so `ip link add vcan0 type vcan` fails.
+# The VM boots Debian's kernel (linux-image-amd64) over this machine's own filesystem (read
+# only, /tmp as a throwaway overlay), so the guest runs the project's .venv as is. KVM hangs
+# here, so qemu runs in software emulation (--disable-kvm): tests inside must not assert timing.
+#
+# Inside the guest: vcan0 and vcan1 up, loopback up with multicast and 239.0.0.0/8 routed to it
+# (for python-can udp_multicast), DDARM_VCAN=1 exported, then, from the repo root:
+#   .venv/bin/python -m pytest ARGS --junitxml=$VCAN_RESULTS/vcan-junit.xml -p no:cacheprovider
+# The host then reads the JUnit XML and prints
+#   vcan VM: N passed, F failed, E errors, S skipped (in X s)      (X: boot + tests, wall time)
+#
+# Environment:
+#   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back
+#                    (default /tmp/ddarm-vcan)
+#   VCAN_VM_MEMORY   guest memory (default 3G)
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1500)
+#   VCAN_EXPECT      if set: exit 1 unless exactly this many passed and none failed, errored or
+#                    was skipped
+# Exit status: 1 if the JUnit XML is missing (the VM did not run the tests) or VCAN_EXPECT is not
+# met; otherwise the guest's (pytest's) status. 124 from `timeout` means the VM hung.
+# First run installs (idempotently) qemu-system-x86, busybox-static, linux-image-amd64 (apt) and
+# virtme-ng (pip, into .venv). Needs root for apt.
+set -euo pipefail
+if [[ ${1:-} == -h || ${1:-} == --help ]]; then sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0; fi
+
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+VIRTME_NG_VERSION=1.42
+RESULTS=${VCAN_RESULTS:-/tmp/ddarm-vcan}
+MEMORY=${VCAN_VM_MEMORY:-3G}
+TIMEOUT=${VCAN_VM_TIMEOUT:-1500}
+[[ $# -gt 0 ]] || set -- -m vcan tests
+
+# --- 1. Install what is missing -------------------------------------------------------------
+missing=()
+for pkg in qemu-system-x86 busybox-static linux-image-amd64; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q 'install ok installed' || missing+=("$pkg")
+done
+if [[ ${#missing[@]} -gt 0 ]]; then
+    echo "vcan VM: installing ${missing[*]}"
+    apt-get update -q
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${missing[@]}"
+fi
+[[ -x .venv/bin/python ]] || bash deploy/setup.sh
+if [[ $(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("virtme-ng"))' 2>/dev/null) \
+      != "$VIRTME_NG_VERSION" ]]; then
+    .venv/bin/pip install -q "virtme-ng==$VIRTME_NG_VERSION"
+fi
+# vng runs its helper `virtme-run` by name: the venv's bin must be on PATH.
+export PATH="$ROOT/.venv/bin:$PATH"
+KERNEL=$(ls /boot/vmlinuz-* 2>/dev/null | sort -V | tail -n 1)
+[[ -n $KERNEL ]] || { echo "vcan VM: no /boot/vmlinuz-* kernel" >&2; exit 1; }
+
+# --- 2. The guest script, written to the results dir (bash, so args are quoted with %q) ------
+rm -rf "$RESULTS" && mkdir -p "$RESULTS"
+XML="$RESULTS/vcan-junit.xml"
+cat > "$RESULTS/guest.sh" <<EOF
+set -euo pipefail
+modprobe vcan
+for dev in vcan0 vcan1; do ip link add dev \$dev type vcan; ip link set up \$dev; done
+ip link set lo up
+ip link set lo multicast on
+out=\$(ip route add 239.0.0.0/8 dev lo 2>&1) || grep -q 'File exists' <<<"\$out" || { echo "\$out"; exit 1; }
+export DDARM_VCAN=1
+set +e
+.venv/bin/python -m pytest $(printf '%q ' "$@")--junitxml=$(printf '%q' "$XML") -p no:cacheprovider
+rc=\$?
+echo \$rc > $(printf '%q' "$RESULTS/guest-rc")
+exit \$rc
+EOF
+
+# --- 3. Boot, under a timeout; never leave a qemu behind --------------------------------------
+# `timeout` puts itself and its children (vng -> virtme-run -> exec qemu) in a process group of
+# its own (pgid = its pid): on timeout it kills that group; on any exit of ours we kill it too.
+VM_PID=
+cleanup() {
+    [[ -n $VM_PID ]] || return 0
+    if pgrep -g "$VM_PID" >/dev/null; then
+        kill -TERM -- "-$VM_PID" 2>/dev/null || true; sleep 2
+        kill -KILL -- "-$VM_PID" 2>/dev/null || true
+    fi
+}
+trap cleanup EXIT
+trap 'exit 130' INT TERM
+echo "vcan VM: booting $KERNEL (memory $MEMORY, timeout ${TIMEOUT}s): pytest $*"
+start=$SECONDS
+timeout "$TIMEOUT" vng -r "$KERNEL" --disable-kvm --memory "$MEMORY" --cpus 2 \
+    --rwdir "$RESULTS" --cwd "$ROOT" --exec "bash $(printf '%q' "$RESULTS/guest.sh")" </dev/null &
+VM_PID=$!
+rc=0; wait "$VM_PID" || rc=$?
+elapsed=$((SECONDS - start))
+cleanup; VM_PID=
+
+# --- 4. Summary from the JUnit XML -------------------------------------------------------------
+if [[ ! -s $XML ]]; then
+    why="vng exited $rc"; [[ $rc -eq 124 ]] && why="the VM timed out after ${TIMEOUT}s"
+    echo "vcan VM: no JUnit XML at $XML: the tests did not run ($why, after ${elapsed}s)" >&2
+    exit 1
+fi
+read -r passed failed errors skipped < <(.venv/bin/python -c '
+import sys, xml.etree.ElementTree as ET
+root = ET.parse(sys.argv[1]).getroot()
+suites = [root] if root.tag == "testsuite" else root.iter("testsuite")
+t = f = e = s = 0
+for x in suites:
+    t += int(x.get("tests", 0)); f += int(x.get("failures", 0))
+    e += int(x.get("errors", 0)); s += int(x.get("skipped", 0))
+print(t - f - e - s, f, e, s)' "$XML")
+echo "vcan VM: $passed passed, $failed failed, $errors errors, $skipped skipped (in $elapsed s)"
+if [[ -n ${VCAN_EXPECT:-} ]]; then
+    if [[ $passed -ne $VCAN_EXPECT || $failed -ne 0 || $errors -ne 0 || $skipped -ne 0 ]]; then
+        echo "vcan VM: expected $VCAN_EXPECT passed and none failed, errored or skipped" >&2
+        exit 1
+    fi
+fi
+exit "$rc"
