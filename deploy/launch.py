@@ -291,6 +291,13 @@ class CanMonitor:
         self._open.clear()
 
 
+def link_ticks(link: str, summary: dict[str, Any]) -> int:
+    entries = summary.get("schemes", [])
+    if link == "fieldbus":
+        entries = [e for e in entries if Scheme.parse(e["scheme"]).uses_dynamics_server]
+    return sum(int(e["ticks"]) for e in entries)
+
+
 def can_bus_load(
     logs: dict[str, tuple[Path, bool]], sim: SimConfig, summary: dict[str, Any], schemes: list[Scheme]
 ) -> dict[str, Any]:
@@ -306,7 +313,8 @@ def can_bus_load(
             "budget_per_tick": {
                 s.name: budget(codec, name, s.uses_dynamics_server, sim.period) for s in schemes
             },
-            "measured": measured(path, codec, sim.period, int(summary.get("ticks", 0))),
+            # ticks of the schemes that send on this link every tick (IJC leaves the fieldbus idle)
+            "measured": measured(path, codec, sim.period, link_ticks(name, summary)),
             "log": str(path),
         }
     return out

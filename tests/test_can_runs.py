@@ -1,0 +1,179 @@
+"""Lockstep runs with the fieldbus and the wiring on CAN reproduce the quantized reference.
+
+udp_multicast runs here on the host (multicast on loopback: the fixture turns it on as root, or
+skips saying how). SocketCAN vcan tests (marker `vcan`) need vcan0 and vcan1: this kernel has no
+SocketCAN, so `deploy/vcan_vm.sh` runs them inside a small VM (CI does).
+"""
+
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from processes import ddarm_processes_with
+
+from bus.can_frames import DBC_CLASSIC, Quantizer
+from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from deploy.launch import run_distributed
+from deploy.reference import run_scheme
+from dynamics_server.model import InverseDynamics
+from supervisor.report import read_mcap
+from supervisor.trajectory import load_trajectory
+
+T1 = load_trajectory("T1")
+SIM = SimConfig()
+
+
+def loopback_multicast() -> str | None:
+    """Make sure 239.0.0.0/8 multicast is routed on lo; None if ready, else why not."""
+    route = subprocess.run(["ip", "route", "show", "239.0.0.0/8"], capture_output=True, text=True, timeout=10)
+    if "dev lo" in route.stdout:
+        return None
+    if os.geteuid() != 0:
+        return (
+            "udp_multicast on loopback needs (as root): "
+            "ip link set lo multicast on; ip route add 239.0.0.0/8 dev lo"
+        )
+    subprocess.run(["ip", "link", "set", "lo", "multicast", "on"], check=True, timeout=10)
+    subprocess.run(["ip", "route", "add", "239.0.0.0/8", "dev", "lo"], check=True, timeout=10)
+    return None
+
+
+@pytest.fixture(scope="module")
+def udp_links():
+    why = loopback_multicast()
+    if why:
+        pytest.skip(why)
+    port = random.randrange(20000, 40000, 2)  # a fresh pair of ports: no other run's frames
+    return {
+        "fieldbus": f"can:udp_multicast:239.74.163.2:{port}",
+        "wiring": f"can:udp_multicast:239.74.163.2:{port + 1}",
+    }
+
+
+def reference(scheme: str, links: dict[str, str] | None):
+    quantizer = Quantizer.for_links(links, SIM.period) if links else None
+    return run_scheme(
+        T1, Scheme.parse(scheme), SIM, InverseDynamics(SIM.mismatch, SIM.mismatch_seed), quantizer=quantizer
+    )
+
+
+def check_against_reference(run_dir: Path, summary: dict, links: dict[str, str]) -> dict[str, float]:
+    """Every scheme ≡ the quantized reference (≤ 1e-9 rad), every hop 6 messages per tick, no
+    bad frame; returns how far each lands from the unquantized reference (rad)."""
+    runs = read_mcap(run_dir / "timeseries.mcap")
+    distance = {}
+    for entry in summary["schemes"]:
+        name = entry["scheme"]
+        ref = reference(name, links)
+        err = np.abs(runs[name]["q"] - ref["q"]).max()
+        assert err <= 1e-9, f"{name}: the CAN run differs from the quantized reference by {err:.3g} rad"
+        np.testing.assert_allclose(runs[name]["tau"], ref["tau"], atol=1e-9)
+        for hop, count in entry["message_counts"].items():
+            assert count == 6 * entry["ticks"], (
+                f"{name}: hop {hop} carried {count} for {entry['ticks']} ticks"
+            )
+        assert entry["deadline_misses"]["total"] == 0
+        for node, counters in entry["can"].items():
+            bad = {k: v for k, v in counters.items() if v and not k.endswith(("frames", "frames_sent"))}
+            assert not bad, f"{name}: {node} counted bad frames {bad}"
+        distance[name] = float(np.abs(runs[name]["q"] - reference(name, None)["q"]).max())
+    assert not ddarm_processes_with(str(run_dir))
+    return distance
+
+
+@pytest.fixture(scope="module")
+def udp_run(udp_links, tmp_path_factory):
+    schemes = [Scheme.parse(s) for s in ALL_SCHEMES]
+    runtime = RuntimeConfig(clock="lockstep", links=udp_links)
+    return run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path_factory.mktemp("udp"), quiet=True)
+
+
+@pytest.mark.timeout(900)
+def test_udp_multicast_nine_schemes_reproduce_the_quantized_reference(udp_run, udp_links):
+    run_dir, summary = udp_run
+    distance = check_against_reference(run_dir, summary, udp_links)
+    print("\nquantized CAN run vs the unquantized reference, max |Δq| (rad):", distance)
+    assert all(0 < d < 1e-3 for d in distance.values()), distance  # quantization shows, and stays small
+
+
+def test_bus_load_of_the_run_within_budget(udp_run):
+    _, summary = udp_run
+    fieldbus = summary["can_bus_load"]["fieldbus"]
+    assert fieldbus["budget_per_tick"]["CT3"]["load"] == 0.54
+    assert fieldbus["budget_per_tick"]["IJC3"]["frames"] == 0
+    measured = fieldbus["measured"]
+    assert 0.5 <= measured["mean_load"] <= 0.60, measured  # over the CT and RCT runs' ticks
+    assert measured["busiest_tick_us"] <= SIM.period * 1e6 * 0.6
+    assert summary["can_bus_load"]["wiring"]["measured"]["busiest_tick_load"] <= 0.6
+
+
+def decode_with_cantools(log: Path, dbc: Path = DBC_CLASSIC) -> list[str]:
+    text = log.read_text()
+    result = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
+        input=text,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    return result.stdout.splitlines()
+
+
+def test_candump_log_decodes_with_cantools(udp_run):
+    run_dir, _ = udp_run
+    for link, names in (
+        ("fieldbus", ("STATE_1", "TORQUE_A", "SEGMENT_3")),
+        ("wiring", ("ENCODER_B", "COMMAND_6")),
+    ):
+        log = run_dir / "can" / f"{link}.log"
+        lines = decode_with_cantools(log)
+        assert len(lines) == len(log.read_text().splitlines()) > 1000
+        assert all(" :: " in line and "Unknown" not in line for line in lines), [
+            ln for ln in lines if " :: " not in ln
+        ][:3]
+        for name in names:
+            assert any(f":: {name}(" in line for line in lines), name
+
+
+@pytest.mark.timeout(300)
+def test_can_fd_float64_frames_reproduce_the_unquantized_reference(udp_links, tmp_path):
+    fd_links = {name: spec.replace("can:", "canfd:", 1) for name, spec in udp_links.items()}
+    runtime = RuntimeConfig(clock="lockstep", links=fd_links)
+    run_dir, summary = run_distributed(
+        "T1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True
+    )
+    dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
+    err = np.abs(dist["q"] - reference("CT3", None)["q"]).max()
+    assert err <= 1e-9, f"CAN FD carries float64: the run should be the reference, but differs by {err:.3g}"
+    assert summary["can_bus_load"]["fieldbus"]["budget_per_tick"]["CT3"]["frames"] == 7
+
+
+# ------------------------------------------------------------------------------ SocketCAN vcan
+
+
+def vcan_missing() -> str | None:
+    missing = [n for n in ("vcan0", "vcan1") if not Path(f"/sys/class/net/{n}").exists()]
+    if missing:
+        return f"no SocketCAN {', '.join(missing)} on this kernel: run deploy/vcan_vm.sh (a VM with vcan)"
+    return None
+
+
+@pytest.mark.vcan
+@pytest.mark.timeout(1800)
+def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
+    why = vcan_missing()
+    if why:
+        pytest.skip(why)
+    links = {"fieldbus": "can:socketcan:vcan0", "wiring": "can:socketcan:vcan1"}
+    schemes = [Scheme.parse(s) for s in ("CT3", "RCT3", "IJC3")]
+    runtime = RuntimeConfig(clock="lockstep", links=links, lockstep_timeout=60.0)
+    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path, quiet=True)
+    distance = check_against_reference(run_dir, summary, links)
+    print("\nvcan: quantized run vs the unquantized reference, max |Δq| (rad):", distance)
+    lines = decode_with_cantools(run_dir / "can" / "fieldbus.log")
+    assert lines and all(" :: " in line for line in lines)
