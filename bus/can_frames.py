@@ -99,6 +99,12 @@ class FrameCodec:
         self.command = [names[f"COMMAND_{j + 1}"] for j in range(6)]
         self.segment = [names[f"SEGMENT_{j + 1}"] for j in range(6)]
         self.segment_mux = self.segment[0].signals[2].name  # "Field" (classic) or "Part" (FD)
+        self.key_by_id: dict[int, str] = {msg.frame_id: self.keys.sample for msg in self.encoder}
+        self.key_by_id.update({msg.frame_id: self.keys.torque for msg in self.torque})
+        for j in range(6):
+            self.key_by_id[self.state[j].frame_id] = self.keys.joint_state(j)
+            self.key_by_id[self.command[j].frame_id] = self.keys.command(j)
+            self.key_by_id[self.segment[j].frame_id] = self.keys.segment(j)
         self.clipped = 0
 
     # ------------------------------------------------------------------------------- encode

@@ -141,6 +141,7 @@ class CanTransport(Transport):
         self.pace_s = config.can_period / 4  # segment frames: at most 4 per period
         self._subs: list[CanSubscription] = []
         self._subs_lock = threading.Lock()
+        self._ignored: frozenset[int] = frozenset(self.codec.key_by_id)
         self._send_lock = threading.Lock()
         self._bus = self.link.open_bus()
         self._stop = threading.Event()
@@ -154,12 +155,23 @@ class CanTransport(Transport):
         sub = CanSubscription(self, key_expr, callback)
         with self._subs_lock:
             self._subs.append(sub)
+            self._update_ignored()
         return sub
 
     def _remove(self, sub: CanSubscription) -> None:
         with self._subs_lock:
             if sub in self._subs:
                 self._subs.remove(sub)
+            self._update_ignored()
+
+    def _update_ignored(self) -> None:
+        """Ids of the DBC that no subscription here wants: skipped before any decoding (a bus
+        node sees every frame; decoding them all would cost each process the whole bus)."""
+        self._ignored = frozenset(
+            frame_id
+            for frame_id, key in self.codec.key_by_id.items()
+            if not any(key_matches(s.chunks, tuple(key.split("/"))) for s in self._subs)
+        )
 
     def send(self, payload: bytes, paced: bool = False) -> None:
         """Cut one ddarm message into its DBC frames and send them (a failed send is counted)."""
@@ -195,7 +207,7 @@ class CanTransport(Transport):
                 self.counters.bad_payload += 1
                 log.debug("CAN link %s: receive error: %s", self.link, e)
                 continue
-            if msg is None:
+            if msg is None or msg.arbitration_id in self._ignored and not msg.is_error_frame:
                 continue
             if msg.is_error_frame:
                 self.counters.error_frames += 1

@@ -140,6 +140,7 @@ def virtual_link():
         arrived.set()
 
     transport.subscribe(KEYS.command_all, on_sample)
+    transport.subscribe("ddarm/fieldbus/segment/*", on_sample)  # (frames nobody wants are skipped)
     yield transport, raw, got, arrived
     raw.shutdown()
     transport.close()
