@@ -74,6 +74,49 @@ def budget(codec: FrameCodec, link: str, uses_dynamics: bool, period: float) -> 
     }
 
 
+def budget_table(periods: tuple[float, ...] = (0.002, 0.001)) -> str:
+    """Markdown table of the per-tick budget of every link, frame format and period, from the DBCs."""
+    rows = [
+        "| link | frames | schemes | frames/tick | bits/tick | bus time/tick (µs) | "
+        + " | ".join(f"load at T = {p * 1e3:g} ms" for p in periods)
+        + " |",
+        "| --- | --- | --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in periods) + " |",
+    ]
+    for fd in (False, True):
+        codec = FrameCodec(fd)
+        kind = "CAN FD (BRS 1/5 Mbit/s)" if fd else "classic (1 Mbit/s)"
+        for link, uses_dyn, schemes in (
+            ("fieldbus", True, "CT, RCT"),
+            ("fieldbus", False, "IJC"),
+            ("wiring", True, "all"),
+        ):
+            b = [budget(codec, link, uses_dyn, p) for p in periods]
+            loads = " | ".join(f"{x['load'] * 100:.0f} %" for x in b)
+            rows.append(
+                f"| {link} | {kind} | {schemes} | {b[0]['frames']} | {b[0]['bits']} | "
+                f"{b[0]['bus_time_us']:g} | {loads} |"
+            )
+    return "\n".join(rows)
+
+
+def format_run_load(can_bus_load: dict[str, Any], period: float) -> str:
+    """The bus-load lines `ddarm run` prints for a run with CAN links."""
+    lines = [
+        f"CAN bus load at T = {period * 1e3:g} ms (worst-case bit stuffing; measured from the candump log)"
+    ]
+    for link, info in can_bus_load.items():
+        m = info["measured"]
+        per_scheme = ", ".join(
+            f"{s} {b['frames']} frames {b['load'] * 100:.0f} %" for s, b in info["budget_per_tick"].items()
+        )
+        lines.append(
+            f"  {link} ({info['frames']}): budget per tick {per_scheme}; measured mean "
+            f"{m['mean_load'] * 100:.1f} %, busiest tick {m['busiest_tick_us']:g} µs "
+            f"({m['busiest_tick_load'] * 100:.0f} %), {m['frames']} frames; log {info['log']}"
+        )
+    return "\n".join(lines)
+
+
 _LOG_LINE = re.compile(
     r"^\((?P<ts>[\d.]+)\)\s+\S+\s+(?P<id>[0-9A-Fa-f]+)#(?P<fd>#[0-9A-Fa-f])?(?P<data>[0-9A-Fa-f]*)"
 )

@@ -227,11 +227,12 @@ class RuntimeConfig:
         for name, spec in self.links.items():
             if spec == "zenoh":
                 continue
-            parts = spec.split(":")
-            if len(parts) not in (3, 4) or parts[0] not in ("can", "canfd"):
-                raise ConfigError(
-                    f"links.{name} = {spec!r}: expected zenoh or can|canfd:INTERFACE:CHANNEL[:PORT]"
-                )
+            from bus.can_transport import CanLink
+
+            try:
+                CanLink.parse(spec)
+            except ValueError as e:
+                raise ConfigError(f"links.{name}: {e} (or zenoh)") from None
             if any(self.sim_latency.values()):
                 raise ConfigError(
                     f"links.{name} rides CAN, whose frames carry no time: sim_latency needs zenoh links"

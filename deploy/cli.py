@@ -221,6 +221,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         lat = e["latency_us"]
         hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
         print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
+    if "can_bus_load" in summary:
+        from bus.can_load import format_run_load
+
+        print("\n" + format_run_load(summary["can_bus_load"], config.period))
     print(f"\nrun directory: {run_dir}")
     return 0
 
@@ -278,6 +282,18 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
+    return 0
+
+
+def cmd_bus_load(args: argparse.Namespace) -> int:
+    from bus.can_load import budget_table
+
+    try:
+        periods = tuple(parse_duration(p) for p in args.periods.split(","))
+    except argparse.ArgumentTypeError as e:
+        print(f"ddarm bus-load: {e}", file=sys.stderr)
+        return 2
+    print(budget_table(periods))
     return 0
 
 
@@ -402,6 +418,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_sim_arguments(p)
     add_distributed_arguments(p)
     p.set_defaults(func=cmd_deploy, scheme="CT3")
+
+    p = sub.add_parser(
+        "bus-load",
+        help="print the CAN bus-load budget per tick, from the DBC files",
+        description="Frames, bits (worst-case bit stuffing) and bus time per tick on each link, "
+        "classic CAN at 1 Mbit/s and CAN FD with bit-rate switching (1/5 Mbit/s), and the load "
+        "at each period. A run with CAN links also measures it (summary.json: can_bus_load).",
+    )
+    p.add_argument("--periods", default="2ms,1ms", help="comma-separated periods (default 2ms,1ms)")
+    p.set_defaults(func=cmd_bus_load)
 
     p = sub.add_parser(
         "role",

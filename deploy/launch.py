@@ -22,7 +22,7 @@ from typing import Any
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
 from bus.security import identity_of
-from bus.transport import TransportConfig
+from bus.transport import TransportConfig, TransportUnavailable
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
 
@@ -162,7 +162,12 @@ def run_distributed(
     scheme_arg = ",".join(s.name for s in schemes)
     started = time.monotonic()
     runtime.check_links(sim)
-    with ProcessGroup() as group, CanMonitor(runtime.links, run_dir / "can") as monitor:
+    monitor = CanMonitor(runtime.links, run_dir / "can")
+    try:
+        monitor.__enter__()
+    except TransportUnavailable as e:
+        raise LaunchFailed(str(e)) from None
+    with ProcessGroup() as group, monitor:
 
         def security(name: str) -> list[str]:
             if not transport.tls_dir:
