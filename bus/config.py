@@ -75,6 +75,43 @@ class KalmanConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The plant's own safety hardware (plant_sim): holding brakes, amplifier watchdogs, safe stop.
+
+    brake_torque: each axis's holding-brake capacity, N·m (twice its motor's limit: a brake must
+      hold joint 3 against gravity with the motor off).
+    brake_bandwidth: an engaged brake locks its axis at the angle where it engaged, modelled as a
+      stiff spring-damper clipped at brake_torque: τ_b = clip(−J ω_b² (q − q_lock) − 2 J ω_b v,
+      ±brake_torque), J = Table 1's inertia, ω_b in rad/s.
+    watchdog_ticks: an amplifier that gets no command for its axis for this many ticks (M) zeroes
+      the motor torque and engages that axis's brake (a dead joint board must not leave its
+      motor driving). 0 disables.
+    stop_bandwidth: during a safe stop the plant applies damping τ = −J ω_s v (clamped to the
+      motor limit) to every axis not yet braked, ω_s in rad/s.
+    rest_velocity: an axis whose |v| falls below this during a safe stop is braked, rad/s.
+    stop_timeout: an axis still moving this long after a safe stop began is braked anyway, s.
+    """
+
+    brake_torque: tuple[float, ...] = (400.0, 100.0, 40.0, 2.0, 2.0, 0.2)
+    brake_bandwidth: float = 250.0
+    watchdog_ticks: int = 10
+    stop_bandwidth: float = 20.0
+    rest_velocity: float = 0.02
+    stop_timeout: float = 2.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "brake_torque", tuple(float(x) for x in self.brake_torque))
+        if len(self.brake_torque) != 6 or not all(math.isfinite(x) and x > 0 for x in self.brake_torque):
+            raise ConfigError("safety.brake_torque must be six finite torques > 0 N·m")
+        for name in ("brake_bandwidth", "stop_bandwidth", "rest_velocity", "stop_timeout"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"safety.{name} must be finite and > 0")
+        if self.watchdog_ticks < 0:
+            raise ConfigError("safety.watchdog_ticks must be ≥ 0")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """Everything that fixes a run's result, besides the trajectory and the scheme.
 
@@ -93,6 +130,9 @@ class SimConfig:
       dynamics server's estimated model (uniform in ±mismatch); 0 = the exact model.
     mismatch_seed: seed of those errors.
     noise_seed: seed of the sensor noise streams (one stream per source and joint).
+    stuck_encoders: a sensor fault: joint number ("1".."6") → the run time (s from the first
+      sample, k·T) from which that joint's encoder reading freezes at its last value.
+    safety: brakes, amplifier watchdogs and the safe stop (SafetyConfig).
     """
 
     period: float = 0.002
@@ -107,7 +147,9 @@ class SimConfig:
     mismatch: float = 0.10
     mismatch_seed: int = 0
     noise_seed: int = 0
+    stuck_encoders: dict[str, float] = field(default_factory=dict)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         substeps = self.period / self.physics_substep
@@ -120,6 +162,9 @@ class SimConfig:
             raise ConfigError("compute_delay must be a multiple of physics_substep in [0, period)")
         if not (0 <= self.mismatch < 1) or not math.isfinite(self.mismatch):
             raise ConfigError("mismatch must be in [0, 1)")
+        for joint, t in self.stuck_encoders.items():
+            if joint not in ("1", "2", "3", "4", "5", "6") or not (math.isfinite(t) and t >= 0):
+                raise ConfigError(f"stuck_encoders: {joint!r} → {t!r}: expected a joint 1..6 → a time ≥ 0 s")
         if self.encoder_bits < 0 or self.settle_time < 0 or self.tail_time < 0:
             raise ConfigError("encoder_bits, settle_time and tail_time must be ≥ 0")
 
@@ -155,8 +200,9 @@ class SimConfig:
         if unknown:
             raise ConfigError(f"unknown configuration keys: {', '.join(sorted(unknown))}")
         kalman = data.pop("kalman", {})
+        safety = data.pop("safety", {})
         try:
-            return cls(kalman=KalmanConfig(**kalman), **data)
+            return cls(kalman=KalmanConfig(**kalman), safety=SafetyConfig(**safety), **data)
         except TypeError as e:
             raise ConfigError(f"bad configuration: {e}") from None
 

@@ -25,6 +25,7 @@ in-process reference bit for bit.
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
+| LOST | the lost message's key | fault layer → its receiver (lockstep) | lost type u8 (bus.faults) |
 
 {j} in keys is the 1-based joint number, as people count joints. The plant and the dynamics
 server read the six joints' keys with one wildcard subscription each (one callback thread).
@@ -62,6 +63,7 @@ class MessageType(IntEnum):
     SEGMENT = 5
     CONTROL = 6
     STATUS = 7
+    LOST = 8
 
 
 PAYLOADS = {
@@ -70,6 +72,7 @@ PAYLOADS = {
     MessageType.TORQUE: struct.Struct("<6dq"),
     MessageType.COMMAND: struct.Struct("<dB"),
     MessageType.SEGMENT: struct.Struct("<HHdd6d"),
+    MessageType.LOST: struct.Struct("<B"),
 }
 
 
@@ -131,7 +134,17 @@ class Json:
     body: dict[str, Any]
 
 
-Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json
+@dataclass(frozen=True)
+class Lost:
+    """In lockstep, the fault layer's stand-in for a message it dropped (bus.faults): delivered on
+    the lost message's key with its type, joint and tick, at the simulated time its receiver's
+    timeout would notice the loss. A realtime receiver never gets one (a loss is just silence)."""
+
+    header: Header
+    lost_type: MessageType
+
+
+Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json | Lost
 
 
 LATENCY_NOT_MEASURED = -2
@@ -216,6 +229,12 @@ def encode_segment(seg: Segment, index: int, count: int, send_ns: int) -> bytes:
     )
 
 
+def encode_lost(lost: Header, sim_time: float, send_ns: int) -> bytes:
+    return _header(MessageType.LOST, lost.joint, lost.k, lost.sample_time, sim_time, send_ns) + PAYLOADS[
+        MessageType.LOST
+    ].pack(lost.type)
+
+
 def encode_json(t: MessageType, body: dict[str, Any], send_ns: int, k: int = 0) -> bytes:
     if t not in (MessageType.CONTROL, MessageType.STATUS):
         raise ValueError(f"{t.name} is not a JSON message")
@@ -251,9 +270,16 @@ def decode(payload: bytes) -> Message:
     layout = PAYLOADS[mtype]
     if len(body) != layout.size:
         raise ProtocolError(f"{mtype.name}: payload of {len(body)} bytes, expected {layout.size}")
-    if joint >= 6 and not (mtype in (MessageType.TORQUE, MessageType.SAMPLE) and joint == ALL_JOINTS):
+    if joint >= 6 and not (
+        mtype in (MessageType.TORQUE, MessageType.SAMPLE, MessageType.LOST) and joint == ALL_JOINTS
+    ):
         raise ProtocolError(f"{mtype.name}: joint index {joint} out of range")
     v = layout.unpack(body)
+    if mtype == MessageType.LOST:
+        try:
+            return Lost(head, MessageType(v[0]))
+        except ValueError:
+            raise ProtocolError(f"LOST: unknown lost type {v[0]}") from None
     if mtype == MessageType.SAMPLE:
         return Sample(head, tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]))
     if mtype == MessageType.JOINT_STATE:

@@ -205,6 +205,12 @@ class Node:
                 clock_seq=body.get("seq"), clock_t0=body.get("t0"), clock_node=time.monotonic_ns()
             )
             return
+        if command in self.commands:  # an action of this role (e.g. the plant's safe_stop), no transition
+            try:
+                self.on_command(command, body)
+            except Exception as e:
+                self.fail(f"{command} failed: {type(e).__name__}: {e}", detail=traceback.format_exc())
+            return
         nxt = TRANSITIONS.get((self.state, command))
         if nxt is None:
             self.publish_status(ack=command, refused=f"{command} not allowed in state {self.state.value}")
@@ -266,6 +272,12 @@ class Node:
     def status_extra(self) -> dict[str, Any]:
         """Extra fields for STATUS (e.g. progress)."""
         return {}
+
+    commands: tuple[str, ...] = ()
+    """CONTROL commands this role handles itself in any state (not lifecycle transitions)."""
+
+    def on_command(self, command: str, body: dict[str, Any]) -> None:
+        """Handle one of `commands` (runs under the node's lock, like every handler)."""
 
     def on_configure(self, body: dict[str, Any]) -> None:
         pass
