@@ -242,6 +242,20 @@ class RuntimeConfig:
       "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.can_transport). CAN frames
       carry no time, so a CAN link refuses sim_latency; classic CAN wiring carries no
       tachometer and CAN carries 16 bit/rev encoders only (check_links).
+    faults: injected link faults, by link name → bus.faults.LinkFaults fields (delay, jitter,
+      jitter_dist, drop, burst, dup, reorder, corrupt), applied where messages are received.
+    fault_seed: seed of every fault decision (one stream per link, key, tick and receiver).
+    dynamics_slow: compute time added to every tick in the dynamics server, s (a slow Marinco;
+      lockstep: added to τ(k)'s simulated time).
+    process_faults: process faults the supervisor injects at a run time (s, k·T) of each scheme's
+      run: {"action": "kill" | "stop", "node": "joint3", "at": 1.0, "for": 0.5 (stop only,
+      then SIGCONT), "scheme": "CT3" (optional: that scheme only)}; processes on its host only.
+    max_consecutive_misses: a joint that misses its torque deadline this many ticks in a row (N)
+      asks the supervisor for a safe stop; misses while its own host stalled do not count.
+    tracking_error_limit: |q_d − q| beyond this at any joint → safe stop, rad.
+    heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
+      which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
+      40 ms in realtime, 2 s in lockstep, whose hosts may be slow: see `watchdog_timeout`).
     knobs: operating-system real-time knobs (RealtimeKnobs).
     """
 
@@ -253,6 +267,14 @@ class RuntimeConfig:
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
     links: dict[str, str] = field(default_factory=lambda: {"fieldbus": "zenoh", "wiring": "zenoh"})
+    faults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    fault_seed: int = 0
+    dynamics_slow: float = 0.0
+    process_faults: list[dict[str, Any]] = field(default_factory=list)
+    max_consecutive_misses: int = 20
+    tracking_error_limit: float = 0.5
+    heartbeat_period: float = 0.01
+    heartbeat_timeout: float | None = None
     knobs: RealtimeKnobs = field(default_factory=lambda: RealtimeKnobs())
 
     def __post_init__(self) -> None:
@@ -283,9 +305,38 @@ class RuntimeConfig:
                 raise ConfigError(
                     f"links.{name} rides CAN, whose frames carry no time: sim_latency needs zenoh links"
                 )
+        from bus.faults import FaultSpecError, LinkFaults
+
+        for name, fault_fields in self.faults.items():
+            if name not in ("fieldbus", "wiring"):
+                raise ConfigError(f"faults: unknown link {name!r}; links are fieldbus, wiring")
+            try:
+                LinkFaults(**fault_fields)
+            except (FaultSpecError, TypeError) as e:
+                raise ConfigError(f"faults.{name}: {e}") from None
+        for pf in self.process_faults:
+            if pf.get("action") not in ("kill", "stop") or not isinstance(pf.get("node"), str):
+                raise ConfigError(f"process_faults: {pf!r}: needs action kill|stop and a node")
+            if not (isinstance(pf.get("at"), int | float) and pf["at"] >= 0):
+                raise ConfigError(f"process_faults: {pf!r}: needs at ≥ 0 s")
+        if not (math.isfinite(self.dynamics_slow) and self.dynamics_slow >= 0):
+            raise ConfigError("dynamics_slow must be a finite time ≥ 0 s")
+        if self.max_consecutive_misses < 1:
+            raise ConfigError("max_consecutive_misses must be ≥ 1")
+        if not self.watchdog_timeout > self.heartbeat_period > 0:
+            raise ConfigError("heartbeat_timeout must exceed heartbeat_period > 0")
+        if not self.tracking_error_limit > 0:
+            raise ConfigError("tracking_error_limit must be > 0 rad")
         for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0")
+
+    @property
+    def watchdog_timeout(self) -> float:
+        """The heartbeat silence that declares a node lost, s (heartbeat_timeout or its default)."""
+        if self.heartbeat_timeout is not None:
+            return self.heartbeat_timeout
+        return 0.04 if self.clock == "realtime" else 2.0
 
     def check_links(self, sim: SimConfig) -> None:
         """ConfigError if the sim config needs what a CAN link cannot carry."""

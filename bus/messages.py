@@ -334,5 +334,10 @@ class KeySpace:
     def control(self) -> str:
         return f"{self.prefix}/control"
 
+    @property
+    def estop(self) -> str:
+        """Operator e-stop (`ddarm estop`, Ctrl-C): any message here → the supervisor's safe stop."""
+        return f"{self.prefix}/estop"
+
     def status(self, node: str) -> str:
         return f"{self.prefix}/status/{node}"

@@ -235,6 +235,10 @@ class Node:
             "cpu_s": time.process_time() - self._cpu0,
             "active_wall_s": time.monotonic() - self._wall0,
         }
+        fault_stats = getattr(self.transport, "fault_stats", None)
+        if fault_stats is not None:  # a FaultyTransport: what it injected here, per link
+            for link, stats in fault_stats().items():
+                meta.update({f"fault_{link}_{k}": v for k, v in stats.items()})
         can_stats = getattr(self.transport, "can_stats", None)
         if can_stats is not None:  # a LinkRouter with CAN links: their frame counters
             for link, stats in can_stats().items():
@@ -310,6 +314,7 @@ class RoleNode(Node):
         super().__init__(name, transport, keys)
         self.sim, self.runtime = sim, runtime
         self.telemetry_dir = Path(telemetry_dir)
+        self.heartbeat_period = runtime.heartbeat_period
 
 
 class Recorder:

@@ -391,7 +391,12 @@ def open_transport(config: TransportConfig) -> Transport:
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the shared transport flags of every process entry point (see `transport_config_from_args`)."""
     group = parser.add_argument_group("bus")
-    group.add_argument("--transport", choices=sorted(BACKENDS), default=None, help="backend (default: zenoh)")
+    group.add_argument(
+        "--transport",
+        choices=sorted(b for b in BACKENDS if b != "can"),  # CAN binds per link: --fieldbus, --wiring
+        default=None,
+        help="backend (default: zenoh)",
+    )
     group.add_argument(
         "--connect",
         metavar="ENDPOINT",

@@ -86,6 +86,10 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         data["encoder_bits"] = 0
     if args.velocity_sensor:
         data["velocity_sensor"] = True
+    if getattr(args, "fault", None):  # sensor faults belong to the plant's sensors: SimConfig
+        from bus.faults import parse_faults
+
+        data.update(parse_faults(args.fault).sensor)
     return SimConfig.from_dict(data)
 
 
@@ -171,7 +175,22 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
             links[name] = getattr(args, name)
     if links:
         data["links"] = links
-    for name in ("torque_wait", "apply_deadline", "dynamics_budget"):
+    if getattr(args, "fault", None):
+        from bus.faults import parse_faults
+
+        plan = parse_faults(args.fault)
+        data["faults"] = {link: lf.to_dict() for link, lf in plan.links.items()}
+        data["dynamics_slow"] = plan.dynamics_slow
+        data["process_faults"] = plan.process
+    if getattr(args, "fault_seed", None) is not None:
+        data["fault_seed"] = args.fault_seed
+    for name in (
+        "torque_wait",
+        "apply_deadline",
+        "dynamics_budget",
+        "max_consecutive_misses",
+        "tracking_error_limit",
+    ):
         value = getattr(args, name, None)
         if value is not None:
             data[name] = value
@@ -221,12 +240,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         lat = e["latency_us"]
         hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
         print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
+    if summary.get("outcome") == "safe_stop":
+        stop = summary["safe_stop"]
+        print(f"\nSAFE STOP at tick {stop.get('tick')}: {stop['reason']}")
+        plant = stop.get("plant", {})
+        if plant.get("duration_s") is not None:
+            print(f"  the arm was at rest and braked after {plant['duration_s']:.3f} s (simulated)")
+        for e in summary.get("process_exits", []):
+            print(f"  process {e['node']} (pid {e['pid']}) {e['exit']} {e['after_s']:.1f} s after start")
     if "can_bus_load" in summary:
         from bus.can_load import format_run_load
 
         print("\n" + format_run_load(summary["can_bus_load"], config.period))
     print(f"\nrun directory: {run_dir}")
-    return 0
+    return 4 if summary.get("outcome") == "safe_stop" else 0
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
@@ -282,6 +309,24 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
+    return 0
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from deploy.launch import send_estop
+
+    pids = Path(args.run_dir) / "pids.json"
+    if not pids.exists():
+        print(f"ddarm estop: {pids} not found: is {args.run_dir} a running run's directory?", file=sys.stderr)
+        return 2
+    hub = json.loads(pids.read_text()).get("hub")
+    if not hub:
+        print(f"ddarm estop: {pids} names no supervisor endpoint", file=sys.stderr)
+        return 2
+    send_estop(hub, args.reason)
+    print(f"ddarm estop: sent to the supervisor at {hub}")
     return 0
 
 
@@ -366,6 +411,33 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
         "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
     )
+    from bus.faults import FAULT_HELP
+
+    faults = p.add_argument_group(
+        "faults",
+        "inject faults, seeded and recorded in summary.json (repeat --fault; bus/faults.py):\n"
+        "  --fault LINK:KIND=VALUE,...   LINK fieldbus or wiring; KIND:\n"
+        + "\n".join("    " + line for line in FAULT_HELP.splitlines()[3:] if line.strip())
+        + "\n  --fault sensor:encoder_noise=1e-4,velocity_noise=0.05,stuck=3@0.5s"
+        "\n  --fault dynamics:slow=0.3ms      added compute time per tick in the dynamics server"
+        "\n  --fault process:kill=joint3@1s   SIGKILL at run time 1 s (stop=NODE@T[,for=0.5s]: SIGSTOP)",
+    )
+    faults.add_argument("--fault", action="append", default=[], metavar="SPEC", help="a fault, see above")
+    faults.add_argument(
+        "--fault-seed", type=int, default=None, help="seed of the fault decisions (default 0)"
+    )
+    faults.add_argument(
+        "--max-misses",
+        dest="max_consecutive_misses",
+        type=int,
+        help="N deadline misses in a row at a joint → safe stop (default 20)",
+    )
+    faults.add_argument(
+        "--tracking-limit",
+        dest="tracking_error_limit",
+        type=float,
+        help="|q_d − q| beyond this (rad) → safe stop (default 0.5)",
+    )
     links.add_argument("--fieldbus", metavar="LINK", help="e.g. can:socketcan:vcan0 (default zenoh)")
     links.add_argument("--wiring", metavar="LINK", help="e.g. can:udp_multicast:239.74.163.2:43114")
     add_bus_arguments(p)
@@ -396,6 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "run",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         help="run the experiment as nine processes over zenoh (the mission)",
         description="Start the supervisor, the dynamics server, six joint controllers and "
         "the plant as processes on this machine, run each scheme, gather "
@@ -408,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "deploy",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         help="run on several hosts from a topology file (up, down, status)",
         description="up: start the roles on their hosts (deploy/topology.py documents the file), run, "
         "bring the run directory together, stop everything; down: stop whatever a run of this "
@@ -418,6 +492,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_sim_arguments(p)
     add_distributed_arguments(p)
     p.set_defaults(func=cmd_deploy, scheme="CT3")
+
+    p = sub.add_parser(
+        "estop",
+        help="operator e-stop: stop the arm of a running run safely",
+        description="Tell the supervisor of a running `ddarm run` or `ddarm deploy up` to stop the arm "
+        "safely (the plant damps every axis, then engages the holding brakes) and end the run, "
+        "exactly as a lost heartbeat would. The run directory's pids.json says where its supervisor is.",
+    )
+    p.add_argument("--run-dir", required=True, help="the run directory of the running run")
+    p.add_argument("--reason", default="operator e-stop", help="recorded in summary.json")
+    p.set_defaults(func=cmd_estop)
 
     p = sub.add_parser(
         "bus-load",
@@ -447,12 +532,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from bus.faults import FaultSpecError
     from supervisor.trajectory import TrajectoryError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (TrajectoryError, ConfigError) as e:
+    except (TrajectoryError, ConfigError, FaultSpecError) as e:
         print(f"ddarm {args.command}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

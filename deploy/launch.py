@@ -83,6 +83,7 @@ class ProcessGroup:
         for p in self.procs.values():
             if p.poll() is None:
                 try:
+                    p.send_signal(signal.SIGCONT)  # a process a fault stopped (SIGSTOP) must hear SIGTERM
                     p.send_signal(signal.SIGTERM)
                 except ProcessLookupError:
                     pass
@@ -191,6 +192,7 @@ def run_distributed(
             text = json.dumps(
                 {
                     "run_dir": str(run_dir),
+                    "hub": hub,
                     "processes": {
                         n: {
                             "pid": p.pid,
@@ -224,25 +226,52 @@ def run_distributed(
             record()
         killed = False
         finished: list[str] = []
+        exits: list[dict[str, Any]] = []
+        # A process that dies while the arm is active is the supervisor's to handle (its watchdog
+        # stops the arm safely and ends the run): give it that long before failing the run here.
+        grace = runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
+        interrupted = False
         while True:
-            time.sleep(0.02)
+            try:
+                time.sleep(0.02)
+            except KeyboardInterrupt:
+                if interrupted:
+                    raise
+                interrupted = True  # Ctrl-C: the same safe stop as `ddarm estop`, then stop all
+                print("ddarm: Ctrl-C: e-stop (safe stop), then stopping every process", file=sys.stderr)
+                send_estop(hub, "Ctrl-C", transport)
+                grace_end = time.monotonic() + runtime.watchdog_timeout + sim.safety.stop_timeout + 10.0
+                while group.procs["supervisor"].poll() is None and time.monotonic() < grace_end:
+                    time.sleep(0.02)
+                raise
             if kill_after and not killed and time.monotonic() - started >= kill_after[1]:
                 group.procs[kill_after[0]].kill()
                 killed = True
             rc = group.procs["supervisor"].poll()
             if rc is not None:
                 break
-            dead = group.first_dead(ignore=("supervisor", *finished))
+            dead = group.first_dead(ignore=("supervisor", *finished, *(e["node"] for e in exits)))
             if dead is not None and dead[1] == 0:  # a clean exit: it was told to SHUT DOWN
                 finished.append(dead[0])
                 continue
             if dead is not None:
                 name, code = dead
-                raise LaunchFailed(
-                    f"process {name} (pid {group.procs[name].pid}) {describe_exit(code)} "
-                    f"during the run; see {run_dir / 'logs' / (name + '.log')}"
+                exits.append(
+                    {
+                        "node": name,
+                        "pid": group.procs[name].pid,
+                        "exit": describe_exit(code),
+                        "after_s": round(time.monotonic() - started, 3),
+                    }
                 )
-        if rc != 0:
+                print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
+            if exits and time.monotonic() - started - exits[0]["after_s"] > grace:
+                first = exits[0]
+                raise LaunchFailed(
+                    f"process {first['node']} (pid {first['pid']}) {first['exit']} "
+                    f"during the run; see {run_dir / 'logs' / (first['node'] + '.log')}"
+                )
+        if rc not in (0, 4):  # 4: the supervisor stopped the arm safely; the run directory says why
             reason = ""
             log = run_dir / "logs" / "supervisor.log"
             if log.exists():
@@ -255,6 +284,8 @@ def run_distributed(
     if state_file is not None:
         state_file.unlink(missing_ok=True)
     summary = json.loads((run_dir / "summary.json").read_text())
+    if exits:
+        summary["process_exits"] = exits
     if monitor.logs:
         summary["can_bus_load"] = can_bus_load(monitor.logs, sim, summary, schemes)
     summary["run_dir"] = str(run_dir)
@@ -323,6 +354,33 @@ def can_bus_load(
             "log": str(path),
         }
     return out
+
+
+def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) -> None:
+    """Publish an operator e-stop to the run whose supervisor listens on `hub`: the supervisor
+    stops the arm safely (plant damping, then brakes) and ends the run. Best effort."""
+    import dataclasses
+
+    from bus.messages import KeySpace, MessageType, encode_json
+    from bus.transport import open_transport
+
+    base = transport or TransportConfig()
+    config = dataclasses.replace(base, backend="zenoh", connect=(hub,), listen=(), access_control=False)
+    try:
+        with open_transport(config) as bus:
+            pub = bus.publisher(KeySpace().estop, reliable=True)
+            end = time.monotonic() + 2.0
+            while bus.peer_count() == 0 and time.monotonic() < end:
+                time.sleep(0.01)
+            for _ in range(3):  # cheap insurance against a put racing the link's set-up
+                pub.put(
+                    encode_json(
+                        MessageType.CONTROL, {"command": "estop", "reason": reason}, time.monotonic_ns()
+                    )
+                )
+                time.sleep(0.02)
+    except Exception as e:
+        print(f"ddarm: could not send the e-stop to {hub}: {e}", file=sys.stderr)
 
 
 def _recorded(state_file: Path) -> dict[str, dict[str, Any]]:

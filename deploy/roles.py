@@ -90,7 +90,11 @@ def main(
     Node.gc_mode = runtime.knobs.gc_mode
     telemetry = Path(run_dir) / "telemetry"
     runtime.check_links(sim)
-    with open_bus(transport_config, runtime.links, sim.period) as transport:
+    from bus.faults import with_faults
+
+    bus = open_bus(transport_config, runtime.links, sim.period)
+    faulty = with_faults(bus, runtime.faults, runtime.fault_seed, node_name, runtime.clock, sim.period)
+    with faulty as transport:
         if role == "supervisor":
             return run_supervisor(
                 transport,
@@ -135,7 +139,7 @@ def run_supervisor(
 ) -> int:
     """Orchestrate every scheme, assemble and score the runs, write the run directory."""
     from supervisor.evaluation import tracking_accuracy
-    from supervisor.node import RunFailed, SupervisorNode
+    from supervisor.node import RunFailed, SafetyStop, SupervisorNode
     from supervisor.rundir import provenance, write_json, write_run_directory
     from supervisor.telemetry import assemble, histogram
     from supervisor.trajectory import load_trajectory
@@ -151,6 +155,7 @@ def run_supervisor(
             print(f"  {scheme}: tick {tick}/{n}", file=sys.stderr, flush=True)
 
     node = SupervisorNode(transport, sim, runtime, run_dir / "telemetry", progress=progress)
+    stop_record: dict[str, Any] | None = None
     runs, entries, histograms = [], [], {}
     all_hops: dict[str, list[Any]] = {}
     try:
@@ -162,21 +167,38 @@ def run_supervisor(
             n: off for n, (off, _) in node.clock_offsets.items() if (placement or {}).get(n, here) != here
         }
         for i, scheme in enumerate(schemes):
-            label = node.run_scheme(trajectory, scheme, i)
+            try:
+                label = node.run_scheme(trajectory, scheme, i)
+            except SafetyStop:
+                stop_record = node.stop_record
+                assert stop_record is not None
+                label = stop_record["label"]
             run, stats, hops = assemble(
-                run_dir / "telemetry" / label, scheme, trajectory, sim, runtime, offsets
+                run_dir / "telemetry" / label,
+                scheme,
+                trajectory,
+                sim,
+                runtime,
+                offsets,
+                allow_missing=stop_record is not None,
             )
+            stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
+            if stop_record is not None:
+                stats["safe_stop"] = stop_record
             runs.append(run)
             entries.append({**tracking_accuracy(run), **stats})
             histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}
             for h, v in hops.items():
                 all_hops.setdefault(h, []).append(v.ravel())
             print(
-                f"  {scheme.name}: done, {stats['ticks']} ticks, "
+                f"  {scheme.name}: {'SAFE STOP' if stop_record else 'done'}, {stats['ticks']} ticks, "
                 f"{stats['deadline_misses']['total']} deadline misses",
                 file=sys.stderr,
                 flush=True,
             )
+            if stop_record is not None:
+                print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
+                break
     except RunFailed as e:
         print(f"ddarm run failed: {e}", file=sys.stderr, flush=True)
         node.shutdown()
@@ -197,6 +219,12 @@ def run_supervisor(
             for n, (o, r) in sorted(node.clock_offsets.items())
         },
     }
+    summary["outcome"] = "safe_stop" if stop_record is not None else "completed"
+    if stop_record is not None:
+        summary["safe_stop"] = stop_record
+    faults = {n: f for n, f in stats_faults(run_dir / "telemetry").items()}
+    if runtime.faults or runtime.dynamics_slow or faults:
+        summary["faults"] = {"config": runtime.faults, "seed": runtime.fault_seed, "injected": faults}
     write_json(run_dir / "latency_histograms.json", histograms)
     write_run_directory(
         run_dir,
@@ -213,7 +241,22 @@ def run_supervisor(
         {"kind": "distributed"},
     )
     node.close()
-    return 0
+    return 4 if stop_record is not None else 0
+
+
+def stats_faults(telemetry: Path) -> dict[str, dict[str, int]]:
+    """What each node's fault layer injected (meta_fault_<link>_<counter>), summed over the run."""
+    import numpy as np
+
+    out: dict[str, dict[str, int]] = {}
+    for path in sorted(telemetry.glob("*/*.npz")):
+        with np.load(path) as f:
+            for key in f.files:
+                if key.startswith("meta_fault_"):
+                    link, counter = key[len("meta_fault_") :].split("_", 1)
+                    slot = out.setdefault(f"{path.stem}.{link}", {})
+                    slot[counter] = int(f[key])  # cumulative per process: the last run's value
+    return out
 
 
 def distributed_summary(

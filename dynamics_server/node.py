@@ -21,7 +21,15 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import KeySpace, decode_joint_state, encode_torque, hop_latency_ns
+from bus.messages import (
+    KeySpace,
+    Lost,
+    Message,
+    MessageType,
+    decode_joint_state,
+    encode_torque,
+    hop_latency_ns,
+)
 from bus.node import Recorder, RoleNode, State
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
@@ -65,7 +73,8 @@ class DynamicsNode(RoleNode):
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
         self.slots: dict[int, _Slot] = {}
         self.rec: Recorder | None = None
-        self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0)
+        self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0)
+        self.last_input = np.zeros((6, 3))  # (q, v̂, u) of each joint's newest input
 
     def on_configure(self, body: dict[str, Any]) -> None:
         self.run_label = str(body["label"])
@@ -73,8 +82,9 @@ class DynamicsNode(RoleNode):
         self.n_ticks = int(body["n_ticks"])
         self.slots = {}
         self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
-        for c in ("computed", "budget_misses", "incomplete", "stray"):
+        for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs"):
             self.counters[c] = 0
+        self.last_input = np.zeros((6, 3))
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         if self.rec is not None:
@@ -95,6 +105,16 @@ class DynamicsNode(RoleNode):
             super().handle(key, payload, recv_ns)
         else:
             self._on_state(*fast, recv_ns)
+
+    def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
+        """A lost joint state (lockstep fault injection): reuse that joint's newest input (q, v̂,
+        u held from its last tick, counted), so τ(k) still goes out at the simulated time the
+        loss was noticed."""
+        if isinstance(msg, Lost) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
+            self.counters["lost_inputs"] += 1
+            h = msg.header
+            q, v, u = self.last_input[h.joint]
+            self._on_state(h.joint, h.k, h.sample_time, h.sim_time, 0, q, v, u, recv_ns)
 
     def _on_state(
         self,
@@ -117,6 +137,7 @@ class DynamicsNode(RoleNode):
         if slot is None:
             slot = self.slots[k] = _Slot()
         slot.q[j], slot.v[j], slot.u[j] = q, v_hat, u
+        self.last_input[j] = q, v_hat, u
         slot.have[j] = True
         slot.sim_time = max(slot.sim_time, sim_time)
         slot.sample_time = sample_time
@@ -128,8 +149,13 @@ class DynamicsNode(RoleNode):
         assert self.rec is not None
         t0 = time.perf_counter_ns()
         tau, inertial, velocity, gravity = self.model.compute(self.scheme.torque_law, slot.q, slot.v, slot.u)
+        slow = self.runtime.dynamics_slow
+        if slow and self.runtime.clock == "realtime":  # a slow Marinco (fault injection): busy
+            end = t0 + round(slow * 1e9)
+            while time.perf_counter_ns() < end:
+                pass
         id_ns = time.perf_counter_ns() - t0
-        sim_time = slot.sim_time + self.runtime.latency("torque")
+        sim_time = slot.sim_time + self.runtime.latency("torque") + slow
         payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, id_ns)
         compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)

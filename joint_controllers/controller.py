@@ -22,6 +22,7 @@ simulation; it does no I/O and keeps no history.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from bus.arm import N_JOINTS, TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
@@ -117,12 +118,16 @@ class JointController:
     def update(self, k: int, q_meas: float, v_meas: float | None = None) -> JointState:
         """Process sample k with encoder angle q_meas (rad) and optional tachometer v_meas
         (rad/s; used only when config.velocity_sensor). Returns the JointState. Loop-safe.
+        A non-finite q_meas (the sample was lost) runs the filter's prediction alone and
+        controls on its predicted angle q̂ (reported as the state's q).
 
         Call once per tick, in tick order: each call advances the filter by one period.
         """
         t = self.config.tick_time(k)
         q_d, v_d, a_d = self.segments.evaluate(t)
         q_hat, v_hat = self.estimator.update(q_meas, v_meas)
+        if not math.isfinite(q_meas):  # no reading this tick (lost or corrupt): the filter's prediction
+            q_meas = q_hat
         u = commanded_acceleration(self.scheme.accel_law, self.kp, self.kv, q_d, v_d, a_d, q_meas, v_hat)
         state = JointState(
             k=k,

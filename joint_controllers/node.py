@@ -26,7 +26,9 @@ from bus.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     KeySpace,
+    Lost,
     Message,
+    MessageType,
     Sample,
     SegmentMsg,
     Torque,
@@ -86,7 +88,17 @@ class JointNode(RoleNode):
         self.pending: tuple[int, float, float, int] | None = (
             None  # k, sample_time, sample sim_time, deadline_ns
         )
-        self.counters.update(deadline_misses=0, late_torques=0, samples=0, stray=0)
+        self.counters.update(
+            deadline_misses=0,
+            late_torques=0,
+            samples=0,
+            stray=0,
+            lost_samples=0,
+            stall_misses=0,
+            bad_torques=0,
+        )
+        self.consecutive_misses = 0
+        self.fault: dict[str, Any] | None = None
 
     def on_configure(self, body: dict[str, Any]) -> None:
         self.run_label = str(body["label"])
@@ -98,8 +110,10 @@ class JointNode(RoleNode):
         self.controller = None
         self.pending = None
         self.rec = Recorder(self.n_ticks, JOINT_FIELDS)
-        for c in ("deadline_misses", "late_torques", "samples", "stray"):
+        for c in self.counters:
             self.counters[c] = 0
+        self.consecutive_misses = 0
+        self.fault = None
 
     def on_activate(self, body: dict[str, Any]) -> None:
         if len(self.segments) != self.expected_segments:
@@ -115,7 +129,16 @@ class JointNode(RoleNode):
         self.pending = None
 
     def status_extra(self) -> dict[str, Any]:
-        return {"segments": len(self.segments), "expected_segments": self.expected_segments}
+        extra: dict[str, Any] = {"segments": len(self.segments), "expected_segments": self.expected_segments}
+        if self.fault is not None:
+            extra["fault"] = self.fault
+        return extra
+
+    def _raise_fault(self, kind: str, k: int, **detail: Any) -> None:
+        """Ask the supervisor for a safe stop (once per run): a STATUS with "fault" at once."""
+        if self.fault is None:
+            self.fault = {"kind": kind, "joint": self.joint + 1, "tick": k, **detail}
+            self.publish_status(**self.status_extra())
 
     # -- the tick ------------------------------------------------------------------------------
 
@@ -132,6 +155,19 @@ class JointNode(RoleNode):
             self._on_sample(msg, recv_ns)
         elif isinstance(msg, Torque):
             self._on_torque(msg, recv_ns)
+        elif isinstance(msg, Lost):
+            self._on_lost(msg, recv_ns)
+
+    def _on_lost(self, msg: Lost, recv_ns: int) -> None:
+        """Lockstep fault injection: a lost sample is run on the filter's prediction; a lost τ(k)
+        is a deadline miss (the fallback, at the deadline's simulated time)."""
+        h = msg.header
+        if msg.lost_type == MessageType.SAMPLE:
+            self.counters["lost_samples"] += 1
+            nan = (math.nan,) * 6
+            self._on_sample(Sample(h, (0,) * 6, nan, nan), recv_ns)
+        elif msg.lost_type == MessageType.TORQUE and self.pending is not None and self.pending[0] == h.k:
+            self._fallback()
 
     def _on_sample(self, msg: Sample, recv_ns: int) -> None:
         k = msg.header.k
@@ -144,6 +180,8 @@ class JointNode(RoleNode):
         j = self.joint
         v_meas = None if math.isnan(msg.v_meas[j]) else msg.v_meas[j]
         st = self.controller.update(k, msg.q_meas[j], v_meas)
+        if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
+            self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
         rec = self.rec
         rec["q"][k], rec["q_hat"][k], rec["v_hat"][k] = st.q, st.q_hat, st.v_hat
         rec["q_d"][k], rec["v_d"][k], rec["a_d"][k], rec["u"][k] = st.q_d, st.v_d, st.a_d, st.u
@@ -178,15 +216,30 @@ class JointNode(RoleNode):
             self.rec["late_torque"][k] = 1.0
             self._fallback()
             return
+        tau = msg.tau[self.joint]
+        if not math.isfinite(tau):  # a corrupt τ: never to the amplifier; the fallback instead
+            self.counters["bad_torques"] += 1
+            self._fallback()
+            return
         self.pending = None
-        self._command(k, sample_time, msg.header.sim_time, msg.tau[self.joint], 0)
+        self.consecutive_misses = 0
+        self._command(k, sample_time, msg.header.sim_time, tau, 0)
 
-    def _fallback(self) -> None:
-        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted."""
+    def _fallback(self, host_stalled: bool = False) -> None:
+        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. N misses
+        in a row (max_consecutive_misses) ask for a safe stop; a miss because this host itself
+        stalled (host_stalled: the joint woke a period or more past its deadline) is counted
+        apart and does not add to the row."""
         assert self.pending is not None and self.rec is not None
         k, sample_time, sample_sim_time, _ = self.pending
         self.pending = None
         self.counters["deadline_misses"] += 1
+        if host_stalled:
+            self.counters["stall_misses"] += 1
+        else:
+            self.consecutive_misses += 1
+            if self.consecutive_misses >= self.runtime.max_consecutive_misses:
+                self._raise_fault("deadline_misses", k, consecutive=self.consecutive_misses)
         self._command(
             k,
             sample_time,
@@ -224,9 +277,6 @@ class JointNode(RoleNode):
         return 0.05
 
     def on_timeout(self) -> None:
-        if (
-            self.pending is not None
-            and self.runtime.clock == "realtime"
-            and time.monotonic_ns() >= self.pending[3]
-        ):
-            self._fallback()
+        now = time.monotonic_ns()
+        if self.pending is not None and self.runtime.clock == "realtime" and now >= self.pending[3]:
+            self._fallback(host_stalled=now - self.pending[3] > self.sim.period * 1e9)

@@ -12,6 +12,7 @@ plant's true state q, v, and also against the joint's estimate (encoder angle, K
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,10 +71,12 @@ class SchemeRun:
 def tracking_accuracy(run: SchemeRun) -> dict[str, Any]:
     """Max |errors| per joint over the scored samples, and per-joint saturation counts."""
     s = run.scored
-    pos = np.abs(run["q_d"][s] - run["q"][s]).max(axis=0)
-    vel = np.abs(run["v_d"][s] - run["v"][s]).max(axis=0)
-    # The joints' own estimates can be missing in a realtime run (a sample lost or late): skip those.
-    with np.errstate(invalid="ignore"):
+    # The joints' own estimates can be missing in a realtime run (a sample lost or late), and a
+    # run ended by a safe stop has no samples after it: skip those.
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: stopped before scoring began
+        pos = np.nanmax(np.abs(run["q_d"][s] - run["q"][s]), axis=0)
+        vel = np.nanmax(np.abs(run["v_d"][s] - run["v"][s]), axis=0)
         pos_est = np.nanmax(np.abs(run["q_d"][s] - run["q_meas"][s]), axis=0)
         vel_est = np.nanmax(np.abs(run["v_d"][s] - run["v_hat"][s]), axis=0)
     return {

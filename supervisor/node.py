@@ -6,9 +6,30 @@ writes its telemetry), then assemble the run from the telemetry and score it. At
 writes the run directory (the same files as `ddarm reference`, plus latency and deadline
 statistics) and tells every node to SHUT DOWN.
 
-Health: every node's STATUS is its heartbeat. A node in ERROR, a node silent for longer than
-`heartbeat_timeout`, or a step that does not finish in time fails the run with a RunFailed
-naming the node and the reason.
+Health: every node's STATUS is its heartbeat. Before the arm is active, a node in ERROR, a node
+silent for 2 s, or a step that does not finish in time fails the run with a RunFailed naming the
+node and the reason. While the arm is active the watchdog is strict, and every trouble is a
+safe stop (SafetyStop, a RunFailed), driven by this state machine:
+
+    state      event                                                → action, next state
+    WATCHING   a node silent > runtime.watchdog_timeout (40 ms rt)  → safe stop  STOPPING
+    WATCHING   a joint's STATUS "fault": N deadline misses in a row,
+               or tracking error > tracking_error_limit              → safe stop  STOPPING
+    WATCHING   a node in ERROR                                       → safe stop  STOPPING
+    WATCHING   operator e-stop (a message on ddarm/estop; Ctrl-C)    → safe stop  STOPPING
+    WATCHING   the plant reports done                                → deactivate IDLE
+    STOPPING   the plant reports its safe stop complete              → deactivate the live nodes,
+                                                                       end the run  STOPPED
+    STOPPING   no completion within stop_timeout + 5 s, or the plant
+               itself lost                                           → RunFailed
+
+Safe stop = CONTROL safe_stop to the plant, which then ignores the joints, damps every axis and
+engages the holding brakes (plant_sim.node). The watchdog tells its own stall from a peer's
+silence: it checks every few ms; a check that comes more than half the timeout after the
+previous one means this process stalled (the VM pauses), so that round declares nobody lost
+(the queued heartbeats are read first) and the stall is counted and reported. A detection
+reports the silence, the detection latency (silence − heartbeat_period: past the heartbeat that
+did not come) and the watchdog's own longest stall while watching.
 """
 
 from __future__ import annotations
@@ -22,6 +43,8 @@ from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
+
+__all__ = ["NODES", "RunFailed", "SafetyStop", "SupervisorNode"]
 from bus.node import NODE_NAMES, RoleNode
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
 from supervisor.trajectory import Trajectory
@@ -31,6 +54,17 @@ NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 
 class RunFailed(RuntimeError):
     """The distributed run cannot go on; the message names the node and the reason."""
+
+
+class SafetyStop(RunFailed):
+    """Why the arm was stopped safely: kind (heartbeat, fault, error, estop), node, details."""
+
+    def __init__(self, kind: str, node: str, message: str, **detail: Any):
+        super().__init__(message)
+        self.kind, self.node, self.detail = kind, node, detail
+
+    def record(self) -> dict[str, Any]:
+        return {"kind": self.kind, "node": self.node, "reason": str(self), **self.detail}
 
 
 class SupervisorNode(RoleNode):
@@ -52,6 +86,17 @@ class SupervisorNode(RoleNode):
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
         self.listen(f"{self.keys.prefix}/status/*")
+        self.listen(self.keys.estop)
+        self.watching = False  # the arm is active: the strict watchdog, and trouble → safe stop
+        self.stopping = False
+        self.lost: set[str] = set()
+        self.own_stalls = 0
+        self.longest_own_stall = 0.0
+        self.during_stop: list[dict[str, Any]] = []
+        self.pending_process_faults: list[dict[str, Any]] = []
+        self.process_faults_done: list[dict[str, Any]] = []
+        self._resume: list[tuple[float, int, str]] = []  # (when, pid, node) to SIGCONT
+        self.stop_record: dict[str, Any] | None = None
         self.status: dict[str, dict[str, Any]] = {}
         self.last_seen: dict[str, float] = {}
         self.acks: dict[str, tuple[str, Any]] = {}
@@ -68,20 +113,31 @@ class SupervisorNode(RoleNode):
         )
 
     def pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
-        """Handle STATUS messages until `until()` holds; RunFailed on error, silence or timeout."""
+        """Handle STATUS messages until `until()` holds; RunFailed on error, silence or timeout
+        (SafetyStop while watching; see the module docstring)."""
         end = time.monotonic() + timeout
+        silence_limit = self.runtime.watchdog_timeout if self.watching else self.heartbeat_timeout
+        last_check = time.monotonic()
         while not until():
             now = time.monotonic()
             if now > end:
                 missing = [n for n in NODES if n not in self.status]
                 hint = f" (never heard from: {', '.join(missing)})" if missing else ""
                 raise RunFailed(f"timed out after {timeout:g} s waiting for {what}{hint}")
-            for node, seen in self.last_seen.items():
-                if now - seen > self.heartbeat_timeout:
-                    raise RunFailed(f"{node} stopped sending heartbeats ({now - seen:.1f} s of silence)")
+            gap, last_check = now - last_check, now
+            if self.watching and self.pending_process_faults:
+                self._inject_process_faults()
+            if self.watching and gap > silence_limit / 2:
+                self.own_stalls += 1  # we stalled, not (necessarily) the others: read the queue first
+                self.longest_own_stall = max(self.longest_own_stall, gap)
+            elif self.inbox.empty():
+                self._check_silence(now, silence_limit)
             try:
-                key, payload, _ = self.inbox.get(timeout=0.02)
+                key, payload, recv_ns = self.inbox.get(timeout=0.004 if self.watching else 0.02)
             except queue.Empty:
+                continue
+            if key.endswith("/estop"):
+                self._trouble("estop", "operator", "operator e-stop")
                 continue
             try:
                 msg = decode(payload)
@@ -98,13 +154,110 @@ class SupervisorNode(RoleNode):
             if node not in NODES:
                 continue
             self.status[node] = body
-            self.last_seen[node] = time.monotonic()
+            self.last_seen[node] = recv_ns / 1e9  # when it arrived, not when we got round to it
             if "ack" in body:
                 self.acks[node] = (body["ack"], body.get("run"))
             if body.get("clock_seq") is not None and body["clock_seq"] == getattr(self, "_clock_seq", None):
                 self._clock_replies[node] = (int(body["clock_node"]), time.monotonic_ns())
             if body.get("state") == "error":
-                raise RunFailed(f"{node}: {body.get('error') or 'entered ERROR'}")
+                self._trouble("error", node, f"{node}: {body.get('error') or 'entered ERROR'}")
+            fault = body.get("fault")
+            if fault:
+                self._trouble(
+                    "fault",
+                    node,
+                    f"{node}: {fault.get('kind')} at tick {fault.get('tick')}"
+                    + (
+                        f" ({fault['consecutive']} deadline misses in a row)"
+                        if "consecutive" in fault
+                        else ""
+                    )
+                    + (f" (|q_d − q| = {fault['error']} rad)" if "error" in fault else ""),
+                    fault=fault,
+                )
+
+    def _inject_process_faults(self) -> None:
+        """runtime.process_faults due at the plant's tick: SIGKILL or SIGSTOP (for=: SIGCONT after)
+        a node's process, by the pid its STATUS gives (processes on this host only)."""
+        import os
+        import signal
+
+        tick = int(self.status.get("plant", {}).get("tick", 0))
+        now = time.monotonic()
+        for fault in list(self.pending_process_faults):
+            if tick * self.sim.period < float(fault["at"]):
+                continue
+            self.pending_process_faults.remove(fault)
+            node = str(fault["node"])
+            pid = int(self.status.get(node, {}).get("pid", 0))
+            sig = signal.SIGKILL if fault["action"] == "kill" else signal.SIGSTOP
+            done = {**fault, "pid": pid, "tick": tick, "t_ns": time.monotonic_ns()}
+            try:
+                os.kill(pid, sig) if pid > 0 else None
+            except ProcessLookupError:
+                done["error"] = "no such process"
+            print(
+                f"supervisor: fault injected: {fault['action']} {node} (pid {pid}) at tick {tick}",
+                file=sys.stderr,
+            )
+            self.process_faults_done.append(done)
+            if sig == signal.SIGSTOP and fault.get("for"):
+                self._resume.append((now + float(fault["for"]), pid, node))
+        for item in list(self._resume):
+            if now >= item[0]:
+                self._resume.remove(item)
+                self._sigcont(item[1])
+
+    def resume_stopped(self) -> None:
+        """SIGCONT every process a fault stopped (so it can be shut down and reaped)."""
+        import signal
+
+        for fault in self.process_faults_done:
+            if fault["action"] == "stop" and fault.get("pid"):
+                self._sigcont(int(fault["pid"]))
+        self._resume.clear()
+        del signal
+
+    @staticmethod
+    def _sigcont(pid: int) -> None:
+        import os
+        import signal
+
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+
+    def _check_silence(self, now: float, limit: float) -> None:
+        for node, seen in self.last_seen.items():
+            silence = now - seen
+            if silence > limit and node not in self.lost:
+                if not self.watching and not self.stopping:
+                    raise RunFailed(f"{node} stopped sending heartbeats ({silence:.1f} s of silence)")
+                self._trouble(
+                    "heartbeat",
+                    node,
+                    f"{node} lost: no heartbeat for {silence * 1e3:.0f} ms",
+                    silence_ms=round(silence * 1e3, 1),
+                    detection_latency_ms=round((silence - self.runtime.heartbeat_period) * 1e3, 1),
+                    watchdog_timeout_ms=round(limit * 1e3, 1),
+                    watchdog_own_longest_stall_ms=round(self.longest_own_stall * 1e3, 1),
+                    watchdog_own_stalls=self.own_stalls,
+                )
+
+    def _trouble(self, kind: str, node: str, message: str, **detail: Any) -> None:
+        """While watching: a safe stop (raised once); while stopping: noted; otherwise RunFailed."""
+        if kind == "heartbeat":
+            self.lost.add(node)
+        if self.stopping:
+            self.during_stop.append({"kind": kind, "node": node, "reason": message})
+            if node == "plant" and kind in ("heartbeat", "error"):
+                raise RunFailed(f"the plant was lost during the safe stop: {message}")
+            return
+        if not self.watching:
+            raise RunFailed(message)
+        plant_tick = int(self.status.get("plant", {}).get("tick", 0))
+        raise SafetyStop(kind, node, message, tick=plant_tick, detected_ns=time.monotonic_ns(), **detail)
 
     def all_acked(self, command: str, run_index: int) -> Callable[[], bool]:
         return lambda: all(self.acks.get(n) == (command, run_index) for n in NODES)
@@ -173,8 +326,6 @@ class SupervisorNode(RoleNode):
             30.0,
             f"{scheme.name}: activate",
         )
-        self.send("activate", run_index=run_index, nodes=["plant"])
-        self.pump(self.all_acked("activate", run_index), 30.0, f"{scheme.name}: activate the plant")
         budget = 60.0 + n_ticks * self.sim.period * (30.0 if self.runtime.clock == "lockstep" else 3.0)
 
         def plant_done() -> bool:
@@ -183,10 +334,63 @@ class SupervisorNode(RoleNode):
                 self.progress(scheme.name, int(st.get("tick", 0)), n_ticks)
             return bool(st.get("done"))
 
-        self.pump(plant_done, budget, f"{scheme.name}: the plant to finish {n_ticks} ticks")
+        self.watching, self.own_stalls, self.longest_own_stall = True, 0, 0.0
+        self.pending_process_faults = [
+            dict(f) for f in self.runtime.process_faults if f.get("scheme", scheme.name) == scheme.name
+        ]
+        try:
+            self.send("activate", run_index=run_index, nodes=["plant"])
+            self.pump(self.all_acked("activate", run_index), 30.0, f"{scheme.name}: activate the plant")
+            self.pump(plant_done, budget, f"{scheme.name}: the plant to finish {n_ticks} ticks")
+        except SafetyStop as stop:
+            self.watching = False
+            self.stop_record = self.safe_stop(stop, run_index, label)
+            raise
+        self.watching = False
         self.send("deactivate", run_index=run_index)
         self.pump(self.all_acked("deactivate", run_index), 30.0, f"{scheme.name}: deactivate")
         return label
+
+    def safe_stop(self, stop: SafetyStop, run_index: int, label: str) -> dict[str, Any]:
+        """Stop the arm at the plant, wait for its brakes, deactivate the live nodes (they write
+        their telemetry); return the record of the stop for summary.json."""
+        self.stopping, self.during_stop = True, []
+        self.pending_process_faults = []
+        detected_ns = int(stop.detail.get("detected_ns", time.monotonic_ns()))
+        print(f"supervisor: safe stop: {stop}", file=sys.stderr, flush=True)
+        self.send("safe_stop", nodes=["plant"], reason=str(stop), detected_ns=detected_ns)
+
+        def complete() -> bool:
+            return "complete_tick" in self.status.get("plant", {}).get("safe_stop", {})
+
+        try:
+            self.pump(complete, self.sim.safety.stop_timeout + 5.0, "the plant to complete its safe stop")
+            plant_stop = dict(self.status["plant"]["safe_stop"])
+            alive = [n for n in NODES if n not in self.lost]
+            self.send("deactivate", run_index=run_index, nodes=alive)
+            try:
+                self.pump(
+                    lambda: all(self.acks.get(n) == ("deactivate", run_index) for n in alive),
+                    5.0,
+                    "the live nodes to deactivate after the safe stop",
+                )
+            except RunFailed:  # a node that cannot answer (hung): its telemetry is missing
+                silent = [n for n in alive if self.acks.get(n) != ("deactivate", run_index)]
+                self.during_stop.append({"kind": "no_deactivate", "nodes": silent})
+        finally:
+            self.stopping = False
+        self.resume_stopped()
+        record = {
+            **stop.record(),
+            "label": label,
+            "plant": plant_stop,
+            "during_stop": self.during_stop,
+            "process_faults": self.process_faults_done,
+        }
+        received = plant_stop.get("stop_received_ns")
+        if received is not None:
+            record["stop_delivery_ms"] = round((int(received) - detected_ns) / 1e6, 2)
+        return record
 
     def shutdown(self) -> None:
         """Tell every node to finish (best effort; the launcher reaps them)."""

@@ -76,6 +76,10 @@ def can_counters(files: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str,
     return out
 
 
+def _missing_like(a: np.ndarray) -> np.ndarray:
+    return np.full(a.shape, -1 if a.dtype.kind == "i" else np.nan, dtype=a.dtype)
+
+
 def load_node_files(folder: Path) -> dict[str, dict[str, np.ndarray]]:
     out = {}
     for path in sorted(folder.glob("*.npz")):
@@ -132,12 +136,32 @@ def assemble(
     sim: SimConfig,
     runtime: RuntimeConfig,
     offsets_ns: dict[str, int] | None = None,
+    allow_missing: bool = False,
 ) -> tuple[SchemeRun, dict[str, Any], dict[str, np.ndarray]]:
-    """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`."""
+    """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`.
+
+    allow_missing: a run ended by a safe stop may lack a lost node's file; its series are then
+    missing (NaN, and -1 for times) instead of an error. The plant's file is always needed."""
     files = load_node_files(folder)
     missing = [n for n in ("plant", *(f"joint{j}" for j in range(1, 7))) if n not in files]
     if scheme.uses_dynamics_server and "dynamics" not in files:
         missing.append("dynamics")
+    if missing and allow_missing and "plant" in files:
+        n_rows = files["plant"]["q"].shape[0]
+        for name in missing:
+            like = next((f for n, f in files.items() if n.startswith("joint")), None)
+            if name.startswith("joint") and like is not None:
+                files[name] = {k: _missing_like(v) for k, v in like.items() if not k.startswith("meta_")}
+            elif name == "dynamics":
+                files[name] = {
+                    **{
+                        f: np.full((n_rows, 6), np.nan)
+                        for f in ("tau", "tau_inertial", "tau_velocity", "tau_gravity")
+                    },
+                    "state_latency_ns": np.full((n_rows, 6), -1),
+                    **{f: np.full(n_rows, -1) for f in ("complete_ns", "publish_ns", "compute_ns")},
+                }
+        missing = [n for n in missing if n not in files]
     if missing:
         raise FileNotFoundError(f"{folder}: no telemetry from {', '.join(missing)}")
     plant = files["plant"]
