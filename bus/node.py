@@ -17,6 +17,7 @@ the role's timed work (deadlines, the realtime plant's clock) under the same loc
 from __future__ import annotations
 
 import gc
+import json
 import math
 import os
 import queue
@@ -229,11 +230,13 @@ class Node:
         self.state = nxt
         self.publish_status(ack=command, run=body.get("run_index"), **self.status_extra())
 
-    def activity_meta(self) -> dict[str, float]:
+    def activity_meta(self) -> dict[str, Any]:
         """CPU seconds used and wall seconds elapsed since the last activate (for telemetry)."""
-        meta: dict[str, float] = {
+        meta: dict[str, Any] = {
             "cpu_s": time.process_time() - self._cpu0,
             "active_wall_s": time.monotonic() - self._wall0,
+            "counters_json": json.dumps(self.counters),  # what it counted (drops, misses, trips, ...)
+            "status_json": json.dumps(self.status_extra(), default=str),
         }
         fault_stats = getattr(self.transport, "fault_stats", None)
         if fault_stats is not None:  # a FaultyTransport: what it injected here, per link

@@ -312,6 +312,40 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_faults(args: argparse.Namespace) -> int:
+    from bus.faults import FaultSpecError, parse_probability
+    from bus.faults import parse_duration as fault_duration
+    from deploy.campaign import format_campaign, run_campaign
+    from supervisor.trajectory import load_trajectory
+
+    config, runtime = config_from_args(args), runtime_from_args(args)
+    load_trajectory(args.trajectory)
+    schemes = parse_schemes(args.scheme)
+    latencies = [fault_duration(x) for x in args.latency.split(",")]
+    losses = [parse_probability(x) for x in args.loss.split(",")]
+    try:
+        noises = [float(x) for x in args.noise.split(",")]
+    except ValueError:
+        raise FaultSpecError(f"--noise {args.noise!r}: expected comma-separated numbers (rad)") from None
+    out, points = run_campaign(
+        args.trajectory,
+        schemes,
+        config,
+        runtime,
+        latencies,
+        losses,
+        noises,
+        out_base=args.out,
+        quiet=args.json,
+    )
+    if args.json:
+        print(json.dumps(points, indent=2))
+    else:
+        print(format_campaign(points, [s.name for s in schemes]))
+        print(f"\ncampaign: {out} (campaign.md, campaign.json, campaign.png)")
+    return 0
+
+
 def cmd_estop(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -492,6 +526,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_sim_arguments(p)
     add_distributed_arguments(p)
     p.set_defaults(func=cmd_deploy, scheme="CT3")
+
+    p = sub.add_parser(
+        "faults",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="fault campaign: sweep fieldbus latency × loss × encoder noise (lockstep)",
+        description="Run the schemes (default CT3, RCT3, IJC3) as nine processes in lockstep at every "
+        "point of fieldbus latency × fieldbus loss × encoder noise, and write campaign.json, "
+        "campaign.md (a table of tracking error, deadline misses and safety outcome) and "
+        "campaign.png under a new folder of --out. Every point is reproducible (seeded faults).",
+    )
+    add_sim_arguments(p)
+    add_distributed_arguments(p)
+    p.add_argument(
+        "--latency", default="0,0.2ms,0.4ms,0.6ms,0.8ms", help="fieldbus latencies (comma-separated)"
+    )
+    p.add_argument(
+        "--loss", default="0,5%", help="fieldbus loss probabilities (comma-separated, %% or fraction)"
+    )
+    p.add_argument("--noise", default="0,0.0002", help="encoder noise std devs, rad (comma-separated)")
+    p.set_defaults(func=cmd_faults, scheme="CT3,RCT3,IJC3")
 
     p = sub.add_parser(
         "estop",

@@ -136,8 +136,13 @@ class SupervisorNode(RoleNode):
                 key, payload, recv_ns = self.inbox.get(timeout=0.004 if self.watching else 0.02)
             except queue.Empty:
                 continue
-            if key.endswith("/estop"):
-                self._trouble("estop", "operator", "operator e-stop")
+            if key == self.keys.estop:
+                try:
+                    estop = decode(payload)
+                    why = str(estop.body.get("reason", "")) if isinstance(estop, Json) else ""
+                except ProtocolError:
+                    why = ""
+                self._trouble("estop", "operator", f"operator e-stop{': ' + why if why else ''}")
                 continue
             try:
                 msg = decode(payload)

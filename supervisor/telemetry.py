@@ -19,6 +19,7 @@ Each node saves, at deactivate, one file per run: <telemetry>/<label>/{plant,dyn
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -213,6 +214,16 @@ def assemble(
             if h != "dynamics_compute"
         },
         "can": can_counters(files),
+        "counters": {
+            node: {k: v for k, v in json.loads(str(f["meta_counters_json"])).items() if v}
+            for node, f in files.items()
+            if "meta_counters_json" in f
+        },
+        "node_status": {
+            node: json.loads(str(f["meta_status_json"]))
+            for node, f in files.items()
+            if "meta_status_json" in f
+        },
         "cpu_s": {name: float(f["meta_cpu_s"]) for name, f in files.items() if "meta_cpu_s" in f},
         "active_wall_s": float(plant["meta_active_wall_s"]) if "meta_active_wall_s" in plant else None,
         "latency_us": {h: percentiles_us(v) for h, v in hops.items()},
