@@ -388,6 +388,7 @@ def cmd_role(args: argparse.Namespace) -> int:
         transport_config_from_args(args),
         trajectory=args.trajectory,
         schemes=args.schemes,
+        links={name: getattr(args, name) for name in ("fieldbus", "wiring") if getattr(args, name)},
     )
 
 
@@ -580,6 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", required=True, help="the run directory (telemetry is written under it)")
     p.add_argument("--trajectory", help="supervisor: T1, T2 or a TOML file")
     p.add_argument("--schemes", help="supervisor: comma-separated schemes")
+    p.add_argument("--fieldbus", metavar="LINK", help="this process's fieldbus channel (over config.json's)")
+    p.add_argument("--wiring", metavar="LINK", help="this process's wiring channel (over config.json's)")
     add_bus_arguments(p)
     p.set_defaults(func=cmd_role)
     return parser

@@ -10,6 +10,7 @@ Logs of each process: <run dir>/logs/<name>.log.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import socket
@@ -134,6 +135,8 @@ def run_distributed(
     """
     topology = topology or Topology.local()
     transport = transport or TransportConfig()
+    if topology.links:  # the topology says what the links ride (each host may name its own channel)
+        runtime = dataclasses.replace(runtime, links={**runtime.links, **topology.links})
     if transport.backend != "zenoh":
         raise LaunchFailed(
             f"ddarm run starts separate processes; transport {transport.backend!r} "
@@ -166,8 +169,10 @@ def run_distributed(
     monitor = CanMonitor(runtime.links, run_dir / "can")
     try:
         monitor.__enter__()
-    except TransportUnavailable as e:
-        raise LaunchFailed(str(e)) from None
+    except TransportUnavailable as e:  # e.g. the bus is on other hosts only: no candump here
+        print(f"ddarm: no candump log of the CAN links from this host: {e}", file=sys.stderr)
+        monitor.__exit__()
+        monitor.logs.clear()
     with ProcessGroup() as group, monitor:
 
         def security(name: str) -> list[str]:
@@ -218,6 +223,8 @@ def run_distributed(
         for name in NODE_NAMES[1:]:
             host = topology.host_of(name)
             bus = ["--connect", hub, "--listen", f"{proto}/{host.address}:0", *common, *security(name)]
+            for link, spec in host.can.items():  # this host's own channel of a CAN link
+                bus += [f"--{link}", spec]
             group.start(
                 name,
                 [*host.exec_prefix, *role_argv(name, config_path, run_dir, bus)],

@@ -74,6 +74,7 @@ def main(
     transport_config: TransportConfig,
     trajectory: str | None = None,
     schemes: str | None = None,
+    links: dict[str, str] | None = None,
 ) -> int:
     """Run one role until it is told to shut down (or, for the supervisor, until the run ends)."""
     signal.signal(signal.SIGTERM, _terminate)
@@ -81,6 +82,10 @@ def main(
     # (5 ms by default): far too long for a 2 ms tick.
     sys.setswitchinterval(0.0002)
     sim, runtime = load_run_config(config_path)
+    if links:  # this host's own channels for the CAN links (topology [hosts.H.can])
+        import dataclasses
+
+        runtime = dataclasses.replace(runtime, links={**runtime.links, **links})
     node_name = f"joint{joint}" if role == "joint" else role
     applied = apply_knobs(runtime.knobs, node_name)
     if applied:

@@ -20,6 +20,13 @@
     supervisor = "console"
     joints = "console"                   # or joint1 = "...", ..., joint6 = "..."
 
+    [links]                              # optional: what each link rides (default zenoh)
+    fieldbus = "can:socketcan:can0"
+    wiring = "zenoh"
+
+    [hosts.marinco.can]                  # optional: this host's own channel for a CAN link
+    fieldbus = "can:socketcan:can1"      # (same bus, another interface name on that machine)
+
 Every role must be placed. The supervisor listens on `address:zenoh_port` of its host (the hub
 peer; `zenoh_port` top-level, default: a free port); every other role connects to it and listens
 on an ephemeral port of its own host's address. The run directory must be on a file system all
@@ -44,6 +51,7 @@ class Host:
     name: str
     exec_prefix: tuple[str, ...]
     address: str = "127.0.0.1"
+    can: dict[str, str] = field(default_factory=dict)  # link → this host's CAN channel spec
 
 
 @dataclass(frozen=True)
@@ -54,9 +62,14 @@ class Topology:
     zenoh_port: int | None = None
     source: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    links: dict[str, str] = field(default_factory=dict)  # link → spec, for every host
 
     def host_of(self, node: str) -> Host:
         return self.hosts[self.placement[node]]
+
+    def links_of(self, node: str) -> dict[str, str]:
+        """The link specs of a node: the topology's [links], over them its host's [hosts.H.can]."""
+        return {**self.links, **self.host_of(node).can}
 
     @classmethod
     def local(cls) -> Topology:
@@ -72,15 +85,16 @@ def load_topology(path: str | Path) -> Topology:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"{path}: {e}") from None
-    unknown = set(data) - {"name", "hosts", "roles", "zenoh_port"}
+    unknown = set(data) - {"name", "hosts", "roles", "zenoh_port", "links"}
     if unknown:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)}")
     hosts = {}
     for hname, h in (data.get("hosts") or {}).items():
-        if not isinstance(h, dict) or set(h) - {"exec", "address"}:
-            raise ConfigError(f"{path}: host {hname!r}: only 'exec' and 'address' are allowed")
+        if not isinstance(h, dict) or set(h) - {"exec", "address", "can"}:
+            raise ConfigError(f"{path}: host {hname!r}: only 'exec', 'address' and 'can' are allowed")
         prefix = h.get("exec", f"ssh {hname}")
-        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), str(h.get("address", "127.0.0.1")))
+        can = _links(path, f"hosts.{hname}.can", h.get("can", {}))
+        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), str(h.get("address", "127.0.0.1")), can)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] tables")
     placement: dict[str, str] = {}
@@ -100,4 +114,18 @@ def load_topology(path: str | Path) -> Topology:
     port = data.get("zenoh_port")
     if port is not None and not (isinstance(port, int) and 0 < port < 65536):
         raise ConfigError(f"{path}: zenoh_port must be a TCP port number")
-    return Topology(str(data.get("name", Path(path).stem)), hosts, placement, port, str(path))
+    links = _links(path, "links", data.get("links", {}))
+    return Topology(str(data.get("name", Path(path).stem)), hosts, placement, port, str(path), links=links)
+
+
+def _links(path: str | Path, where: str, table: Any) -> dict[str, str]:
+    from bus.can_transport import check_link_spec
+
+    if not isinstance(table, dict) or set(table) - {"fieldbus", "wiring"}:
+        raise ConfigError(f"{path}: [{where}] may set only fieldbus and wiring")
+    for name, spec in table.items():
+        try:
+            check_link_spec(str(spec))
+        except ValueError as e:
+            raise ConfigError(f"{path}: [{where}] {name}: {e}") from None
+    return {k: str(v) for k, v in table.items()}

@@ -177,3 +177,36 @@ def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
     print("\nvcan: quantized run vs the unquantized reference, max |Δq| (rad):", distance)
     lines = decode_with_cantools(run_dir / "can" / "fieldbus.log")
     assert lines and all(" :: " in line for line in lines)
+
+
+@pytest.mark.timeout(300)
+def test_topology_binds_links_and_a_host_may_name_its_own_channel(udp_links, tmp_path):
+    from deploy.topology import load_topology
+
+    fieldbus, wiring = udp_links["fieldbus"], udp_links["wiring"]
+    own_wiring = wiring.rsplit(":", 1)[0] + f":{int(wiring.rsplit(':', 1)[1]) + 100}"
+    topo = tmp_path / "one-host.toml"
+    topo.write_text(
+        f'name = "one-host"\n[hosts.here]\nexec = ""\n[hosts.here.can]\nwiring = "{own_wiring}"\n'
+        f'[roles]\nplant = "here"\ndynamics = "here"\nsupervisor = "here"\njoints = "here"\n'
+        f'[links]\nfieldbus = "{fieldbus}"\nwiring = "{wiring}"\n'
+    )
+    topology = load_topology(topo)
+    assert topology.links_of("plant") == {"fieldbus": fieldbus, "wiring": own_wiring}
+    run_dir, summary = run_distributed(
+        "T1",
+        [Scheme.parse("CT3")],
+        SIM,
+        RuntimeConfig(clock="lockstep"),
+        out_base=tmp_path,
+        quiet=True,
+        topology=topology,
+    )
+    check_against_reference(run_dir, summary, {"fieldbus": fieldbus, "wiring": own_wiring})
+    # the launcher's candump listens on the topology's wiring channel, which nobody used
+    assert summary["can_bus_load"]["wiring"]["measured"]["frames"] == 0
+    assert summary["can_bus_load"]["fieldbus"]["measured"]["frames"] > 1000
+    bad = tmp_path / "bad.toml"
+    bad.write_text(topo.read_text().replace(f'fieldbus = "{fieldbus}"', 'fieldbus = "can:pcan:usb0"'))
+    with pytest.raises(ValueError, match="interface must be one of"):
+        load_topology(bad)
