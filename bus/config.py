@@ -256,6 +256,9 @@ class RuntimeConfig:
     heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
       40 ms in realtime, 2 s in lockstep, whose hosts may be slow: see `watchdog_timeout`).
+    timeout_scale: multiplies every wall-clock timeout of the supervisor (start-up, each step,
+      lockstep progress, the lockstep heartbeat watchdog): for slow hosts, such as the emulated VM
+      of the vcan tests (≈ 50× slower). The realtime watchdog is not scaled.
     knobs: operating-system real-time knobs (RealtimeKnobs).
     """
 
@@ -275,6 +278,7 @@ class RuntimeConfig:
     tracking_error_limit: float = 0.5
     heartbeat_period: float = 0.01
     heartbeat_timeout: float | None = None
+    timeout_scale: float = 1.0
     knobs: RealtimeKnobs = field(default_factory=lambda: RealtimeKnobs())
 
     def __post_init__(self) -> None:
@@ -325,6 +329,8 @@ class RuntimeConfig:
             raise ConfigError("max_consecutive_misses must be ≥ 1")
         if not self.watchdog_timeout > self.heartbeat_period > 0:
             raise ConfigError("heartbeat_timeout must exceed heartbeat_period > 0")
+        if not (math.isfinite(self.timeout_scale) and self.timeout_scale >= 1):
+            raise ConfigError("timeout_scale must be ≥ 1")
         if not self.tracking_error_limit > 0:
             raise ConfigError("tracking_error_limit must be > 0 rad")
         for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
@@ -336,7 +342,7 @@ class RuntimeConfig:
         """The heartbeat silence that declares a node lost, s (heartbeat_timeout or its default)."""
         if self.heartbeat_timeout is not None:
             return self.heartbeat_timeout
-        return 0.04 if self.clock == "realtime" else 2.0
+        return 0.04 if self.clock == "realtime" else 2.0 * self.timeout_scale
 
     def check_links(self, sim: SimConfig) -> None:
         """ConfigError if the sim config needs what a CAN link cannot carry."""

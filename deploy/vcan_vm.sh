@@ -16,8 +16,8 @@
 #   vcan VM: N passed, F failed, E errors, S skipped (in X s)      (X: boot + tests, wall time)
 #
 # Environment:
-#   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back
-#                    (default /tmp/ddarm-vcan)
+#   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
+#                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
 #   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1500)
 #   VCAN_EXPECT      if set: exit 1 unless exactly this many passed and none failed, errored or
@@ -87,19 +87,23 @@ cleanup() {
     fi
 }
 trap cleanup EXIT
-trap 'exit 130' INT TERM
+trap 'exit 130' INT; trap 'exit 143' TERM
 echo "vcan VM: booting $KERNEL (memory $MEMORY, timeout ${TIMEOUT}s): pytest $*"
 start=$SECONDS
+# qemu reopens /proc/self/fd/1 and 2 for the guest's output: were they a regular file, it would
+# truncate and overwrite it. So they go to a pipe, through tee (a copy lands in vm.log).
 timeout "$TIMEOUT" vng -r "$KERNEL" --disable-kvm --memory "$MEMORY" --cpus 2 \
-    --rwdir "$RESULTS" --cwd "$ROOT" --exec "bash $(printf '%q' "$RESULTS/guest.sh")" </dev/null &
+    --rwdir "$RESULTS" --cwd "$ROOT" --exec "bash $(printf '%q' "$RESULTS/guest.sh")" \
+    </dev/null > >(tee "$RESULTS/vm.log") 2>&1 &
 VM_PID=$!
 rc=0; wait "$VM_PID" || rc=$?
+wait  # for tee to flush
 elapsed=$((SECONDS - start))
 cleanup; VM_PID=
 
 # --- 4. Summary from the JUnit XML -------------------------------------------------------------
 if [[ ! -s $XML ]]; then
-    why="vng exited $rc"; [[ $rc -eq 124 ]] && why="the VM timed out after ${TIMEOUT}s"
+    why="vng exited $rc"; [[ $rc -eq 124 ]] && why="the VM timed out, VCAN_VM_TIMEOUT=$TIMEOUT"
     echo "vcan VM: no JUnit XML at $XML: the tests did not run ($why, after ${elapsed}s)" >&2
     exit 1
 fi

@@ -114,16 +114,23 @@ class SupervisorNode(RoleNode):
 
     def pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
         """Handle STATUS messages until `until()` holds; RunFailed on error, silence or timeout
-        (SafetyStop while watching; see the module docstring)."""
-        end = time.monotonic() + timeout
-        silence_limit = self.runtime.watchdog_timeout if self.watching else self.heartbeat_timeout
+        (SafetyStop while watching; see the module docstring). `timeout` (s) is scaled by
+        runtime.timeout_scale."""
+        end = time.monotonic() + timeout * self.runtime.timeout_scale
+        silence_limit = (
+            self.runtime.watchdog_timeout
+            if self.watching
+            else self.heartbeat_timeout * self.runtime.timeout_scale
+        )
         last_check = time.monotonic()
         while not until():
             now = time.monotonic()
             if now > end:
                 missing = [n for n in NODES if n not in self.status]
                 hint = f" (never heard from: {', '.join(missing)})" if missing else ""
-                raise RunFailed(f"timed out after {timeout:g} s waiting for {what}{hint}")
+                raise RunFailed(
+                    f"timed out after {timeout * self.runtime.timeout_scale:g} s waiting for {what}{hint}"
+                )
             gap, last_check = now - last_check, now
             if self.watching and self.pending_process_faults:
                 self._inject_process_faults()

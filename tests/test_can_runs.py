@@ -164,14 +164,15 @@ def vcan_missing() -> str | None:
 
 
 @pytest.mark.vcan
-@pytest.mark.timeout(1800)
+@pytest.mark.timeout(3600)
 def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
     why = vcan_missing()
     if why:
         pytest.skip(why)
     links = {"fieldbus": "can:socketcan:vcan0", "wiring": "can:socketcan:vcan1"}
     schemes = [Scheme.parse(s) for s in ("CT3", "RCT3", "IJC3")]
-    runtime = RuntimeConfig(clock="lockstep", links=links, lockstep_timeout=60.0)
+    # software emulation is ~50× slower: nine processes take minutes to import their libraries
+    runtime = RuntimeConfig(clock="lockstep", links=links, lockstep_timeout=600.0, timeout_scale=30.0)
     run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path, quiet=True)
     distance = check_against_reference(run_dir, summary, links)
     print("\nvcan: quantized run vs the unquantized reference, max |Δq| (rad):", distance)
