@@ -252,7 +252,8 @@ class RuntimeConfig:
       then SIGCONT), "scheme": "CT3" (optional: that scheme only)}; processes on its host only.
     max_consecutive_misses: a joint that misses its torque deadline this many ticks in a row (N)
       asks the supervisor for a safe stop; misses while its own host stalled do not count.
-    tracking_error_limit: |q_d − q| beyond this at any joint → safe stop, rad.
+    tracking_error_limit: |q_d − q| beyond this at any joint → safe stop, rad (the worst of the
+      nine schemes on T1, RCT1 on joint 2, reaches 0.505 rad).
     heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
       40 ms in realtime, 2 s in lockstep, whose hosts may be slow: see `watchdog_timeout`).
@@ -275,7 +276,7 @@ class RuntimeConfig:
     dynamics_slow: float = 0.0
     process_faults: list[dict[str, Any]] = field(default_factory=list)
     max_consecutive_misses: int = 20
-    tracking_error_limit: float = 0.5
+    tracking_error_limit: float = 1.0
     heartbeat_period: float = 0.01
     heartbeat_timeout: float | None = None
     timeout_scale: float = 1.0

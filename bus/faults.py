@@ -12,7 +12,9 @@ wiring (encoder samples, commands):
     burst=4           a loss takes the next burst−1 messages on the same key with it
     dup=1%            a message delivered twice
     reorder=1%        a message held back behind its successor (lockstep: one period later)
-    corrupt=1%        one random bit of the payload flipped (after the version byte)
+    corrupt=1%        one random bit of the payload's values flipped (not its 32-byte header:
+                      a real link's CRC turns a damaged header into a loss; what gets through
+                      is wrong numbers: NaN, huge or just wrong values)
 
 Faults act where a message is received, per receiving process (as a real link loses a frame at
 one receiver): `FaultyTransport` wraps every subscription whose key is on a faulted link. Each
@@ -22,8 +24,8 @@ a lockstep run is the same on any host however its messages interleave.
 Lockstep: a delay adds to the message's simulated arrival (header sim_time); a lost message is
 replaced by a LOST notice (bus.messages.Lost) arriving when its receiver's timeout would notice
 (the same sim_time): the plant then holds the last torque, a joint falls back, the dynamics
-server reuses that joint's last input. A corrupted message that no longer decodes is a loss; one
-that still decodes carries its wrong numbers on (what the receivers must survive).
+server reuses that joint's last input. A corrupted message carries its wrong numbers on (what the
+receivers must survive: a non-finite torque is a miss, a wild one is clamped).
 Realtime: a delay holds the message in a timer thread; a loss is silence.
 
 Other kinds of fault, not on a link: `sensor:encoder_noise=1e-4,velocity_noise=0.05,stuck=3@0.5s`
@@ -284,7 +286,7 @@ class LinkInjector:
             self._burst_left[key] = f.burst - 1
         if not lost and f.corrupt and self._rng(key, k, "corrupt").random() < f.corrupt:
             self.counters.corrupted += 1
-            bit = self._rng(key, k, "bit").randrange(8, 8 * len(payload))
+            bit = self._rng(key, k, "bit").randrange(8 * m.HEADER.size, 8 * len(payload))
             data = bytearray(payload)
             data[bit // 8] ^= 1 << (bit % 8)
             payload = bytes(data)

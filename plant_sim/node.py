@@ -1,7 +1,12 @@
 """The plant as a process: publishes encoder samples, takes amplifier commands, keeps the clock.
 
 Inputs:  COMMAND on ddarm/wiring/command/{j} (joint j's torque for tick k, N·m)
+         LOST on the same keys (lockstep fault injection: joint j's command of tick k was lost)
+         CONTROL safe_stop (a role action, bus.node: {"command": "safe_stop", "reason": str,
+                 "nodes": ["plant"], "detected_ns": CLOCK_MONOTONIC ns of the decision, optional})
 Outputs: SAMPLE on ddarm/wiring/sample (six encoder counts, q_meas rad, v_meas rad/s; tick k)
+         STATUS: tick, done, "braked" (1-based joints), "watchdog" ({joint: tick tripped}) and,
+                 once a safe stop began, "safe_stop" (see below)
 
 The plant owns time. Two clocks, one code path into Plant.advance():
 
@@ -10,6 +15,7 @@ The plant owns time. Two clocks, one code path into Plant.advance():
             effect at simulated time max(its sim_time, kT + compute_delay), rounded up to a
             physics substep; a later instant falls into a later period. Nothing depends on the
             wall clock, so the run is bit-for-bit the in-process reference's (same config).
+            A braked axis no longer holds the tick up (its joint may be dead).
   realtime  sample k is published when the wall clock reaches t0 + kT; a command is taken into
             its amplifier when it arrives ("applied"), i.e. at the substep of its arrival after
             the published sample; the period's physics is integrated just before sample k+1.
@@ -17,8 +23,66 @@ The plant owns time. Two clocks, one code path into Plant.advance():
             Waking late for a sample is a host overrun, counted apart; deadlines run from the
             sample actually published.
 
-Telemetry (per tick, saved at deactivate): true q, v; q_meas; the command of tick k and its
-arrival, latency, apply substep and flags; publish time; overruns.
+Unusable commands. A LOST of a COMMAND (lockstep: the fault layer's stand-in for a dropped one)
+or a COMMAND whose τ is NaN or ±inf is not taken: the amplifier keeps holding its last torque
+(no new event). Either counts as joint j's input of tick k (the lockstep tick can advance) and
+is counted: `lost_commands`, `bad_commands`. A finite τ beyond the limit is clamped, as always.
+A COMMAND whose header contradicts its key or itself (a damaged message that still decodes:
+joint ≠ the key's, sample_time ≠ k·T, sim_time not in [k·T, k·T + 1 s]) is bad too, counted
+also in `corrupt_commands`, and filed under the key's joint and its sample's tick.
+
+Amplifier watchdog (safety.watchdog_ticks = M > 0). An axis trips after M consecutive ticks
+without a usable command: lockstep, ticks k−M..k−1 all LOST or bad; realtime, at sample k the
+axis's newest usable command is of a tick < k − M. A trip, at sample k, engages that axis's
+brake (Plant.engage_brake: motor 0 N·m, axis locked) for the rest of the run (commands for it
+are then counted in `commands_to_braked` and not taken), counts `watchdog_trips` and records
+{joint: k} in status "watchdog". Only the next configure releases the brakes.
+
+Safe stop (CONTROL safe_stop while ACTIVE and not done). From the next substep on (lockstep:
+substep 0 of the period of the sample last published, k0; realtime: the substep of the
+command's arrival in period k0) every joint command is ignored (`commands_ignored_in_stop`,
+LOSTs included) and every axis not braked gets the stop damping τ = clip(−J ω_s v, ±τ_max)
+(Plant.safe_stop_torque, recomputed each substep). An axis is braked (brake_cause):
+
+    rest     |v_j| < rest_velocity: at a sample (lockstep: k0 itself too), or within a period at
+             a substep, where the plant also brakes an axis whose v changed sign (it went
+             through rest between two substeps: a tick can be too coarse to see it);
+    driven   at the samples of a whole SAG_WINDOW (10 ms) of the stop, |v_j| was never below
+             its |v_j| at k0: gravity or coupling outdoes the damping (with the damping alone
+             a pitch axis falling at the stop sags at up to g/(J ω_s), ~0.9 rad/s for joint 3,
+             until the time-out: 1.26 rad into its hard stop from T1 at t = 2.13 s); or, at
+             the samples of a whole SLOW_WINDOW (50 ms), |v_j| never fell below 90 % of its
+             value at the window's start (the damping alone takes off ~60 %: held up by
+             gravity, it would sag until the time-out);
+    timeout  (k−k0)·T − (stop substep)·h ≥ stop_timeout at sample k (or the stop record full);
+    watchdog already braked by its amplifier watchdog before the stop.
+
+braked_tick[j] is the tick of the sample, or of the period, in which axis j's brake engaged.
+The plant runs on its own: lockstep, a few periods per on_timeout with no wait for commands
+(and a 20 µs breather between batches, so handlers can run); realtime, on the wall clock as
+before; it keeps publishing samples, past n_ticks if need be. When all six axes are braked and
+the brakes hold (every |v| < rest_velocity: an axis braked while moving, driven or timed out,
+takes its brake some ms to stop; or the stop record is full), at sample k1, the run is done and
+STATUS goes out at once with
+
+    "safe_stop": {"reason", "started_tick": k0, "braked_tick": [6 ticks], "brake_cause": [6],
+                  "complete_tick": k1, "duration_s": (k1−k0)·T − (stop substep)·h,
+                  "timed_out": bool, "q_at_brake": [6 rad, each brake's lock angle],
+                  "q_end": [6 rad, at k1], "stop_received_ns": CLOCK_MONOTONIC ns at the plant,
+                  "detected_ns" and "detect_to_plant_ns" (when the CONTROL carried detected_ns)}
+
+(while stopping the dict has no "complete_tick"; braked_tick is null for axes not yet braked).
+A safe_stop when not ACTIVE or done only publishes {"reason", "note": "not active"}; a second
+one while stopping is counted (`safe_stops_ignored`). configure resets all of this.
+
+Telemetry (saved at deactivate), plant.npz, per tick: true q, v; q_meas; the torque of tick k
+taken into the amplifier ("tau"; for a lost or bad command the torque still held, for a braked
+axis 0) and its arrival, latency, apply substep and flags; "lost" and "bad" (1 where tick k's
+command was LOST / non-finite), "braked" (at the sample); publish time; overruns. A safe stop
+ends plant.npz's rows at k0 (later rows unfilled, meta "ticks" = rows filled) and records the
+stop in stop.npz beside it: per stop tick k0 + i: q, v, q_meas at the sample, the braked flags
+as its period starts, the mean torque over the period (motor + brake, N·m, Plant.tau_applied;
+NaN at k1); ceil(stop_timeout/T) + 10 rows; meta started_tick, complete_tick, rows, reason.
 """
 
 from __future__ import annotations
@@ -34,9 +98,12 @@ from bus.config import RuntimeConfig, SimConfig
 from bus.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
+    LATENCY_NOT_MEASURED,
     Command,
     KeySpace,
+    Lost,
     Message,
+    MessageType,
     encode_sample,
     hop_latency_ns,
 )
@@ -53,6 +120,9 @@ PLANT_FIELDS: dict[str, tuple[int, ...]] = {
     "fallback": (6,),
     "saturated": (6,),
     "late": (6,),
+    "lost": (6,),
+    "bad": (6,),
+    "braked": (6,),
     "apply_substep": (6,),
     "publish_ns": (),
     "wake_late_ns": (),
@@ -62,11 +132,57 @@ PLANT_FIELDS: dict[str, tuple[int, ...]] = {
     "applied_ns": (6,),
 }
 
+#: stop.npz: one row per tick of a safe stop (row i = tick k0 + i).
+STOP_FIELDS: dict[str, tuple[int, ...]] = {
+    "tick": (),
+    "q": (6,),
+    "v": (6,),
+    "q_meas": (6,),
+    "tau": (6,),
+    "braked": (6,),
+    "publish_ns": (),
+}
+
+COUNTERS = (
+    "commands",
+    "stale_commands",
+    "late_commands",
+    "overruns",
+    "lost_commands",
+    "bad_commands",
+    "corrupt_commands",
+    "commands_to_braked",
+    "watchdog_trips",
+    "safe_stops",
+    "safe_stops_ignored",
+    "commands_ignored_in_stop",
+)
+
+#: Lockstep, running on its own (safe stop, or every axis braked): periods per on_timeout, and
+#: the pause between batches (s) in which the node's lock is free for the handlers.
+FREE_RUN_TICKS = 8
+#: A safe stop brakes an axis that has not been slower than at the stop's start at any sample of
+#: this long a window (s, from the stop's first period on): gravity or coupling outdoes the
+#: damping τ = −J ω_s v there (joint 3 falling at the stop would sag at up to g₃/(J₃ ω_s) ≈
+#: 0.9 rad/s until the time-out: 1.26 rad, to its hard stop, on T1 at t = 2.13 s). Sustained,
+#: so that the jolt of another axis's brake engaging does not count.
+SAG_WINDOW = 0.01
+#: ... and one whose |v| stayed above SLOW_FRACTION of its value SLOW_WINDOW (s) earlier, at every
+#: sample since: the damping alone takes off ~60 % in 50 ms (exp(−ω_s J/M t), J/M ≈ 1 by
+#: design; faster when clamped), so such an axis is held up by gravity (a pitch axis falling
+#: at about g/(J ω_s): on T2 joint 4 sagged 0.44 rad until the 2 s time-out without this).
+SLOW_WINDOW = 0.05
+SLOW_FRACTION = 0.9
+#: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
+MAX_COMMAND_LATENCY = 1.0
+FREE_RUN_BREATHER = 20e-6
+
 
 class PlantNode(RoleNode):
     """The MuJoCo arm behind the bus. See the module docstring for the two clocks."""
 
     spin_below = 0.0002  # the plant owns the clock: spin the last 200 µs before a sample
+    commands = ("safe_stop",)
 
     def __init__(
         self,
@@ -80,27 +196,55 @@ class PlantNode(RoleNode):
         self.plant = Plant(sim)
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
+        self.sag_ticks = max(1, round(SAG_WINDOW / sim.period))
+        self.slow_ticks = max(1, round(SLOW_WINDOW / sim.period))
         self.sample_pub = transport.publisher(self.keys.sample)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.k = 0
         self.n_ticks = 0
         self.done = False
         self.rec: Recorder | None = None
-        self.counters.update(commands=0, stale_commands=0, late_commands=0, overruns=0)
+        self.stop_rec: Recorder | None = None
+        self.counters.update({c: 0 for c in COUNTERS})
+        self._reset_run_state()
+
+    def _reset_run_state(self) -> None:
+        self.pending: list[list[tuple[int, float]]] = [[] for _ in range(6)]  # (absolute substep, τ)
+        self.got = np.zeros(6, dtype=bool)  # lockstep: joint j's input of tick k is in
+        self.newest_cmd_tick = np.full(6, -1)  # newest tick with a command or LOST (dups are stale)
+        self.newest_usable_tick = np.full(6, -1)  # newest tick with a usable command (watchdog)
+        self.tick_unusable = np.zeros(6, dtype=bool)  # lockstep: tick k's input was LOST or bad
+        self.missing_run = np.zeros(6, dtype=int)  # lockstep: consecutive unusable ticks
+        self.last_tau = np.zeros(6)  # the torque each amplifier last took, N·m
+        self.watchdog: dict[str, int] = {}  # "joint number" → tick its watchdog tripped
+        self.sample_out = False  # sample self.k has been published
+        self.last_publish_ns = 0
+        self.wait_started = time.monotonic()
+        self._free_due = 0.0
+        # the safe stop
+        self.stopping = False  # a safe stop began (stays True once complete, until configure)
+        self.stop_k0 = 0
+        self.stop_substep = 0  # substep of period k0 from which the stop acts
+        self.stop_reason = ""
+        self.stop_ids: dict[str, int] = {}  # stop_received_ns, detected_ns
+        self.braked_tick: list[int | None] = [None] * 6
+        self.stop_timed_out = False  # the stop's time-out braked the axes still moving
+        self.brake_cause: list[str | None] = [None] * 6  # rest | driven | timeout | watchdog
+        self.q_at_brake: list[float | None] = [None] * 6
+        self.stop_status: dict[str, Any] | None = None  # replaced, never mutated (heartbeat reads it)
+        self.stop_rec = None
 
     # -- lifecycle -----------------------------------------------------------------------------
 
     def on_configure(self, body: dict[str, Any]) -> None:
         self.run_label = str(body["label"])
         self.n_ticks = int(body["n_ticks"])
-        self.plant.reset(np.asarray(body["q0"], dtype=float))
+        self.plant.reset(np.asarray(body["q0"], dtype=float))  # also releases every brake
         self.rec = Recorder(self.n_ticks, PLANT_FIELDS)
-        self.pending: list[list[tuple[int, float]]] = [[] for _ in range(6)]  # (absolute substep, τ)
-        self.got = np.zeros(6, dtype=bool)
-        self.newest_cmd_tick = np.full(6, -1)
+        self._reset_run_state()
         self.k = 0
         self.done = False
-        for c in ("commands", "stale_commands", "late_commands", "overruns"):
+        for c in COUNTERS:
             self.counters[c] = 0
 
     def on_activate(self, body: dict[str, Any]) -> None:
@@ -111,32 +255,74 @@ class PlantNode(RoleNode):
             self.period_ns = round(self.sim.period * 1e9)
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
+        folder = self.telemetry_dir / getattr(self, "run_label", "unconfigured")
         if self.rec is not None:
-            self.rec.save(
-                self.telemetry_dir / self.run_label / "plant.npz", ticks=self.k, **self.activity_meta()
+            rows = self.stop_k0 + 1 if self.stopping else self.k
+            self.rec.save(folder / "plant.npz", ticks=rows, **self.activity_meta())
+        if self.stop_rec is not None:
+            st = self.stop_status or {}
+            complete = st.get("complete_tick")
+            self.stop_rec.save(
+                folder / "stop.npz",
+                started_tick=self.stop_k0,
+                started_substep=self.stop_substep,
+                complete_tick=-1 if complete is None else complete,
+                rows=min(self.k - self.stop_k0 + 1, self.stop_rec.n),
+                reason=self.stop_reason,
             )
         self.end_of_activity()
 
     def status_extra(self) -> dict[str, Any]:
-        return {"tick": self.k, "n_ticks": self.n_ticks, "done": self.done}
+        extra: dict[str, Any] = {
+            "tick": self.k,
+            "n_ticks": self.n_ticks,
+            "done": self.done,
+            "braked": [j + 1 for j in range(6) if self.plant.is_braked(j)],
+            "watchdog": dict(self.watchdog),
+        }
+        if self.stop_status is not None:
+            extra["safe_stop"] = self.stop_status
+        return extra
 
     # -- the tick ------------------------------------------------------------------------------
 
     def _publish_sample(self) -> None:
-        k, rec = self.k, self.rec
-        assert rec is not None
+        k = self.k
+        if self.runtime.clock == "realtime" and not self.stopping:
+            self._realtime_watchdog(k)
         s = self.plant.sample()
-        rec["q"][k], rec["v"][k], rec["q_meas"][k] = s.q, s.v, s.q_meas
-        if s.v_meas is not None:
-            rec["v_meas"][k] = s.v_meas
+        if self.stopping:
+            row = self._stop_row(k)
+            if row is not None:
+                sr = self.stop_rec
+                assert sr is not None
+                sr["tick"][row], sr["q"][row], sr["v"][row], sr["q_meas"][row] = k, s.q, s.v, s.q_meas
+        else:
+            rec = self.rec
+            assert rec is not None
+            rec["q"][k], rec["v"][k], rec["q_meas"][k] = s.q, s.v, s.q_meas
+            rec["braked"][k] = self.plant.braked
+            if s.v_meas is not None:
+                rec["v_meas"][k] = s.v_meas
         sample_time = k * self.sim.period
         sim_time = sample_time + self.runtime.latency("sample")
         v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
         now = time.monotonic_ns()
-        self.sample_pub.put(encode_sample(k, sample_time, sim_time, now, s.counts, s.q_meas, v_meas))
-        rec["publish_ns"][k] = now
-        self.got[:] = False
+        # the tick's bookkeeping before the put: a transport may deliver answers within it
+        self.sample_out, self.last_publish_ns = True, now
         self.wait_started = time.monotonic()
+        if self.stopping:
+            row = self._stop_row(k)
+            if row is not None and self.stop_rec is not None:
+                self.stop_rec["publish_ns"][row] = now
+        else:
+            assert self.rec is not None
+            self.rec["publish_ns"][k] = now
+            self.got[:] = self.plant.braked  # a braked axis holds nothing up
+            self.tick_unusable[:] = False
+        self.sample_pub.put(encode_sample(k, sample_time, sim_time, now, s.counts, s.q_meas, v_meas))
+        if self.stopping:
+            self._stop_check()
 
     def _advance(self) -> None:
         """Integrate period k with the pending amplifier events; publish sample k+1 or finish."""
@@ -148,34 +334,65 @@ class PlantNode(RoleNode):
             events.append(now_ev)
         self.plant.advance(events)
         self.k += 1
+        self.sample_out = False
+        if self.runtime.clock == "lockstep":
+            self._lockstep_watchdog()
         if self.k >= self.n_ticks:
             self.done = True
             self.publish_status(**self.status_extra())
         elif self.runtime.clock == "lockstep":
             self._publish_sample()
 
+    # -- commands ------------------------------------------------------------------------------
+
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if not isinstance(msg, Command) or self.state != State.ACTIVE or self.done or self.rec is None:
+        if not isinstance(msg, Command | Lost) or self.state != State.ACTIVE or self.rec is None:
             return
-        j, kc = msg.header.joint, msg.header.k
-        if kc <= self.newest_cmd_tick[j] or kc > self.k:
+        if isinstance(msg, Lost) and msg.lost_type != MessageType.COMMAND:
+            return
+        if self.stopping:  # the stop's damping drives the amplifiers now
+            self.counters["commands_ignored_in_stop"] += 1
+            return
+        if self.done:
+            return
+        j, kc, corrupt = self._addressee(key, msg)
+        if j >= 6 or kc <= self.newest_cmd_tick[j] or kc > self.k:
             self.counters["stale_commands"] += 1
             return
         self.newest_cmd_tick[j] = kc
-        self.counters["commands"] += 1
         rec = self.rec
-        tau = self.plant.clamp_one(j, msg.tau)
-        rec["tau"][kc, j] = tau
+        if isinstance(msg, Lost):
+            self.counters["lost_commands"] += 1
+            rec["lost"][kc, j] = 1.0
+            self._hold(j, kc)
+            return
+        rec["cmd_recv_ns"][kc, j] = recv_ns
+        latency = hop_latency_ns(recv_ns, msg.header.send_ns)
+        rec["cmd_latency_ns"][kc, j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
+        if corrupt or not math.isfinite(msg.tau):
+            self.counters["bad_commands"] += 1
+            if corrupt:
+                self.counters["corrupt_commands"] += 1
+            rec["bad"][kc, j] = 1.0
+            self._hold(j, kc)
+            return
+        self.counters["commands"] += 1
+        self.newest_usable_tick[j] = kc
         rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
         rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0
-        rec["cmd_recv_ns"][kc, j] = recv_ns
-        rec["cmd_latency_ns"][kc, j] = hop_latency_ns(recv_ns, msg.header.send_ns)
+        if self.plant.is_braked(j):  # the amplifier is off for good this run
+            self.counters["commands_to_braked"] += 1
+            rec["tau"][kc, j] = 0.0
+            self._taken(j, kc)
+            return
+        tau = self.plant.clamp_one(j, msg.tau)
+        rec["tau"][kc, j] = tau
         if self.runtime.clock == "lockstep":
             t_apply = max(msg.header.sim_time, msg.header.sample_time + self.sim.compute_delay)
             substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)
             late = t_apply - msg.header.sample_time > self.runtime.apply_deadline + 1e-12
         else:
-            offset_ns = recv_ns - int(rec["publish_ns"][self.k])
+            offset_ns = recv_ns - self.last_publish_ns
             substep = self.k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
             late = (recv_ns - int(rec["publish_ns"][kc])) > self.runtime.apply_deadline * 1e9
         rec["apply_substep"][kc, j] = substep - kc * self.n_sub
@@ -184,24 +401,256 @@ class PlantNode(RoleNode):
         if late:
             self.counters["late_commands"] += 1
         self.pending[j].append((substep, tau))
+        self.last_tau[j] = tau
+        self._taken(j, kc)
+
+    def _addressee(self, key: str, msg: Command | Lost) -> tuple[int, int, bool]:
+        """(joint, tick, corrupt) of a COMMAND or LOST that arrived on `key`.
+
+        A damaged message can still decode (bus.faults: one bit flipped). The key names the
+        joint; the header must agree, carry sample_time = k·T, and (a COMMAND) a sim_time in
+        [k·T, k·T + MAX_COMMAND_LATENCY]. One flipped field is then found and the message is
+        "corrupt" (held like a non-finite τ): a wrong joint → the key's; a wrong k → the tick of
+        its sample_time if that is a tick the joint still owes (so the lockstep tick it answers
+        is not left waiting)."""
+        h = msg.header
+        j, k, corrupt = h.joint, h.k, False
+        try:
+            j_key = int(key.rsplit("/", 1)[1]) - 1
+        except ValueError:
+            j_key = j
+        if j != j_key and 0 <= j_key < 6:
+            j, corrupt = j_key, True
+        period = self.sim.period
+        tol = 1e-6 * period
+        if not abs(h.sample_time - k * period) <= tol:
+            corrupt = True
+            if math.isfinite(h.sample_time) and 0.0 <= h.sample_time < 2.0**32 * period:
+                k_rec = round(h.sample_time / period)
+                due = self.newest_cmd_tick[j] < k_rec <= self.k  # a tick this joint still owes
+                if abs(k_rec * period - h.sample_time) <= tol and due:
+                    k = k_rec  # k was the damaged field (an exponent flip of sample_time is not)
+        if isinstance(msg, Command) and not (
+            -tol <= h.sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
+        ):
+            corrupt = True
+        return j, k, corrupt
+
+    def _hold(self, j: int, kc: int) -> None:
+        """Joint j's input of tick kc is unusable (LOST or non-finite): the amplifier holds."""
+        assert self.rec is not None
+        self.rec["tau"][kc, j] = 0.0 if self.plant.is_braked(j) else self.last_tau[j]
         if kc == self.k:
+            self.tick_unusable[j] = True
+        self._taken(j, kc)
+
+    def _taken(self, j: int, kc: int) -> None:
+        if kc == self.k and not self.got[j]:  # (a braked axis's is in from the start)
             self.got[j] = True
             if self.runtime.clock == "lockstep" and self.got.all():
                 self._advance()
+
+    # -- the amplifier watchdog ----------------------------------------------------------------
+
+    def _lockstep_watchdog(self) -> None:
+        """After period k−1 (self.k = k): trip every axis whose last M inputs were unusable."""
+        m = self.sim.safety.watchdog_ticks
+        for j in range(6):
+            if self.plant.is_braked(j):
+                continue
+            self.missing_run[j] = self.missing_run[j] + 1 if self.tick_unusable[j] else 0
+            if m and self.missing_run[j] >= m:
+                self._trip(j, self.k)
+
+    def _realtime_watchdog(self, k: int) -> None:
+        """At sample k: trip every axis whose newest usable command is of a tick < k − M."""
+        m = self.sim.safety.watchdog_ticks
+        if not m:
+            return
+        for j in range(6):
+            if not self.plant.is_braked(j) and self.newest_usable_tick[j] < k - m:
+                self._trip(j, k)
+
+    def _trip(self, j: int, k: int) -> None:
+        self.plant.engage_brake(j)
+        self.pending[j] = []
+        self.last_tau[j] = 0.0
+        self.counters["watchdog_trips"] += 1
+        self.watchdog = {**self.watchdog, str(j + 1): k}
+        self.braked_tick[j], self.q_at_brake[j] = k, float(self.plant.q_lock[j])
+        self.brake_cause[j] = "watchdog"
+        self.publish_status(**self.status_extra())
+
+    # -- the safe stop -------------------------------------------------------------------------
+
+    def on_command(self, command: str, body: dict[str, Any]) -> None:
+        if command != "safe_stop":
+            return
+        recv_ns = time.monotonic_ns()
+        reason = str(body.get("reason", ""))
+        if self.stopping and not self.done:
+            self.counters["safe_stops_ignored"] += 1
+            return
+        if self.state != State.ACTIVE or self.done or self.rec is None:
+            self.publish_status(
+                **{**self.status_extra(), "safe_stop": {"reason": reason, "note": "not active"}}
+            )
+            return
+        self.counters["safe_stops"] += 1
+        self.stopping = True
+        self.stop_reason = reason
+        k0 = self.stop_k0 = self.k
+        self.stop_ids = {"stop_received_ns": recv_ns}
+        detected = body.get("detected_ns")
+        if isinstance(detected, int | float) and math.isfinite(detected):
+            self.stop_ids["detected_ns"] = int(detected)
+            self.stop_ids["detect_to_plant_ns"] = recv_ns - int(detected)
+        if self.runtime.clock == "realtime" and self.sample_out:
+            offset = math.ceil((recv_ns - self.last_publish_ns) / self.h_ns)
+            self.stop_substep = min(max(0, offset), self.n_sub)
+        else:
+            self.stop_substep = 0
+        cut = k0 * self.n_sub + self.stop_substep
+        self.pending = [[(s, tau) for s, tau in ev if s < cut] for ev in self.pending]
+        self.stop_rec = Recorder(
+            math.ceil(self.sim.safety.stop_timeout / self.sim.period - 1e-9) + 10, STOP_FIELDS
+        )
+        if self.sample_out:  # row 0: sample k0, already out (the plant's state is still there)
+            rec, sr = self.rec, self.stop_rec
+            sr["tick"][0], sr["publish_ns"][0] = k0, rec["publish_ns"][k0]
+            sr["q"][0], sr["v"][0], sr["q_meas"][0] = rec["q"][k0], rec["v"][k0], rec["q_meas"][k0]
+        self._update_stop_status()
+        self.publish_status(**self.status_extra())
+        if self.runtime.clock == "lockstep" and self.sample_out:
+            self._stop_check()  # at sample k0: no physics since, the brakes act from substep 0
+        self._free_due = 0.0
+
+    def _stop_row(self, k: int) -> int | None:
+        row = k - self.stop_k0
+        return row if self.stop_rec is not None and 0 <= row < self.stop_rec.n else None
+
+    def _stop_check(self) -> None:
+        """At sample k of a safe stop: note the brakes the plant engaged in period k−1, brake
+        the axes at rest, driven or out of time; all six braked and holding (every |v| below
+        rest_velocity) → done (complete_tick = k)."""
+        k = self.k
+        before = list(self.braked_tick)
+        for j in range(6):  # engaged by the plant during the last period (rest reached)
+            if self.plant.is_braked(j) and self.braked_tick[j] is None:
+                self._stop_braked(j, k - 1, "rest")
+        elapsed = (k - self.stop_k0) * self.sim.period - self.stop_substep * self.sim.physics_substep
+        timeout = elapsed >= self.sim.safety.stop_timeout - 1e-9 or self._stop_row(k + 1) is None
+        speed = np.abs(self.plant.data.qvel)
+        row = self._stop_row(k)
+        sr = self.stop_rec
+        driven = np.zeros(6, dtype=bool)
+        if row is not None and row >= self.sag_ticks and sr is not None:
+            # |v| not below its value at k0 at any of the last SAG_WINDOW's samples (this one too)
+            window = np.abs(sr["v"][row - self.sag_ticks + 1 : row])
+            driven = np.all(window >= np.abs(sr["v"][0]), axis=0) & (speed >= np.abs(sr["v"][0]))
+        if row is not None and row >= self.slow_ticks and sr is not None:
+            # |v| never below SLOW_FRACTION of its value SLOW_WINDOW ago, throughout that window
+            floor = SLOW_FRACTION * np.abs(sr["v"][row - self.slow_ticks])
+            window = np.abs(sr["v"][row - self.slow_ticks + 1 : row])
+            driven |= np.all(window >= floor, axis=0) & (speed >= floor)
+        for j in range(6):
+            if self.plant.is_braked(j):
+                continue
+            if speed[j] < self.sim.safety.rest_velocity:
+                cause = "rest"
+            elif driven[j]:
+                cause = "driven"  # gravity or coupling outdoes the damping: it would sag
+            elif timeout:
+                cause = "timeout"
+                self.stop_timed_out = True
+            else:
+                continue
+            self.plant.engage_brake(j)
+            self._stop_braked(j, k, cause)
+        if row is not None and self.stop_rec is not None:
+            self.stop_rec["braked"][row] = self.plant.braked
+        held = bool(np.all(np.abs(self.plant.data.qvel) < self.sim.safety.rest_velocity))
+        if all(self.plant.is_braked(j) for j in range(6)) and (held or self._stop_row(k + 1) is None):
+            self.done = True
+            self._update_stop_status(complete_tick=k)
+            self.publish_status(**self.status_extra())
+        elif self.braked_tick != before:
+            self._update_stop_status()
+
+    def _stop_braked(self, j: int, k: int, cause: str) -> None:
+        self.braked_tick[j], self.q_at_brake[j] = k, float(self.plant.q_lock[j])
+        self.brake_cause[j] = cause
+
+    def _stop_period(self) -> None:
+        """Integrate period k of a safe stop: the stop's damping on every axis not braked."""
+        k, start = self.k, self.k * self.n_sub
+        stop_from = 0
+        events: list[list[tuple[int, float]]] = [[] for _ in range(6)]
+        if k == self.stop_k0:  # the period the stop began in: commands up to its substep stand
+            stop_from = self.stop_substep
+            events = [
+                [(max(0, s - start), tau) for s, tau in ev if s < start + self.n_sub] for ev in self.pending
+            ]
+        self.pending = [[] for _ in range(6)]
+        row = self._stop_row(k)
+        if row is not None and self.stop_rec is not None and k == self.stop_k0:
+            self.stop_rec["braked"][row] = self.plant.braked  # realtime k0: no check at the sample
+        self.plant.advance(events, stop_from=stop_from)
+        if row is not None and self.stop_rec is not None:
+            self.stop_rec["tau"][row] = self.plant.tau_applied
+        self.k += 1
+        self.sample_out = False
+
+    def _update_stop_status(self, complete_tick: int | None = None) -> None:
+        status: dict[str, Any] = {
+            "reason": self.stop_reason,
+            "started_tick": self.stop_k0,
+            "braked_tick": list(self.braked_tick),
+            "brake_cause": list(self.brake_cause),
+            **self.stop_ids,
+        }
+        if complete_tick is not None:
+            status.update(
+                complete_tick=complete_tick,
+                duration_s=(complete_tick - self.stop_k0) * self.sim.period
+                - self.stop_substep * self.sim.physics_substep,
+                q_at_brake=list(self.q_at_brake),
+                timed_out=self.stop_timed_out,
+                q_end=[float(x) for x in self.plant.data.qpos],
+            )
+        self.stop_status = status
+
+    # -- timed work ----------------------------------------------------------------------------
+
+    def _free_running(self) -> bool:
+        """Lockstep with nothing to wait for: a safe stop, or every axis braked."""
+        return self.stopping or bool(self.got.all())
 
     def next_timeout(self) -> float:
         if self.state != State.ACTIVE or self.done:
             return 0.05
         if self.runtime.clock == "lockstep":
+            if self._free_running():
+                return max(0.0, self._free_due - time.monotonic())
             return max(1e-6, self.wait_started + self.runtime.lockstep_timeout - time.monotonic())
-        published = self.rec is not None and self.rec["publish_ns"][self.k] >= 0
-        due = self.t0_ns + (self.k + 1 if published else self.k) * self.period_ns
+        due = self.t0_ns + (self.k + 1 if self.sample_out else self.k) * self.period_ns
         return (due - time.monotonic_ns()) / 1e9
 
     def on_timeout(self) -> None:
         if self.state != State.ACTIVE or self.done or self.rec is None:
             return
         if self.runtime.clock == "lockstep":
+            if self._free_running():
+                for _ in range(FREE_RUN_TICKS):
+                    if self.done or not self._free_running():
+                        break
+                    if self.stopping:
+                        self._stop_period()
+                        self._publish_sample()
+                    else:
+                        self._advance()
+                self._free_due = time.monotonic() + FREE_RUN_BREATHER
+                return
             missing = [f"joint{j + 1}" for j in range(6) if not self.got[j]]
             self.fail(
                 f"lockstep: no command of tick {self.k} from {', '.join(missing)} within "
@@ -209,14 +658,20 @@ class PlantNode(RoleNode):
             )
             return
         now = time.monotonic_ns()
-        if self.rec["publish_ns"][self.k] >= 0:  # sample k is out: integrate period k first
-            self._advance()
-            if self.done:
-                return
+        if self.sample_out:  # sample k is out: integrate period k first
+            if self.stopping:
+                self._stop_period()
+            else:
+                self._advance()
+                if self.done:
+                    return
         due = self.t0_ns + self.k * self.period_ns
         late_ns = now - due
-        self.rec["wake_late_ns"][self.k] = late_ns
-        if late_ns > self.runtime.overrun_threshold * self.period_ns:
+        overrun = late_ns > self.runtime.overrun_threshold * self.period_ns
+        if overrun:
             self.counters["overruns"] += 1
-            self.rec["overrun"][self.k] = 1.0
+        if not self.stopping:
+            self.rec["wake_late_ns"][self.k] = late_ns
+            if overrun:
+                self.rec["overrun"][self.k] = 1.0
         self._publish_sample()
