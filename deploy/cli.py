@@ -556,7 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
         "exactly as a lost heartbeat would. The run directory's pids.json says where its supervisor is.",
     )
     p.add_argument("--run-dir", required=True, help="the run directory of the running run")
-    p.add_argument("--reason", default="operator e-stop", help="recorded in summary.json")
+    p.add_argument("--reason", default="ddarm estop", help="recorded in summary.json")
     p.set_defaults(func=cmd_estop)
 
     p = sub.add_parser(
@@ -593,6 +593,13 @@ def main(argv: list[str] | None = None) -> int:
     from supervisor.trajectory import TrajectoryError
 
     args = build_parser().parse_args(argv)
+    if args.command != "role":  # SIGTERM unwinds like Ctrl-C: every child is stopped and reaped
+        import signal
+
+        def terminate(signum: int, frame: Any) -> None:
+            raise SystemExit(128 + signum)
+
+        signal.signal(signal.SIGTERM, terminate)
     try:
         return int(args.func(args))
     except (TrajectoryError, ConfigError, FaultSpecError) as e:

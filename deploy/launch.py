@@ -278,7 +278,13 @@ def run_distributed(
                     f"process {first['node']} (pid {first['pid']}) {first['exit']} "
                     f"during the run; see {run_dir / 'logs' / (first['node'] + '.log')}"
                 )
-        if rc not in (0, 4):  # 4: the supervisor stopped the arm safely; the run directory says why
+        if rc not in (0, 4) and exits:  # 4: the supervisor stopped the arm safely (the run dir says why)
+            first = exits[0]
+            raise LaunchFailed(
+                f"process {first['node']} (pid {first['pid']}) {first['exit']} during the run, "
+                f"and the supervisor {describe_exit(rc)}; see {run_dir / 'logs'}"
+            )
+        if rc not in (0, 4):
             reason = ""
             log = run_dir / "logs" / "supervisor.log"
             if log.exists():

@@ -186,6 +186,7 @@ def run_supervisor(
                 runtime,
                 offsets,
                 allow_missing=stop_record is not None,
+                until_tick=None if stop_record is None else stop_record["plant"].get("started_tick"),
             )
             stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
             if stop_record is not None:

@@ -71,6 +71,19 @@ class SchemeRun:
 def tracking_accuracy(run: SchemeRun) -> dict[str, Any]:
     """Max |errors| per joint over the scored samples, and per-joint saturation counts."""
     s = run.scored
+    if not s.any():  # a run stopped before scoring began: nothing to score
+        nan = [float("nan")] * 6
+        return {
+            "scheme": run.scheme,
+            "trajectory": run.trajectory,
+            "max_pos_error": nan,
+            "max_vel_error": nan,
+            "max_pos_error_vs_estimate": nan,
+            "max_vel_error_vs_estimate": nan,
+            "saturation_counts": np.nansum(run["saturated"], axis=0).astype(int).tolist(),
+            "missing_estimates": 0,
+            "scored_ticks": 0,
+        }
     # The joints' own estimates can be missing in a realtime run (a sample lost or late), and a
     # run ended by a safe stop has no samples after it: skip those.
     with np.errstate(invalid="ignore"), warnings.catch_warnings():

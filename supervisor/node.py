@@ -262,7 +262,9 @@ class SupervisorNode(RoleNode):
         if kind == "heartbeat":
             self.lost.add(node)
         if self.stopping:
-            self.during_stop.append({"kind": kind, "node": node, "reason": message})
+            seen = {"kind": kind, "node": node, "reason": message}
+            if seen not in self.during_stop:  # a fault rides every heartbeat of its node: note it once
+                self.during_stop.append(seen)
             if node == "plant" and kind in ("heartbeat", "error"):
                 raise RunFailed(f"the plant was lost during the safe stop: {message}")
             return

@@ -138,12 +138,22 @@ def assemble(
     runtime: RuntimeConfig,
     offsets_ns: dict[str, int] | None = None,
     allow_missing: bool = False,
+    until_tick: int | None = None,
 ) -> tuple[SchemeRun, dict[str, Any], dict[str, np.ndarray]]:
     """(SchemeRun, statistics, raw hop samples) of the run whose telemetry is in `folder`.
 
     allow_missing: a run ended by a safe stop may lack a lost node's file; its series are then
-    missing (NaN, and -1 for times) instead of an error. The plant's file is always needed."""
+    missing (NaN, and -1 for times) instead of an error. The plant's file is always needed.
+    until_tick: keep ticks before it only (a safe stop's first tick: what the nodes did while
+    the plant stopped the arm is not the scheme's)."""
     files = load_node_files(folder)
+    files.pop("stop", None)  # the plant's safe-stop record (stop.npz) is not a node
+    if until_tick is not None and "plant" in files:
+        rows = files["plant"]["q"].shape[0]
+        files = {
+            name: {k: (v[:until_tick] if v.ndim and v.shape[0] == rows else v) for k, v in f.items()}
+            for name, f in files.items()
+        }
     missing = [n for n in ("plant", *(f"joint{j}" for j in range(1, 7))) if n not in files]
     if scheme.uses_dynamics_server and "dynamics" not in files:
         missing.append("dynamics")

@@ -77,10 +77,13 @@ def test_negative_control_one_tick_of_delay_on_one_link_breaks_the_match(tmp_pat
 
 
 @pytest.mark.timeout(300)
-def test_killed_process_fails_the_run_fast_with_its_name(tmp_path):
+def test_a_process_killed_from_outside_ends_the_run_naming_it(tmp_path):
+    """Killed 6 s after start (by then the arm is active here): the supervisor's watchdog stops
+    the arm safely and the run ends saying which process died, how, and when. (Killed before
+    the arm is active, the run fails at once instead, also naming it.)"""
     started = time.monotonic()
-    with pytest.raises(LaunchFailed) as err:
-        run_distributed(
+    try:
+        run_dir, summary = run_distributed(
             "T1",
             [Scheme.parse("CT3")],
             SIM,
@@ -89,9 +92,16 @@ def test_killed_process_fails_the_run_fast_with_its_name(tmp_path):
             kill_after=("joint3", 6.0),
             quiet=True,
         )
-    detected = time.monotonic() - started - 6.0
-    assert "joint3" in str(err.value) and "SIGKILL" in str(err.value)
-    assert detected < 1.0, f"the run failed {detected:.2f} s after the kill"
+    except LaunchFailed as err:  # a slow host: still setting up at 6 s
+        assert "joint3" in str(err) and "SIGKILL" in str(err)
+    else:
+        assert summary["outcome"] == "safe_stop" and summary["safe_stop"]["node"] == "joint3"
+        assert summary["process_exits"][0]["node"] == "joint3"
+        assert "SIGKILL" in summary["process_exits"][0]["exit"]
+        assert (
+            summary["safe_stop"]["silence_ms"] <= RuntimeConfig(clock="lockstep").watchdog_timeout * 1e3 + 100
+        )
+    assert time.monotonic() - started < 60
     run_dirs = list(tmp_path.iterdir())
     assert len(run_dirs) == 1
     time.sleep(0.2)

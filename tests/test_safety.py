@@ -1,0 +1,233 @@
+"""The system's responses to faults, end to end on the nine processes: fallbacks, held commands,
+amplifier watchdogs, safe stops (N misses, tracking error, a killed or hung process, e-stop),
+and never a torque beyond its limit at the plant. Lockstep where the outcome must be
+deterministic; realtime for the heartbeat bound (asserting the reported detection latency)."""
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from processes import ddarm_processes_with
+
+from bus.arm import arm_limits
+from bus.config import RuntimeConfig, Scheme, SimConfig
+from deploy.launch import run_distributed
+from supervisor.report import read_mcap
+
+SIM = SimConfig()
+TAU_MAX = np.asarray(arm_limits().tau_max)
+
+
+def run(tmp_path, schemes="CT3", sim=SIM, **runtime):
+    runtime.setdefault("clock", "lockstep")
+    run_dir, summary = run_distributed(
+        "T1",
+        [Scheme.parse(s) for s in schemes.split(",")],
+        sim,
+        RuntimeConfig(**runtime),
+        out_base=tmp_path,
+        quiet=True,
+    )
+    assert not ddarm_processes_with(str(run_dir))
+    return run_dir, summary
+
+
+def plant_file(run_dir: Path, label: str = "00-CT3") -> dict:
+    with np.load(run_dir / "telemetry" / label / "plant.npz") as f:
+        return {k: f[k] for k in f.files}
+
+
+@pytest.mark.timeout(600)
+def test_lost_torques_fall_back_and_the_run_is_the_same_for_the_same_seed(tmp_path):
+    faults = {"fieldbus": {"drop": 0.03}, "wiring": {"drop": 0.01}}
+    a_dir, a = run(tmp_path / "a", faults=faults, fault_seed=5)
+    b_dir, b = run(tmp_path / "b", faults=faults, fault_seed=5)
+    assert a["outcome"] == b["outcome"] == "completed"
+    ea, eb = a["schemes"][0], b["schemes"][0]
+    assert ea["deadline_misses"]["joint_fallbacks"] > 20  # lost τ(k) → IJC fallback, counted
+    for kind in ("joint_fallbacks", "late_at_plant"):  # (the dynamics budget is wall-clock time)
+        assert ea["deadline_misses"][kind] == eb["deadline_misses"][kind]
+    qa, qb = (
+        read_mcap(a_dir / "timeseries.mcap")["CT3"]["q"],
+        read_mcap(b_dir / "timeseries.mcap")["CT3"]["q"],
+    )
+    assert np.array_equal(qa, qb)  # lockstep + seeded faults: bit for bit
+    plant = plant_file(a_dir)
+    assert int(np.nansum(plant["lost"])) > 0  # lost commands held (zero-order hold), counted
+    assert a["faults"]["injected"]  # what was injected is recorded
+    c_dir, _ = run(tmp_path / "c", faults=faults, fault_seed=6)
+    assert not np.array_equal(qa, read_mcap(c_dir / "timeseries.mcap")["CT3"]["q"])
+
+
+@pytest.mark.timeout(300)
+def test_n_consecutive_deadline_misses_stop_the_arm_safely(tmp_path):
+    # 1 ms of fieldbus latency: every τ(k) misses the 0.7 ms torque wait
+    run_dir, summary = run(tmp_path, faults={"fieldbus": {"delay": 0.001}}, max_consecutive_misses=20)
+    assert summary["outcome"] == "safe_stop"
+    stop = summary["safe_stop"]
+    assert stop["kind"] == "fault" and stop["fault"]["kind"] == "deadline_misses"
+    assert stop["fault"]["consecutive"] == 20 and stop["fault"]["tick"] == 19
+    plant = stop["plant"]
+    assert all(t >= 0 for t in plant["braked_tick"]) and plant["complete_tick"] >= plant["started_tick"]
+
+
+@pytest.mark.timeout(300)
+def test_tracking_error_beyond_its_bound_stops_the_arm(tmp_path):
+    _, summary = run(tmp_path, schemes="IJC1", tracking_error_limit=0.01)
+    stop = summary["safe_stop"]
+    assert summary["outcome"] == "safe_stop" and stop["fault"]["kind"] == "tracking_error"
+    assert stop["fault"]["error"] > 0.01
+
+
+@pytest.mark.timeout(300)
+def test_lost_commands_are_held_and_a_silent_axis_brakes_at_the_amplifier_watchdog(tmp_path):
+    # bursts of 400 lost commands: the plant holds the last torque for 10 ticks, then brakes
+    sim = dataclasses.replace(SIM, safety=dataclasses.replace(SIM.safety, watchdog_ticks=10))
+    run_dir, summary = run(tmp_path, sim=sim, faults={"wiring": {"drop": 0.002, "burst": 400}}, fault_seed=1)
+    entry = summary["schemes"][0]
+    plant = entry["counters"]["plant"]
+    assert plant["lost_commands"] >= 10 and plant["watchdog_trips"] >= 1
+    status = entry["node_status"]["plant"]
+    assert status["braked"] and set(status["watchdog"]) == {str(j) for j in status["braked"]}
+    with np.load(run_dir / "telemetry" / "00-CT3" / "plant.npz") as f:
+        lost = f["lost"]
+    j = status["braked"][0] - 1
+    k_trip = status["watchdog"][str(j + 1)]
+    assert np.nansum(lost[k_trip - 10 : k_trip, j]) == 10  # M lost in a row, then the brake
+
+
+@pytest.mark.timeout(300)
+def test_killed_joint_controller_mid_run_brakes_and_stops_safely_naming_it(tmp_path):
+    kill = [{"action": "kill", "node": "joint3", "at": 1.0}]
+    run_dir, summary = run(tmp_path, process_faults=kill)
+    assert summary["outcome"] == "safe_stop"
+    stop = summary["safe_stop"]
+    assert stop["kind"] == "heartbeat" and stop["node"] == "joint3"
+    assert stop["tick"] >= 500  # 1 s of run time at 2 ms
+    assert [e["node"] for e in summary["process_exits"]] == ["joint3"]
+    assert "SIGKILL" in summary["process_exits"][0]["exit"]
+    plant = stop["plant"]
+    assert len(plant["braked_tick"]) == 6 and all(t >= 0 for t in plant["braked_tick"])
+    with np.load(run_dir / "telemetry" / "00-CT3" / "stop.npz") as f:
+        q, v = f["q"], f["v"]
+    rows = ~np.isnan(q[:, 2])
+    assert np.abs(v[rows][-1]).max() < 0.05  # at rest
+    done = q[rows]
+    assert abs(done[-1, 2] - plant["q_at_brake"][2]) < 1e-3  # gravity-loaded joint 3 held
+
+
+@pytest.mark.timeout(300)
+def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
+    # at a 10 ms period: CT in realtime at 2 ms overloads this 2-core VM (README, benchmark), and
+    # its own misses would stop the arm before the fault does
+    sim = dataclasses.replace(SIM, period=0.01)
+    hang = [{"action": "stop", "node": "dynamics", "at": 1.0}]
+    run_dir, summary = run(
+        tmp_path,
+        sim=sim,
+        clock="realtime",
+        process_faults=hang,
+        max_consecutive_misses=5,
+        torque_wait=0.005,
+        apply_deadline=0.008,
+    )
+    assert summary["outcome"] == "safe_stop"
+    stop = summary["safe_stop"]
+    # the joints noticed first (5 misses × 2 ms < the 40 ms heartbeat timeout), or the watchdog did
+    assert (stop["kind"], stop["node"]) in {("fault", f"joint{j}") for j in range(1, 7)} | {
+        ("heartbeat", "dynamics")
+    }
+    fault = stop["process_faults"][0]
+    assert fault["action"] == "stop" and fault["node"] == "dynamics"
+    assert stop["tick"] >= fault["tick"]  # the stop came after the hang, not from misses before it
+    with np.load(run_dir / "telemetry" / "00-CT3" / "joint1.npz") as f:
+        fallback = f["fallback"]
+    assert np.nansum(fallback[fault["tick"] :]) >= 1  # the joints fell back meanwhile
+
+
+@pytest.mark.timeout(300)
+def test_heartbeat_loss_detected_within_the_bound_in_realtime(tmp_path):
+    kill = [{"action": "kill", "node": "joint5", "at": 0.5, "scheme": "IJC3"}]
+    _, summary = run(tmp_path, schemes="IJC3", clock="realtime", process_faults=kill)
+    stop = summary["safe_stop"]
+    assert stop["kind"] == "heartbeat" and stop["node"] == "joint5"
+    # the bound: heartbeat_timeout (40 ms) − heartbeat_period (10 ms) + a 4 ms check, plus the
+    # watchdog's own measured stall, which is reported, not counted against the bound
+    allowance = 50.0 + stop["watchdog_own_longest_stall_ms"]
+    assert stop["detection_latency_ms"] <= allowance, stop
+    assert stop["stop_delivery_ms"] >= 0
+
+
+@pytest.mark.timeout(300)
+def test_corrupt_messages_never_put_a_torque_beyond_its_limit_at_the_plant(tmp_path):
+    faults = {"fieldbus": {"corrupt": 0.05}, "wiring": {"corrupt": 0.05}}
+    run_dir, summary = run(tmp_path, faults=faults, fault_seed=3, max_consecutive_misses=1000)
+    plant = plant_file(run_dir)
+    tau = plant["tau"][~np.isnan(plant["tau"]).any(axis=1)]
+    assert np.all(np.abs(tau) <= TAU_MAX + 1e-12)
+    assert summary["outcome"] in ("completed", "safe_stop")
+
+
+@pytest.mark.timeout(300)
+def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
+    cmd = [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "run",
+        "--trajectory",
+        "T1",
+        "--scheme",
+        "CT3",
+        "--out",
+        str(tmp_path),
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        run_dir = None
+        end = time.monotonic() + 120
+        while time.monotonic() < end and run_dir is None:
+            dirs = [d for d in tmp_path.iterdir() if (d / "pids.json").exists()]
+            if dirs and len(json.loads((dirs[0] / "pids.json").read_text())["processes"]) == 9:
+                run_dir = dirs[0]
+            time.sleep(0.1)
+        assert run_dir is not None
+        time.sleep(6.0)  # well into the run
+        estop = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "estop", "--run-dir", str(run_dir)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert estop.returncode == 0, estop.stderr
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()  # the launcher stops and reaps its nine processes
+            proc.communicate(timeout=60)
+    assert proc.returncode == 4, err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["outcome"] == "safe_stop" and summary["safe_stop"]["kind"] == "estop"
+    assert "SAFE STOP" in out
+    assert not ddarm_processes_with(str(run_dir))
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(12.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()  # the launcher stops and reaps its nine processes
+            proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    latest = max((d for d in tmp_path.iterdir() if d != run_dir), key=lambda d: d.stat().st_mtime)
+    summary = json.loads((latest / "summary.json").read_text())
+    assert summary["safe_stop"]["kind"] == "estop" and "Ctrl-C" in summary["safe_stop"]["reason"]
+    assert not ddarm_processes_with(str(latest))
