@@ -16,6 +16,10 @@ The run directories (with raw latency histograms) are kept under --out.
 
 Usage: .venv/bin/python bench/distributed.py [--periods 2ms,1ms] [--repeats 10]
            [--baseline-seconds 20] [--knobs default|tuned] [--out runs/bench]
+           [--fieldbus LINK] [--wiring LINK]     (CAN links: the bus load is printed too)
+
+The safety stops are turned off for the benchmark's runs (it measures the runtime; on this VM
+realtime CT misses often enough to trip them).
 """
 
 from __future__ import annotations
@@ -79,7 +83,14 @@ def cpu_table(stats: dict) -> dict[str, float]:
     return {name: round(100 * cpu / wall, 1) for name, cpu in sorted(stats.get("cpu_s", {}).items())}
 
 
-def bench_period(period: float, repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path) -> dict:
+# The benchmark measures the runtime, not its safety responses: on this 2-core VM realtime CT misses
+# often enough to trip them (tests/test_safety.py tests those).
+NO_SAFETY_STOPS = {"max_consecutive_misses": 10**9, "heartbeat_timeout": 2.0, "tracking_error_limit": 1e9}
+
+
+def bench_period(
+    period: float, repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path, links: dict[str, str]
+) -> dict:
     print(f"\n=== period {period * 1e3:g} ms ===", file=sys.stderr, flush=True)
     base = baseline.main(period, baseline_s, "timer,zenoh")
     traj = repeated_t1(out / f"t1x{repeats}.toml", repeats)
@@ -87,11 +98,16 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
     ct3 = [Scheme.parse("CT3")]
     print("realtime run ...", file=sys.stderr, flush=True)
     rt_dir, rt = run_distributed(
-        str(traj), ct3, sim, RuntimeConfig(clock="realtime", knobs=knobs), out_base=out, quiet=True
+        str(traj),
+        ct3,
+        sim,
+        RuntimeConfig(clock="realtime", knobs=knobs, links=links, **NO_SAFETY_STOPS),
+        out_base=out,
+        quiet=True,
     )
     print("lockstep run ...", file=sys.stderr, flush=True)
     ls_dir, ls = run_distributed(
-        str(traj), ct3, sim, RuntimeConfig(clock="lockstep"), out_base=out, quiet=True
+        str(traj), ct3, sim, RuntimeConfig(clock="lockstep", links=links), out_base=out, quiet=True
     )
     q_rt = read_mcap(rt_dir / "timeseries.mcap")["CT3"]["q"]
     q_ls = read_mcap(ls_dir / "timeseries.mcap")["CT3"]["q"]
@@ -126,6 +142,8 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
         "max_pos_error_realtime": rt["max_pos_error"],
         "max_pos_error_lockstep": ls["max_pos_error"],
         "max_abs_q_realtime_vs_lockstep": np.abs(q_rt - q_ls).max(axis=0).tolist(),
+        "links": links,
+        "can_bus_load": rt.get("can_bus_load"),
         "targets": {
             "miss_rate_le_2x_bare_loop": {
                 "value": miss_rate,
@@ -147,7 +165,11 @@ def bench_period(period: float, repeats: int, baseline_s: float, knobs: Realtime
 
 
 def print_report(r: dict) -> None:
-    print(f"\n## CT3 realtime, T = {r['period_ms']:g} ms, {r['ticks']} ticks\n")
+    print(f"\n## CT3 realtime, T = {r['period_ms']:g} ms, {r['ticks']} ticks, links {r['links']}\n")
+    if r.get("can_bus_load"):
+        from bus.can_load import format_run_load
+
+        print(format_run_load(r["can_bus_load"], r["period_ms"] / 1e3) + "\n")
     print("| hop | p50 | p90 | p99 | p99.9 | max (µs) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for hop, v in r["latency_us"].items():
@@ -186,10 +208,15 @@ def print_report(r: dict) -> None:
 
 
 def main(
-    periods: list[float], repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path
+    periods: list[float],
+    repeats: int,
+    baseline_s: float,
+    knobs: RealtimeKnobs,
+    out: Path,
+    links: dict[str, str] | None = None,
 ) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
-    results = [bench_period(p, repeats, baseline_s, knobs, out) for p in periods]
+    results = [bench_period(p, repeats, baseline_s, knobs, out, links or {}) for p in periods]
     for r in results:
         print_report(r)
     path = out / f"bench-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.json"
@@ -210,6 +237,8 @@ if __name__ == "__main__":
         help="tuned: gc frozen and disabled while active, 1 µs timer slack",
     )
     p.add_argument("--out", default="runs/bench")
+    p.add_argument("--fieldbus", help="the fieldbus link, e.g. can:udp_multicast:239.74.163.2:43113")
+    p.add_argument("--wiring", help="the wiring link, e.g. can:udp_multicast:239.74.163.2:43114")
     a = p.parse_args()
     main(
         [parse_duration(x) for x in a.periods.split(",")],
@@ -217,4 +246,5 @@ if __name__ == "__main__":
         a.baseline_seconds,
         TUNED if a.knobs == "tuned" else RealtimeKnobs(),
         Path(a.out),
+        {name: getattr(a, name) for name in ("fieldbus", "wiring") if getattr(a, name)},
     )

@@ -112,10 +112,15 @@ def test_a_process_killed_from_outside_ends_the_run_naming_it(tmp_path):
 def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path):
     """Behaviour, not timing (this VM stalls): the realtime clock runs the whole trajectory,
     every deadline miss is counted and declared, and no process outlives the run."""
-    run_dir, summary = run_distributed(
-        "T1", [Scheme.parse("CT3")], SIM, RuntimeConfig(clock="realtime"), out_base=tmp_path, quiet=True
+    # the safety stops off: CT at 2 ms overloads this 2-core VM, and its misses would stop the arm
+    # (tests/test_safety.py tests those responses)
+    relaxed = RuntimeConfig(
+        clock="realtime", max_consecutive_misses=10**9, heartbeat_timeout=2.0, tracking_error_limit=1e9
     )
-    assert summary["clock"] == "realtime"
+    run_dir, summary = run_distributed(
+        "T1", [Scheme.parse("CT3")], SIM, relaxed, out_base=tmp_path, quiet=True
+    )
+    assert summary["clock"] == "realtime" and summary["outcome"] == "completed"
     assert summary["ticks"] == len(reference("CT3").t)
     kinds = summary["deadline_misses_by_kind"]
     assert kinds["total"] == kinds["joint_fallbacks"] + kinds["late_at_plant"] == summary["deadline_misses"]
