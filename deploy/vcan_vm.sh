@@ -19,9 +19,10 @@
 #   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
 #                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
-#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1500)
-#   VCAN_EXPECT      if set: exit 1 unless exactly this many passed and none failed, errored or
-#                    was skipped
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 3000)
+#   VCAN_EXPECT      exit 1 unless exactly this many passed and none failed, errored or was
+#                    skipped (default, with the default arguments: the number of vcan tests
+#                    pytest collects here on the host, which must be > 0)
 # Exit status: 1 if the JUnit XML is missing (the VM did not run the tests) or VCAN_EXPECT is not
 # met; otherwise the guest's (pytest's) status. 124 from `timeout` means the VM hung.
 # First run installs (idempotently) qemu-system-x86, busybox-static, linux-image-amd64 (apt) and
@@ -34,8 +35,16 @@ ROOT=$(pwd)
 VIRTME_NG_VERSION=1.42
 RESULTS=${VCAN_RESULTS:-/tmp/ddarm-vcan}
 MEMORY=${VCAN_VM_MEMORY:-3G}
-TIMEOUT=${VCAN_VM_TIMEOUT:-1500}
-[[ $# -gt 0 ]] || set -- -m vcan tests
+TIMEOUT=${VCAN_VM_TIMEOUT:-3000}
+if [[ $# -eq 0 ]]; then
+    set -- -m vcan tests
+    if [[ -z ${VCAN_EXPECT:-} && -x .venv/bin/python ]]; then
+        VCAN_EXPECT=$(.venv/bin/python -m pytest -m vcan --collect-only -q -p no:cacheprovider tests 2>/dev/null \
+            | grep -c '::' || true)
+        [[ $VCAN_EXPECT -gt 0 ]] || { echo "vcan VM: pytest collects no vcan tests here" >&2; exit 1; }
+        echo "vcan VM: expecting $VCAN_EXPECT vcan tests to pass"
+    fi
+fi
 
 # --- 1. Install what is missing -------------------------------------------------------------
 missing=()
