@@ -46,7 +46,6 @@ from bus.transport import (
 log = logging.getLogger(__name__)
 
 CAN_INTERFACES = ("socketcan", "udp_multicast", "virtual")
-LINKS = ("fieldbus", "wiring")
 DEFAULT_UDP_PORT = 43113
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in an error frame's id (linux/can/error.h)
 

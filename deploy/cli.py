@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from typing import Any
 
@@ -20,12 +19,14 @@ from bus.config import ALL_SCHEMES, ConfigError, Scheme, SimConfig
 
 
 def parse_duration(text: str) -> float:
-    """'2ms', '500us', '0.002s' or '0.002' (seconds) → seconds."""
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(ms|us|µs|s)?\s*", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"not a duration: {text!r} (e.g. 2ms, 500us, 0.002s)")
-    scale = {"ms": 1e-3, "us": 1e-6, "µs": 1e-6, "s": 1.0, None: 1.0}[m.group(2)]
-    return float(m.group(1)) * scale
+    """'2ms', '500us', '0.002s' or '0.002' (seconds) → seconds (for argparse)."""
+    from bus.faults import FaultSpecError
+    from bus.faults import parse_duration as duration
+
+    try:
+        return duration(text)
+    except FaultSpecError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def parse_schemes(text: str) -> list[Scheme]:
