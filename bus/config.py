@@ -256,7 +256,8 @@ class RuntimeConfig:
       nine schemes on T1, RCT1 on joint 2, reaches 0.505 rad).
     heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
-      40 ms in realtime, 2 s in lockstep, whose hosts may be slow: see `watchdog_timeout`).
+      10 ms and 40 ms in realtime; 100 ms and 2 s in lockstep, whose hosts may be slow — an
+      emulated VM chokes on 800 heartbeats a second: see `beat_period`, `watchdog_timeout`).
     timeout_scale: multiplies every wall-clock timeout of the supervisor (start-up, each step,
       lockstep progress, the lockstep heartbeat watchdog): for slow hosts, such as the emulated VM
       of the vcan tests (≈ 50× slower). The realtime watchdog is not scaled.
@@ -277,7 +278,7 @@ class RuntimeConfig:
     process_faults: list[dict[str, Any]] = field(default_factory=list)
     max_consecutive_misses: int = 20
     tracking_error_limit: float = 1.0
-    heartbeat_period: float = 0.01
+    heartbeat_period: float | None = None
     heartbeat_timeout: float | None = None
     timeout_scale: float = 1.0
     knobs: RealtimeKnobs = field(default_factory=lambda: RealtimeKnobs())
@@ -328,7 +329,7 @@ class RuntimeConfig:
             raise ConfigError("dynamics_slow must be a finite time ≥ 0 s")
         if self.max_consecutive_misses < 1:
             raise ConfigError("max_consecutive_misses must be ≥ 1")
-        if not self.watchdog_timeout > self.heartbeat_period > 0:
+        if not self.watchdog_timeout > self.beat_period > 0:
             raise ConfigError("heartbeat_timeout must exceed heartbeat_period > 0")
         if not (math.isfinite(self.timeout_scale) and self.timeout_scale >= 1):
             raise ConfigError("timeout_scale must be ≥ 1")
@@ -337,6 +338,13 @@ class RuntimeConfig:
         for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0")
+
+    @property
+    def beat_period(self) -> float:
+        """Every node's heartbeat (STATUS) period, s (heartbeat_period or its default)."""
+        if self.heartbeat_period is not None:
+            return self.heartbeat_period
+        return 0.01 if self.clock == "realtime" else 0.1
 
     @property
     def watchdog_timeout(self) -> float:

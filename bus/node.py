@@ -317,7 +317,7 @@ class RoleNode(Node):
         super().__init__(name, transport, keys)
         self.sim, self.runtime = sim, runtime
         self.telemetry_dir = Path(telemetry_dir)
-        self.heartbeat_period = runtime.heartbeat_period
+        self.heartbeat_period = runtime.beat_period
 
 
 class Recorder:

@@ -76,7 +76,7 @@ for dev in vcan0 vcan1; do ip link add dev \$dev type vcan; ip link set up \$dev
 ip link set lo up
 ip link set lo multicast on
 out=\$(ip route add 239.0.0.0/8 dev lo 2>&1) || grep -q 'File exists' <<<"\$out" || { echo "\$out"; exit 1; }
-export DDARM_VCAN=1
+export DDARM_VCAN=1 DDARM_VCAN_OUT=$(printf '%q' "$RESULTS")  # tests may keep run dirs there
 set +e
 .venv/bin/python -m pytest $(printf '%q ' "$@")--junitxml=$(printf '%q' "$XML") -p no:cacheprovider
 rc=\$?

@@ -251,7 +251,7 @@ class SupervisorNode(RoleNode):
                     node,
                     f"{node} lost: no heartbeat for {silence * 1e3:.0f} ms",
                     silence_ms=round(silence * 1e3, 1),
-                    detection_latency_ms=round((silence - self.runtime.heartbeat_period) * 1e3, 1),
+                    detection_latency_ms=round((silence - self.runtime.beat_period) * 1e3, 1),
                     watchdog_timeout_ms=round(limit * 1e3, 1),
                     watchdog_own_longest_stall_ms=round(self.longest_own_stall * 1e3, 1),
                     watchdog_own_stalls=self.own_stalls,

@@ -172,8 +172,11 @@ def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
     links = {"fieldbus": "can:socketcan:vcan0", "wiring": "can:socketcan:vcan1"}
     schemes = [Scheme.parse(s) for s in ("CT3", "RCT3", "IJC3")]
     # software emulation is ~50× slower: nine processes take minutes to import their libraries
-    runtime = RuntimeConfig(clock="lockstep", links=links, lockstep_timeout=600.0, timeout_scale=30.0)
-    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path, quiet=True)
+    runtime = RuntimeConfig(
+        clock="lockstep", links=links, lockstep_timeout=600.0, timeout_scale=30.0, heartbeat_period=0.5
+    )
+    out = Path(os.environ.get("DDARM_VCAN_OUT", tmp_path))  # in the VM: a folder the host can watch
+    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True)
     distance = check_against_reference(run_dir, summary, links)
     print("\nvcan: quantized run vs the unquantized reference, max |Δq| (rad):", distance)
     lines = decode_with_cantools(run_dir / "can" / "fieldbus.log")
