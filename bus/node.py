@@ -132,9 +132,10 @@ class Node:
                 "pid": os.getpid(),
                 "counters": dict(self.counters),
                 "error": self.last_error,
-                "peers": self.transport.peer_count(),
                 **extra,
             }
+            if self.state != State.ACTIVE:  # asking zenoh for its links can block for ms: not then
+                body["peers"] = self.transport.peer_count()
             self._status_pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
 
     def _beat(self) -> None:

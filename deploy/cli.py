@@ -191,6 +191,7 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
         "dynamics_budget",
         "max_consecutive_misses",
         "tracking_error_limit",
+        "heartbeat_timeout",
     ):
         value = getattr(args, name, None)
         if value is not None:
@@ -467,6 +468,12 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         dest="max_consecutive_misses",
         type=int,
         help="N deadline misses in a row at a joint → safe stop (default 20)",
+    )
+    faults.add_argument(
+        "--heartbeat-timeout",
+        dest="heartbeat_timeout",
+        type=parse_duration,
+        help="a node silent this long with the arm active → safe stop (default 150ms realtime, 2s lockstep)",
     )
     faults.add_argument(
         "--tracking-limit",

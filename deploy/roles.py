@@ -189,6 +189,7 @@ def run_supervisor(
                 until_tick=None if stop_record is None else stop_record["plant"].get("started_tick"),
             )
             stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
+            stats["heartbeats"] = node.heartbeat_report()
             if stop_record is not None:
                 stats["safe_stop"] = stop_record
             runs.append(run)

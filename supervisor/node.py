@@ -12,7 +12,7 @@ node and the reason. While the arm is active the watchdog is strict, and every t
 safe stop (SafetyStop, a RunFailed), driven by this state machine:
 
     state      event                                                → action, next state
-    WATCHING   a node silent > runtime.watchdog_timeout (40 ms rt)  → safe stop  STOPPING
+    WATCHING   a node silent > runtime.watchdog_timeout (150 ms rt) → safe stop  STOPPING
     WATCHING   a joint's STATUS "fault": N deadline misses in a row,
                or tracking error > tracking_error_limit              → safe stop  STOPPING
     WATCHING   a node in ERROR                                       → safe stop  STOPPING
@@ -26,8 +26,9 @@ safe stop (SafetyStop, a RunFailed), driven by this state machine:
 Safe stop = CONTROL safe_stop to the plant, which then ignores the joints, damps every axis and
 engages the holding brakes (plant_sim.node). The watchdog tells its own stall from a peer's
 silence: it checks every few ms; a check that comes more than half the timeout after the
-previous one means this process stalled (the VM pauses), so that round declares nobody lost
-(the queued heartbeats are read first) and the stall is counted and reported. A detection
+previous one means this process stalled (this VM pauses whole, up to ~120 ms), so that round
+declares nobody lost, the stall is counted and reported, and every peer's silence is counted
+from the end of the stall (their heartbeats were held up by the same pause). A detection
 reports the silence, the detection latency (silence − heartbeat_period: past the heartbeat that
 did not come) and the watchdog's own longest stall while watching.
 """
@@ -92,6 +93,8 @@ class SupervisorNode(RoleNode):
         self.lost: set[str] = set()
         self.own_stalls = 0
         self.longest_own_stall = 0.0
+        self._stall_end = 0.0
+        self.heartbeat_gaps: dict[str, list[float]] = {}  # node → gaps between its STATUS while watching
         self.during_stop: list[dict[str, Any]] = []
         self.pending_process_faults: list[dict[str, Any]] = []
         self.process_faults_done: list[dict[str, Any]] = []
@@ -137,6 +140,7 @@ class SupervisorNode(RoleNode):
             if self.watching and gap > silence_limit / 2:
                 self.own_stalls += 1  # we stalled, not (necessarily) the others: read the queue first
                 self.longest_own_stall = max(self.longest_own_stall, gap)
+                self._stall_end = now  # and give every peer a fresh timeout from here
             elif self.inbox.empty():
                 self._check_silence(now, silence_limit)
             try:
@@ -166,7 +170,11 @@ class SupervisorNode(RoleNode):
             if node not in NODES:
                 continue
             self.status[node] = body
-            self.last_seen[node] = recv_ns / 1e9  # when it arrived, not when we got round to it
+            arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
+            if self.watching and node in self.last_seen:
+                gaps = self.heartbeat_gaps.setdefault(node, [])
+                gaps.append(arrived - self.last_seen[node])
+            self.last_seen[node] = arrived
             if "ack" in body:
                 self.acks[node] = (body["ack"], body.get("run"))
             if body.get("clock_seq") is not None and body["clock_seq"] == getattr(self, "_clock_seq", None):
@@ -187,6 +195,28 @@ class SupervisorNode(RoleNode):
                     + (f" (|q_d − q| = {fault['error']} rad)" if "error" in fault else ""),
                     fault=fault,
                 )
+
+    def heartbeat_report(self) -> dict[str, Any]:
+        """Gaps between each node's STATUS while the arm was active (ms): the watchdog's margin."""
+        import numpy as np
+
+        out: dict[str, Any] = {}
+        for node, gaps in sorted(self.heartbeat_gaps.items()):
+            g = np.asarray(gaps) * 1e3
+            if g.size:
+                out[node] = {
+                    "n": int(g.size),
+                    "p50": round(float(np.median(g)), 1),
+                    "p99": round(float(np.percentile(g, 99)), 1),
+                    "max": round(float(g.max()), 1),
+                }
+        return {
+            "period_ms": self.runtime.beat_period * 1e3,
+            "watchdog_timeout_ms": self.runtime.watchdog_timeout * 1e3,
+            "own_stalls": self.own_stalls,
+            "own_longest_stall_ms": round(self.longest_own_stall * 1e3, 1),
+            "gaps_ms": out,
+        }
 
     def _inject_process_faults(self) -> None:
         """runtime.process_faults due at the plant's tick: SIGKILL or SIGSTOP (for=: SIGCONT after)
@@ -243,7 +273,8 @@ class SupervisorNode(RoleNode):
     def _check_silence(self, now: float, limit: float) -> None:
         for node, seen in self.last_seen.items():
             silence = now - seen
-            if silence > limit and node not in self.lost:
+            counted = now - max(seen, self._stall_end)  # a pause of this host is not their silence
+            if counted > limit and node not in self.lost:
                 if not self.watching and not self.stopping:
                     raise RunFailed(f"{node} stopped sending heartbeats ({silence:.1f} s of silence)")
                 self._trouble(
@@ -255,6 +286,7 @@ class SupervisorNode(RoleNode):
                     watchdog_timeout_ms=round(limit * 1e3, 1),
                     watchdog_own_longest_stall_ms=round(self.longest_own_stall * 1e3, 1),
                     watchdog_own_stalls=self.own_stalls,
+                    silence_counted_ms=round(counted * 1e3, 1),
                 )
 
     def _trouble(self, kind: str, node: str, message: str, **detail: Any) -> None:
@@ -349,6 +381,7 @@ class SupervisorNode(RoleNode):
             return bool(st.get("done"))
 
         self.watching, self.own_stalls, self.longest_own_stall = True, 0, 0.0
+        self.heartbeat_gaps = {}
         self.pending_process_faults = [
             dict(f) for f in self.runtime.process_faults if f.get("scheme", scheme.name) == scheme.name
         ]

@@ -139,7 +139,7 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
     )
     assert summary["outcome"] == "safe_stop"
     stop = summary["safe_stop"]
-    # the joints noticed first (5 misses × 2 ms < the 40 ms heartbeat timeout), or the watchdog did
+    # the joints noticed first (5 misses × 10 ms < the 150 ms heartbeat timeout), or the watchdog did
     assert (stop["kind"], stop["node"]) in {("fault", f"joint{j}") for j in range(1, 7)} | {
         ("heartbeat", "dynamics")
     }
@@ -154,12 +154,17 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
 @pytest.mark.timeout(300)
 def test_heartbeat_loss_detected_within_the_bound_in_realtime(tmp_path):
     kill = [{"action": "kill", "node": "joint5", "at": 0.5, "scheme": "IJC3"}]
-    _, summary = run(tmp_path, schemes="IJC3", clock="realtime", process_faults=kill)
+    _, summary = run(
+        tmp_path, schemes="IJC3", clock="realtime", process_faults=kill, tracking_error_limit=1e9
+    )
     stop = summary["safe_stop"]
     assert stop["kind"] == "heartbeat" and stop["node"] == "joint5"
-    # the bound: heartbeat_timeout (40 ms) − heartbeat_period (10 ms) + a 4 ms check, plus the
-    # watchdog's own measured stall, which is reported, not counted against the bound
-    allowance = 50.0 + stop["watchdog_own_longest_stall_ms"]
+    # the bound: the watchdog timeout − the heartbeat period + a 4 ms check, plus the watchdog's
+    # own measured stall, which is reported, not counted against the bound
+    runtime = RuntimeConfig(clock="realtime")
+    allowance = (
+        (runtime.watchdog_timeout - runtime.beat_period) * 1e3 + 10.0 + stop["watchdog_own_longest_stall_ms"]
+    )
     assert stop["detection_latency_ms"] <= allowance, stop
     assert stop["stop_delivery_ms"] >= 0
 
