@@ -65,20 +65,22 @@ def run_campaign(
             "encoder_noise_std": noise,
             "schemes": {},
         }
-        try:
-            run_dir, summary = run_distributed(
-                trajectory, schemes, point_sim, point_runtime, out_base=out / "points", quiet=True
-            )
-            point["run_dir"] = str(run_dir)
+        for scheme in schemes:  # a run of its own each: a safe stop of one must not end the others
+            try:
+                run_dir, summary = run_distributed(
+                    trajectory, [scheme], point_sim, point_runtime, out_base=out / "points", quiet=True
+                )
+            except LaunchFailed as e:
+                point.setdefault("errors", {})[scheme.name] = str(e)
+                continue
             for entry in summary["schemes"]:
                 point["schemes"][entry["scheme"]] = {
                     "max_pos_error_j123": round(max(_finite(entry["max_pos_error"][:3])), 6),
                     "deadline_misses": entry["deadline_misses"]["total"],
                     "outcome": entry.get("outcome", "completed"),
                     "reason": entry.get("safe_stop", {}).get("reason", ""),
+                    "run_dir": str(run_dir),
                 }
-        except LaunchFailed as e:
-            point["error"] = str(e)
         points.append(point)
         (out / "campaign.json").write_text(json.dumps({"trajectory": trajectory, "points": points}, indent=2))
     (out / "campaign.md").write_text(format_campaign(points, [s.name for s in schemes]) + "\n")

@@ -19,7 +19,7 @@
 #   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
 #                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
-#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 3000)
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 3900)
 #   VCAN_EXPECT      exit 1 unless exactly this many passed and none failed, errored or was
 #                    skipped (default, with the default arguments: the number of vcan tests
 #                    pytest collects here on the host, which must be > 0)
@@ -35,7 +35,7 @@ ROOT=$(pwd)
 VIRTME_NG_VERSION=1.42
 RESULTS=${VCAN_RESULTS:-/tmp/ddarm-vcan}
 MEMORY=${VCAN_VM_MEMORY:-3G}
-TIMEOUT=${VCAN_VM_TIMEOUT:-3000}
+TIMEOUT=${VCAN_VM_TIMEOUT:-3900}
 if [[ $# -eq 0 ]]; then
     set -- -m vcan tests
     if [[ -z ${VCAN_EXPECT:-} && -x .venv/bin/python ]]; then

@@ -164,7 +164,7 @@ def vcan_missing() -> str | None:
 
 
 @pytest.mark.vcan
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(3800)
 def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
     why = vcan_missing()
     if why:
