@@ -235,7 +235,9 @@ class SupervisorNode(RoleNode):
             sig = signal.SIGKILL if fault["action"] == "kill" else signal.SIGSTOP
             done = {**fault, "pid": pid, "tick": tick, "t_ns": time.monotonic_ns()}
             try:
-                os.kill(pid, sig) if pid > 0 else None
+                if pid <= 0:
+                    raise ProcessLookupError(pid)
+                os.kill(pid, sig)
             except ProcessLookupError:
                 done["error"] = "no such process"
             print(
@@ -252,13 +254,10 @@ class SupervisorNode(RoleNode):
 
     def resume_stopped(self) -> None:
         """SIGCONT every process a fault stopped (so it can be shut down and reaped)."""
-        import signal
-
         for fault in self.process_faults_done:
             if fault["action"] == "stop" and fault.get("pid"):
                 self._sigcont(int(fault["pid"]))
         self._resume.clear()
-        del signal
 
     @staticmethod
     def _sigcont(pid: int) -> None:
