@@ -129,28 +129,12 @@ class FrameCodec:
         msg = m.decode(payload)
         tick = msg.header.k % TICK_MODULUS
         if isinstance(msg, m.Sample):
-            out = []
-            for frame_msg in self.encoder:
-                values: dict[str, float | int] = {"Tick": tick}
-                for sig in frame_msg.signals:
-                    if sig.name.startswith("Counts"):
-                        values[sig.name] = int(msg.counts[int(sig.name[6:]) - 1])
-                    elif sig.name.startswith("VMeas"):
-                        values[sig.name] = float(msg.v_meas[int(sig.name[5:]) - 1])
-                out.append(self._encode(frame_msg, values))
-            return out
+            return self._per_joint_frames(self.encoder, tick, {"Counts": msg.counts, "VMeas": msg.v_meas})
         if isinstance(msg, m.JointStateMsg):
             j = msg.header.joint
             return [self._encode(self.state[j], {"Tick": tick, "Q": msg.q, "V": msg.v_hat, "U": msg.u})]
         if isinstance(msg, m.Torque):
-            out = []
-            for frame_msg in self.torque:
-                values = {"Tick": tick}
-                for sig in frame_msg.signals:
-                    if sig.name.startswith("Tau"):
-                        values[sig.name] = float(msg.tau[int(sig.name[3:]) - 1])
-                out.append(self._encode(frame_msg, values))
-            return out
+            return self._per_joint_frames(self.torque, tick, {"Tau": msg.tau})
         if isinstance(msg, m.Command):
             j = msg.header.joint
             values = {
@@ -163,6 +147,21 @@ class FrameCodec:
         if isinstance(msg, m.SegmentMsg):
             return self._segment_frames(msg)
         raise ValueError(f"{msg.header.type.name} does not ride CAN (the control plane stays on zenoh)")
+
+    def _per_joint_frames(self, frame_msgs: list[Any], tick: int, series: dict[str, Any]) -> list[Frame]:
+        """The frames of a message that carries a value per joint (signal PREFIXj, j = 1..6):
+        `series` maps each signal prefix to the six values; each frame takes the joints the DBC
+        gives it."""
+        out = []
+        for frame_msg in frame_msgs:
+            values: dict[str, float | int] = {"Tick": tick}
+            for sig in frame_msg.signals:
+                prefix, joint = sig.name.rstrip("0123456789"), sig.name[len(sig.name.rstrip("0123456789")) :]
+                if prefix in series and joint:
+                    x = series[prefix][int(joint) - 1]
+                    values[sig.name] = int(x) if prefix == "Counts" else float(x)
+            out.append(self._encode(frame_msg, values))
+        return out
 
     def _segment_frames(self, msg: m.SegmentMsg) -> list[Frame]:
         seg = msg.segment
