@@ -45,7 +45,7 @@ from typing import Any
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
 
-__all__ = ["NODES", "RunFailed", "SafetyStop", "SupervisorNode"]
+__all__ = ["NODES", "RunFailed", "SafetyStop", "StepTimeout", "SupervisorNode"]
 from bus.node import NODE_NAMES, RoleNode
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
 from supervisor.trajectory import Trajectory
@@ -55,6 +55,10 @@ NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 
 class RunFailed(RuntimeError):
     """The distributed run cannot go on; the message names the node and the reason."""
+
+
+class StepTimeout(RunFailed):
+    """A step did not finish in time (the message says which and who was never heard from)."""
 
 
 class SafetyStop(RunFailed):
@@ -131,7 +135,7 @@ class SupervisorNode(RoleNode):
             if now > end:
                 missing = [n for n in NODES if n not in self.status]
                 hint = f" (never heard from: {', '.join(missing)})" if missing else ""
-                raise RunFailed(
+                raise StepTimeout(
                     f"timed out after {timeout * self.runtime.timeout_scale:g} s waiting for {what}{hint}"
                 )
             gap, last_check = now - last_check, now
@@ -328,12 +332,22 @@ class SupervisorNode(RoleNode):
         offset = t_node − (t_sent + t_back)/2, from the probe with the smallest round trip; its
         error is at most half that round trip. Stored in `clock_offsets` (node → offset_ns, rtt_ns)."""
         self.clock_offsets = {}
-        for seq in range(probes):
+        seq, rounds, attempts = 0, 0, 0
+        while rounds < probes:
+            # A probe sent while peers' subscriptions are still propagating (a slow host just
+            # after the mesh formed) can miss a node: send it again, as a new probe, up to 10 times.
+            seq, attempts = seq + 1, attempts + 1
             t0 = time.monotonic_ns()
             self._clock_replies = {}
             self._clock_seq = seq
             self.send("clock", seq=seq, t0=t0)
-            self.pump(lambda: len(self._clock_replies) == len(NODES), 10.0, "clock probe replies")
+            try:
+                self.pump(lambda: len(self._clock_replies) == len(NODES), 2.0, "clock probe replies")
+            except StepTimeout:
+                if attempts >= probes + 10:
+                    raise
+                continue
+            rounds += 1
             for node, (t_node, t_back) in self._clock_replies.items():
                 rtt, offset = t_back - t0, t_node - (t0 + t_back) // 2
                 if node not in self.clock_offsets or rtt < self.clock_offsets[node][1]:
