@@ -424,7 +424,12 @@ class SupervisorNode(RoleNode):
             return "complete_tick" in self.status.get("plant", {}).get("safe_stop", {})
 
         try:
-            self.pump(complete, self.sim.safety.stop_timeout + 5.0, "the plant to complete its safe stop")
+            # lockstep: the plant free-runs the stop as fast as this host lets it (can be slower than
+            # real time); realtime: on the wall clock
+            pace = 30.0 if self.runtime.clock == "lockstep" else 1.5
+            self.pump(
+                complete, 5.0 + self.sim.safety.stop_timeout * pace, "the plant to complete its safe stop"
+            )
             plant_stop = dict(self.status["plant"]["safe_stop"])
             alive = [n for n in NODES if n not in self.lost]
             self.send("deactivate", run_index=run_index, nodes=alive)

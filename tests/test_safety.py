@@ -179,6 +179,14 @@ def test_corrupt_messages_never_put_a_torque_beyond_its_limit_at_the_plant(tmp_p
     assert summary["outcome"] in ("completed", "safe_stop")
 
 
+def nine_up(run_dir: Path) -> bool:
+    """The launcher has recorded all nine processes (pids.json may be mid-write: not yet)."""
+    try:
+        return len(json.loads((run_dir / "pids.json").read_text())["processes"]) == 9
+    except (OSError, ValueError, KeyError):
+        return False
+
+
 @pytest.mark.timeout(300)
 def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
     cmd = [
@@ -198,8 +206,8 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
         run_dir = None
         end = time.monotonic() + 120
         while time.monotonic() < end and run_dir is None:
-            dirs = [d for d in tmp_path.iterdir() if (d / "pids.json").exists()]
-            if dirs and len(json.loads((dirs[0] / "pids.json").read_text())["processes"]) == 9:
+            dirs = [d for d in tmp_path.iterdir() if nine_up(d)]
+            if dirs:
                 run_dir = dirs[0]
             time.sleep(0.1)
         assert run_dir is not None
@@ -224,7 +232,12 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(12.0)
+        end = time.monotonic() + 120
+        while time.monotonic() < end:  # the second run's nine processes are up
+            if any(nine_up(d) for d in tmp_path.iterdir() if d != run_dir):
+                break
+            time.sleep(0.1)
+        time.sleep(6.0)  # well into the run, as above
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
