@@ -153,15 +153,26 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_heartbeat_loss_detected_within_the_bound_in_realtime(tmp_path):
+    # A 300 ms timeout, not the 150 ms default: with nine processes on two cores a healthy peer
+    # is now and then descheduled for ~150 ms (CI once saw joint3 declared lost before the killed
+    # joint5); the bound checked is relative to the configured timeout either way.
+    runtime = RuntimeConfig(clock="realtime", heartbeat_timeout=0.3)
     kill = [{"action": "kill", "node": "joint5", "at": 0.5, "scheme": "IJC3"}]
     _, summary = run(
-        tmp_path, schemes="IJC3", clock="realtime", process_faults=kill, tracking_error_limit=1e9
+        tmp_path,
+        schemes="IJC3",
+        clock="realtime",
+        process_faults=kill,
+        tracking_error_limit=1e9,
+        heartbeat_timeout=runtime.heartbeat_timeout,
     )
     stop = summary["safe_stop"]
-    assert stop["kind"] == "heartbeat" and stop["node"] == "joint5"
+    assert stop["kind"] == "heartbeat" and stop["node"] == "joint5", (
+        stop,
+        summary["schemes"][0].get("heartbeats"),
+    )
     # the bound: the watchdog timeout − the heartbeat period + a 4 ms check, plus the watchdog's
     # own measured stall, which is reported, not counted against the bound
-    runtime = RuntimeConfig(clock="realtime")
     allowance = (
         (runtime.watchdog_timeout - runtime.beat_period) * 1e3 + 10.0 + stop["watchdog_own_longest_stall_ms"]
     )
