@@ -26,6 +26,7 @@ in-process reference bit for bit.
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
 | LOST | the lost message's key | fault layer → its receiver (lockstep) | lost type u8 (bus.faults) |
+| TELEMETRY | telemetry/{node} | plant, dynamics, joints → supervisor | u32 n, n bytes JSON meta, a file |
 
 {j} in keys is the 1-based joint number, as people count joints. The plant and the dynamics
 server read the six joints' keys with one wildcard subscription each (one callback thread).
@@ -33,12 +34,19 @@ The six encoder readings of a sample travel in one message: each zenoh put costs
 and six puts in a row would delay the sixth joint's sample (a CAN wiring link would send a
 frame per joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share
 one network.
+
+TELEMETRY carries a node's telemetry file of one run ({node, label, file, sha256} and the bytes)
+to the supervisor, which writes it into the run directory (so hosts need not share a file
+system): sent once at deactivate (reliable, off the tick path). `decode` refuses a file name or label that is not a plain name (no path) and a
+file whose SHA-256 does not match.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
@@ -64,6 +72,7 @@ class MessageType(IntEnum):
     CONTROL = 6
     STATUS = 7
     LOST = 8
+    TELEMETRY = 9
 
 
 PAYLOADS = {
@@ -144,7 +153,21 @@ class Lost:
     lost_type: MessageType
 
 
-Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json | Lost
+@dataclass(frozen=True)
+class Telemetry:
+    """One telemetry file of one run of a node (label: the run's subfolder, e.g. "00-CT3")."""
+
+    header: Header
+    node: str
+    label: str
+    file: str
+    data: bytes
+
+
+Message = Sample | JointStateMsg | Torque | Command | SegmentMsg | Json | Lost | Telemetry
+
+#: What a TELEMETRY label or file name may be: a plain name, never a path.
+PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 
 
 LATENCY_NOT_MEASURED = -2
@@ -241,6 +264,42 @@ def encode_json(t: MessageType, body: dict[str, Any], send_ns: int, k: int = 0) 
     return _header(t, ALL_JOINTS, k, 0.0, 0.0, send_ns) + json.dumps(body).encode()
 
 
+def encode_telemetry(node: str, label: str, file: str, data: bytes, send_ns: int) -> bytes:
+    """TELEMETRY: `data` (a file's bytes) as the file `file` of run `label` of `node`."""
+    for what, name in (("label", label), ("file", file)):
+        if not PLAIN_NAME.fullmatch(name):
+            raise ValueError(f"telemetry {what} {name!r} is not a plain name")
+    meta = json.dumps(
+        {"node": node, "label": label, "file": file, "sha256": hashlib.sha256(data).hexdigest()}
+    ).encode()
+    return (
+        _header(MessageType.TELEMETRY, ALL_JOINTS, 0, 0.0, 0.0, send_ns)
+        + struct.pack("<I", len(meta))
+        + meta
+        + data
+    )
+
+
+def _decode_telemetry(head: Header, body: bytes) -> Telemetry:
+    if len(body) < 4:
+        raise ProtocolError("TELEMETRY: no metadata length")
+    (n,) = struct.unpack_from("<I", body)
+    if len(body) < 4 + n:
+        raise ProtocolError(f"TELEMETRY: metadata of {n} bytes in a payload of {len(body)}")
+    try:
+        meta = json.loads(body[4 : 4 + n])
+        node, label, file, digest = (str(meta[k]) for k in ("node", "label", "file", "sha256"))
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ProtocolError(f"TELEMETRY: bad metadata: {e}") from None
+    for what, name in (("node", node), ("label", label), ("file", file)):
+        if not PLAIN_NAME.fullmatch(name):
+            raise ProtocolError(f"TELEMETRY: {what} {name!r} is not a plain name")
+    data = bytes(body[4 + n :])
+    if hashlib.sha256(data).hexdigest() != digest:
+        raise ProtocolError(f"TELEMETRY: {node}/{label}/{file}: SHA-256 mismatch (damaged in transit)")
+    return Telemetry(head, node, label, file, data)
+
+
 def decode(payload: bytes) -> Message:
     """Decode any message. Raises ProtocolVersionError for another protocol version and
     ProtocolError for anything malformed (short, unknown type, wrong length, bad JSON)."""
@@ -267,6 +326,8 @@ def decode(payload: bytes) -> Message:
         if not isinstance(obj, dict):
             raise ProtocolError(f"{mtype.name}: JSON body is not an object")
         return Json(head, obj)
+    if mtype == MessageType.TELEMETRY:
+        return _decode_telemetry(head, body)
     layout = PAYLOADS[mtype]
     if len(body) != layout.size:
         raise ProtocolError(f"{mtype.name}: payload of {len(body)} bytes, expected {layout.size}")
@@ -341,3 +402,10 @@ class KeySpace:
 
     def status(self, node: str) -> str:
         return f"{self.prefix}/status/{node}"
+
+    def telemetry(self, node: str) -> str:
+        return f"{self.prefix}/telemetry/{node}"
+
+    @property
+    def telemetry_all(self) -> str:
+        return f"{self.prefix}/telemetry/*"

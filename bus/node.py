@@ -25,13 +25,12 @@ import threading
 import time
 import traceback
 from enum import StrEnum
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bus.config import RuntimeConfig, SimConfig
-from bus.messages import Json, KeySpace, Message, MessageType, decode, encode_json
+from bus.messages import Json, KeySpace, Message, MessageType, decode, encode_json, encode_telemetry
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
 
 
@@ -229,7 +228,9 @@ class Node:
             self.fail(f"{command} failed: {type(e).__name__}: {e}", detail=traceback.format_exc())
             return
         self.state = nxt
-        self.publish_status(ack=command, run=body.get("run_index"), **self.status_extra())
+        self.publish_status(
+            ack=command, run=body.get("run_index"), **self.status_extra(), **self.ack_extra(command)
+        )
 
     def activity_meta(self) -> dict[str, Any]:
         """CPU seconds used and wall seconds elapsed since the last activate (for telemetry)."""
@@ -281,6 +282,10 @@ class Node:
         """Extra fields for STATUS (e.g. progress)."""
         return {}
 
+    def ack_extra(self, command: str) -> dict[str, Any]:
+        """Extra fields for the STATUS that acknowledges `command` (after its transition)."""
+        return {}
+
     commands: tuple[str, ...] = ()
     """CONTROL commands this role handles itself in any state (not lifecycle transitions)."""
 
@@ -304,7 +309,13 @@ class Node:
 
 
 class RoleNode(Node):
-    """A node of the run: it has the run's configuration and a telemetry folder."""
+    """A node of the run: it has the run's configuration, and sends its telemetry over the bus.
+
+    Telemetry: at deactivate a role sends each of its files of the run (`send_telemetry`: the
+    Recorder's arrays as .npz, TELEMETRY on `telemetry/{node}`, reliable) and its acknowledgement
+    lists them ("telemetry": [file, ...]); the supervisor writes them into the run directory and
+    waits for every file listed. No node writes to a file system: hosts need not share one.
+    """
 
     def __init__(
         self,
@@ -312,13 +323,25 @@ class RoleNode(Node):
         transport: Transport,
         sim: SimConfig,
         runtime: RuntimeConfig,
-        telemetry_dir: str | os.PathLike[str],
         keys: KeySpace | None = None,
     ):
         super().__init__(name, transport, keys)
         self.sim, self.runtime = sim, runtime
-        self.telemetry_dir = Path(telemetry_dir)
         self.heartbeat_period = runtime.beat_period
+        self.telemetry_sent: list[str] = []
+        self._telemetry_pub = transport.publisher(self.keys.telemetry(name), reliable=True)
+
+    def send_telemetry(self, label: str, file: str, rec: Recorder, **meta: Any) -> None:
+        """Send `rec` (its arrays, plus `meta` as meta_* arrays) as .npz file `file` of run `label`."""
+        data = rec.npz_bytes(**meta)
+        self._telemetry_pub.put(encode_telemetry(self.name, label, file, data, time.monotonic_ns()))
+        self.telemetry_sent.append(file)
+
+    def ack_extra(self, command: str) -> dict[str, Any]:
+        if command != "deactivate":
+            return {}
+        sent, self.telemetry_sent = self.telemetry_sent, []
+        return {"telemetry": sent}
 
 
 class Recorder:
@@ -342,7 +365,11 @@ class Recorder:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
 
-    def save(self, path: str | os.PathLike[str], **meta: Any) -> None:
-        os.makedirs(os.path.dirname(os.fspath(path)), exist_ok=True)
+    def npz_bytes(self, **meta: Any) -> bytes:
+        """The arrays and `meta` (as meta_<name> arrays) as the bytes of an .npz file."""
+        import io
+
         arrays: dict[str, Any] = {**self.arrays, **{f"meta_{k}": np.asarray(v) for k, v in meta.items()}}
-        np.savez(os.fspath(path), **arrays)
+        out = io.BytesIO()
+        np.savez(out, **arrays)
+        return out.getvalue()

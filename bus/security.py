@@ -17,6 +17,7 @@ another CN (or the wrong role) gets its puts dropped silently by zenoh at the re
 | wiring/command/* | joint, supervisor (joints command the plant; the supervisor its safe stop) |
 | control, fieldbus/segment/* | supervisor |
 | status/* | every role |
+| telemetry/* | plant, dynamics, joint (their telemetry files, to the supervisor) |
 
 Certificates: `deploy/certs.sh DIR IP...` (openssl) writes DIR/ca.pem and DIR/{role}.{pem,key}.
 """
@@ -36,6 +37,7 @@ PUBLISHERS: dict[str, tuple[str, ...]] = {
     "control": ("supervisor",),
     "fieldbus/segment/*": ("supervisor",),
     "status/*": ROLE_IDENTITIES,
+    "telemetry/*": ("plant", "dynamics", "joint"),
 }
 
 

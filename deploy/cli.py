@@ -586,7 +586,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("role", choices=("plant", "dynamics", "supervisor", "joint"))
     p.add_argument("--joint", type=int, help="joint number 1..6 (role joint)")
     p.add_argument("--config", required=True, help="the run's config.json (sim and runtime sections)")
-    p.add_argument("--run-dir", required=True, help="the run directory (telemetry is written under it)")
+    p.add_argument(
+        "--run-dir",
+        help="supervisor: the run directory (it writes the run there; the other roles send their "
+        "telemetry to it over the bus and write no files)",
+    )
     p.add_argument("--trajectory", help="supervisor: T1, T2 or a TOML file")
     p.add_argument("--schemes", help="supervisor: comma-separated schemes")
     p.add_argument("--fieldbus", metavar="LINK", help="this process's fieldbus channel (over config.json's)")

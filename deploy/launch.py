@@ -107,12 +107,14 @@ class ProcessGroup:
 
 
 def role_argv(name: str, config_path: Path, run_dir: Path, bus: list[str]) -> list[str]:
+    """`ddarm role ...` for node `name`; only the supervisor is given the run directory."""
     base = ddarm_command() + ["role"]
     if name.startswith("joint"):
         base += ["joint", "--joint", name[len("joint") :]]
     else:
         base += [name]
-    return base + ["--config", str(config_path), "--run-dir", str(run_dir), *bus]
+    where = ["--run-dir", str(run_dir)] if name == "supervisor" else []
+    return base + ["--config", str(config_path), *where, *bus]
 
 
 def run_distributed(

@@ -1,13 +1,14 @@
 """`ddarm role ROLE`: run one role as its own process (what `ddarm run` and deploy start).
 
-    ddarm role plant      --config C --run-dir D [bus options]
-    ddarm role dynamics   --config C --run-dir D [bus options]
-    ddarm role joint --joint N --config C --run-dir D [bus options]
+    ddarm role plant      --config C [bus options]
+    ddarm role dynamics   --config C [bus options]
+    ddarm role joint --joint N --config C [bus options]
     ddarm role supervisor --config C --run-dir D --trajectory T1 --schemes CT3,IJC3 [bus options]
 
 C is the run's config.json ({"sim": SimConfig fields, "runtime": RuntimeConfig fields}); D the
-run directory (telemetry goes to D/telemetry). Each process closes its bus session on exit,
-including on SIGTERM and Ctrl-C.
+run directory, which only the supervisor writes: the other roles send their telemetry to it
+over the bus (TELEMETRY), so their hosts need no file system in common with it. Each process
+closes its bus session on exit, including on SIGTERM and Ctrl-C.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def main(
     role: str,
     joint: int | None,
     config_path: str,
-    run_dir: str,
+    run_dir: str | None,
     transport_config: TransportConfig,
     trajectory: str | None = None,
     schemes: str | None = None,
@@ -93,7 +94,6 @@ def main(
     from bus.node import Node
 
     Node.gc_mode = runtime.knobs.gc_mode
-    telemetry = Path(run_dir) / "telemetry"
     runtime.check_links(sim)
     from bus.faults import with_faults
 
@@ -101,6 +101,9 @@ def main(
     faulty = with_faults(bus, runtime.faults, runtime.fault_seed, node_name, runtime.clock, sim.period)
     with faulty as transport:
         if role == "supervisor":
+            if run_dir is None:
+                print("ddarm role supervisor: --run-dir D is required", file=sys.stderr)
+                return 2
             return run_supervisor(
                 transport,
                 sim,
@@ -114,18 +117,18 @@ def main(
         if role == "plant":
             from plant_sim.node import PlantNode
 
-            node = PlantNode(transport, sim, runtime, telemetry)
+            node = PlantNode(transport, sim, runtime)
         elif role == "dynamics":
             from dynamics_server.node import DynamicsNode
 
-            node = DynamicsNode(transport, sim, runtime, telemetry)
+            node = DynamicsNode(transport, sim, runtime)
         elif role == "joint":
             from joint_controllers.node import JointNode
 
             if joint is None or not 1 <= joint <= 6:
                 print("ddarm role joint: --joint N with N in 1..6 is required", file=sys.stderr)
                 return 2
-            node = JointNode(joint - 1, transport, sim, runtime, telemetry)
+            node = JointNode(joint - 1, transport, sim, runtime)
         else:
             print(f"ddarm role: unknown role {role!r}", file=sys.stderr)
             return 2

@@ -15,7 +15,6 @@ In lockstep the output's sim_time is the latest input's sim_time plus the torque
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -64,10 +63,9 @@ class DynamicsNode(RoleNode):
         transport: Transport,
         sim: SimConfig,
         runtime: RuntimeConfig,
-        telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__("dynamics", transport, sim, runtime, telemetry_dir, keys)
+        super().__init__("dynamics", transport, sim, runtime, keys)
         self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
         self.torque_pub = transport.publisher(self.keys.torque)
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
@@ -88,8 +86,10 @@ class DynamicsNode(RoleNode):
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         if self.rec is not None:
-            self.rec.save(
-                self.telemetry_dir / self.run_label / "dynamics.npz",
+            self.send_telemetry(
+                self.run_label,
+                "dynamics.npz",
+                self.rec,
                 mismatch=str(self.model.mismatch_record()),
                 **self.activity_meta(),
             )

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
@@ -71,10 +70,9 @@ class JointNode(RoleNode):
         transport: Transport,
         sim: SimConfig,
         runtime: RuntimeConfig,
-        telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__(f"joint{joint + 1}", transport, sim, runtime, telemetry_dir, keys)
+        super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
         self.joint = joint
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
@@ -123,7 +121,7 @@ class JointNode(RoleNode):
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         if self.rec is not None:
-            self.rec.save(self.telemetry_dir / self.run_label / f"{self.name}.npz", **self.activity_meta())
+            self.send_telemetry(self.run_label, f"{self.name}.npz", self.rec, **self.activity_meta())
         self.end_of_activity()
         self.controller = None
         self.pending = None

@@ -89,7 +89,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -189,10 +188,9 @@ class PlantNode(RoleNode):
         transport: Transport,
         sim: SimConfig,
         runtime: RuntimeConfig,
-        telemetry_dir: str | Path,
         keys: KeySpace | None = None,
     ):
-        super().__init__("plant", transport, sim, runtime, telemetry_dir, keys)
+        super().__init__("plant", transport, sim, runtime, keys)
         self.plant = Plant(sim)
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
@@ -255,15 +253,17 @@ class PlantNode(RoleNode):
             self.period_ns = round(self.sim.period * 1e9)
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
-        folder = self.telemetry_dir / getattr(self, "run_label", "unconfigured")
+        label = getattr(self, "run_label", "unconfigured")
         if self.rec is not None:
             rows = self.stop_k0 + 1 if self.stopping else self.k
-            self.rec.save(folder / "plant.npz", ticks=rows, **self.activity_meta())
+            self.send_telemetry(label, "plant.npz", self.rec, ticks=rows, **self.activity_meta())
         if self.stop_rec is not None:
             st = self.stop_status or {}
             complete = st.get("complete_tick")
-            self.stop_rec.save(
-                folder / "stop.npz",
+            self.send_telemetry(
+                label,
+                "stop.npz",
+                self.stop_rec,
                 started_tick=self.stop_k0,
                 started_substep=self.stop_substep,
                 complete_tick=-1 if complete is None else complete,

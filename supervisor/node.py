@@ -43,11 +43,12 @@ from pathlib import Path
 from typing import Any
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import Json, KeySpace, MessageType, decode, encode_json, encode_segment
+from bus.messages import Json, KeySpace, MessageType, Telemetry, decode, encode_json, encode_segment
 
 __all__ = ["NODES", "RunFailed", "SafetyStop", "StepTimeout", "SupervisorNode"]
 from bus.node import NODE_NAMES, RoleNode
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
+from supervisor.telemetry import store_telemetry
 from supervisor.trajectory import Trajectory
 
 NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
@@ -87,11 +88,15 @@ class SupervisorNode(RoleNode):
         keys: KeySpace | None = None,
         progress: Callable[[str, int, int], None] | None = None,
     ):
-        super().__init__("supervisor", transport, sim, runtime, telemetry_dir, keys)
+        super().__init__("supervisor", transport, sim, runtime, keys)
+        self.telemetry_dir = Path(telemetry_dir)  # the nodes' files arrive over the bus (TELEMETRY)
+        self.telemetry_received: dict[tuple[str, str], set[str]] = {}  # (node, label) → files
+        self.telemetry_expected: dict[str, list[str]] = {}  # node → files its deactivate ack lists
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
         self.listen(f"{self.keys.prefix}/status/*")
         self.listen(self.keys.estop)
+        self.listen(self.keys.telemetry_all)
         self.watching = False  # the arm is active: the strict watchdog, and trouble → safe stop
         self.stopping = False
         self.lost: set[str] = set()
@@ -164,8 +169,14 @@ class SupervisorNode(RoleNode):
             except ProtocolVersionError as e:
                 self.counters["wrong_version"] += 1
                 raise RunFailed(f"refusing peer on {key}: {e}") from None
-            except ProtocolError:
+            except ProtocolError as e:
                 self.counters["malformed"] += 1
+                if key.startswith(f"{self.keys.prefix}/telemetry/"):  # a lost file is worth a line
+                    print(f"supervisor: dropped telemetry on {key}: {e}", file=sys.stderr, flush=True)
+                continue
+            if isinstance(msg, Telemetry):
+                store_telemetry(msg, self.telemetry_dir)
+                self.telemetry_received.setdefault((msg.node, msg.label), set()).add(msg.file)
                 continue
             if not isinstance(msg, Json) or msg.header.type != MessageType.STATUS:
                 continue
@@ -181,6 +192,8 @@ class SupervisorNode(RoleNode):
             self.last_seen[node] = arrived
             if "ack" in body:
                 self.acks[node] = (body["ack"], body.get("run"))
+                if body["ack"] == "deactivate":
+                    self.telemetry_expected[node] = [str(f) for f in body.get("telemetry", [])]
             if body.get("clock_seq") is not None and body["clock_seq"] == getattr(self, "_clock_seq", None):
                 self._clock_replies[node] = (int(body["clock_node"]), time.monotonic_ns())
             if body.get("state") == "error":
@@ -311,6 +324,16 @@ class SupervisorNode(RoleNode):
     def all_acked(self, command: str, run_index: int) -> Callable[[], bool]:
         return lambda: all(self.acks.get(n) == (command, run_index) for n in NODES)
 
+    def deactivated(self, nodes: list[str], run_index: int, label: str) -> Callable[[], bool]:
+        """Every node in `nodes` acknowledged deactivate, and each telemetry file its ack lists
+        has arrived (and is written under telemetry_dir/label)."""
+
+        def done(n: str) -> bool:
+            have = self.telemetry_received.get((n, label), set())
+            return self.acks.get(n) == ("deactivate", run_index) and set(self.telemetry_expected[n]) <= have
+
+        return lambda: all(done(n) for n in nodes)
+
     # -- the run -------------------------------------------------------------------------------
 
     def wait_ready(self, timeout: float = 60.0) -> None:
@@ -408,7 +431,7 @@ class SupervisorNode(RoleNode):
             raise
         self.watching = False
         self.send("deactivate", run_index=run_index)
-        self.pump(self.all_acked("deactivate", run_index), 30.0, f"{scheme.name}: deactivate")
+        self.pump(self.deactivated(NODES, run_index, label), 30.0, f"{scheme.name}: deactivate and telemetry")
         return label
 
     def safe_stop(self, stop: SafetyStop, run_index: int, label: str) -> dict[str, Any]:
@@ -435,12 +458,12 @@ class SupervisorNode(RoleNode):
             self.send("deactivate", run_index=run_index, nodes=alive)
             try:
                 self.pump(
-                    lambda: all(self.acks.get(n) == ("deactivate", run_index) for n in alive),
+                    self.deactivated(alive, run_index, label),
                     5.0,
-                    "the live nodes to deactivate after the safe stop",
+                    "the live nodes to deactivate (and send their telemetry) after the safe stop",
                 )
             except RunFailed:  # a node that cannot answer (hung): its telemetry is missing
-                silent = [n for n in alive if self.acks.get(n) != ("deactivate", run_index)]
+                silent = [n for n in alive if not self.deactivated([n], run_index, label)()]
                 self.during_stop.append({"kind": "no_deactivate", "nodes": silent})
         finally:
             self.stopping = False

@@ -1,7 +1,8 @@
 """Assemble a distributed run from the nodes' telemetry, and its latency and deadline figures.
 
-Each node saves, at deactivate, one file per run: <telemetry>/<label>/{plant,dynamics,jointN}.npz
-(see each role's node module for its fields). From them:
+Each node sends, at deactivate, one file per run over the bus (TELEMETRY, bus.node.RoleNode);
+the supervisor stores it as <telemetry>/<label>/{plant,dynamics,jointN}.npz (`store_telemetry`;
+see each role's node module for its fields). From them:
 
   - the same per-tick series as the in-process reference (supervisor.evaluation.SERIES), so the
     two are scored and compared by the same code;
@@ -26,9 +27,22 @@ from typing import Any
 import numpy as np
 
 from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import LATENCY_NOT_MEASURED
+from bus.messages import LATENCY_NOT_MEASURED, Telemetry
 from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
+
+
+def store_telemetry(msg: Telemetry, telemetry_dir: str | Path) -> Path:
+    """Write a received TELEMETRY file to telemetry_dir/label/file (atomically: a reader never
+    sees half a file); returns its path. Names are plain (bus.messages.decode checks them)."""
+    folder = Path(telemetry_dir) / msg.label
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / msg.file
+    partial = path.with_name(f".{msg.file}.{msg.node}.part")
+    partial.write_bytes(msg.data)
+    partial.replace(path)
+    return path
+
 
 HOP_NAMES = ("sample", "state", "torque", "command", "dynamics_compute", "sample_to_applied")
 

@@ -62,3 +62,26 @@ def test_keys_name_joints_from_one():
     k = m.KeySpace()
     assert k.command(0) == "ddarm/wiring/command/1" and k.joint_state(5) == "ddarm/fieldbus/state/6"
     assert m.KeySpace("lab2").torque == "lab2/fieldbus/torque"
+
+
+def test_telemetry_carries_a_file_and_refuses_paths_and_damaged_bytes():
+    data = bytes(range(256)) * 40
+    t = m.decode(m.encode_telemetry("joint3", "00-CT3", "joint3.npz", data, 5))
+    assert isinstance(t, m.Telemetry) and (t.node, t.label, t.file, t.data) == (
+        "joint3",
+        "00-CT3",
+        "joint3.npz",
+        data,
+    )
+    with pytest.raises(ValueError, match="plain name"):
+        m.encode_telemetry("plant", "../../etc", "plant.npz", data, 5)
+    good = m.encode_telemetry("plant", "00-CT3", "plant.npz", data, 5)
+    damaged = good[:-1] + bytes([good[-1] ^ 1])
+    with pytest.raises(ProtocolError, match="SHA-256"):
+        m.decode(damaged)
+    meta = b'{"node": "plant", "label": "..", "file": "/etc/passwd", "sha256": ""}'
+    forged = good[: m.HEADER.size] + struct.pack("<I", len(meta)) + meta
+    with pytest.raises(ProtocolError, match="plain name"):
+        m.decode(forged)
+    with pytest.raises(ProtocolError):
+        m.decode(good[: m.HEADER.size + 2])

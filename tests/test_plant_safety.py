@@ -20,6 +20,7 @@ from bus.messages import (
     KeySpace,
     MessageType,
     Sample,
+    Telemetry,
     decode,
     encode_command,
     encode_json,
@@ -30,6 +31,7 @@ from bus.transport import ProtocolError, TransportConfig, open_transport
 from joint_controllers.controller import JointController
 from plant_sim.node import PlantNode
 from plant_sim.plant import Plant
+from supervisor.telemetry import store_telemetry
 from supervisor.trajectory import load_trajectory
 
 SIM = SimConfig()
@@ -160,9 +162,13 @@ class Rig:
         self.transport = open_transport(
             TransportConfig(backend="inproc", hub=f"test-plant-safety-{time.monotonic_ns()}")
         )
-        self.node = PlantNode(self.transport, sim, RuntimeConfig(clock="lockstep"), tmp_path)
+        self.node = PlantNode(self.transport, sim, RuntimeConfig(clock="lockstep"))
         self.samples: list[Sample] = []
         self.statuses: list[dict] = []
+        self.telemetry_dir = (
+            tmp_path  # what the plant sends at deactivate is stored here, as the supervisor does
+        )
+        self.transport.subscribe(KEYS.telemetry("plant"), self._on_telemetry)
         self.transport.subscribe(KEYS.sample, self._on_sample)
         self.transport.subscribe(KEYS.status("plant"), self._on_status)
         self.ctl = self.transport.publisher(KEYS.control)
@@ -177,6 +183,11 @@ class Rig:
         msg = decode(payload)
         assert isinstance(msg, Sample)
         self.samples.append(msg)
+
+    def _on_telemetry(self, key: str, payload: bytes) -> None:
+        msg = decode(payload)
+        assert isinstance(msg, Telemetry)
+        store_telemetry(msg, self.telemetry_dir)
 
     def _on_status(self, key: str, payload: bytes) -> None:
         msg = decode(payload)
@@ -327,7 +338,7 @@ def test_with_every_axis_braked_by_its_watchdog_the_lockstep_plant_runs_on_by_it
 
 def test_the_realtime_watchdog_trips_an_axis_without_a_usable_command_newer_than_k_minus_M(tmp_path):
     with open_transport(TransportConfig(backend="inproc", hub=f"test-plant-rt-{time.monotonic_ns()}")) as t:
-        node = PlantNode(t, SIM, RuntimeConfig(clock="realtime"), tmp_path)
+        node = PlantNode(t, SIM, RuntimeConfig(clock="realtime"))
         node.on_configure({"label": "rt", "n_ticks": 100, "q0": Q_POSE.tolist()})
         m = SIM.safety.watchdog_ticks
         node.newest_usable_tick[:] = [30, 30, 30, 30 - 1, 30, 30]
