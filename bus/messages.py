@@ -37,8 +37,8 @@ one network.
 
 TELEMETRY carries a node's telemetry file of one run ({node, label, file, sha256} and the bytes)
 to the supervisor, which writes it into the run directory (so hosts need not share a file
-system): sent once at deactivate (reliable, off the tick path). `decode` refuses a file name or label that is not a plain name (no path) and a
-file whose SHA-256 does not match.
+system): sent once at deactivate (reliable, off the tick path). `decode` refuses a file name or
+label that is not a plain name (no path) and a file whose SHA-256 does not match.
 """
 
 from __future__ import annotations

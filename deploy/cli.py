@@ -269,7 +269,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     state = Path(args.out) / f"deploy-{topology.name}.json"
     if args.action == "down":
         for line in stop_recorded(state):
-            print(f"stopped {line}")
+            print(line)
         print(f"ddarm deploy down: nothing of {topology.name} is running")
         return 0
     if args.action == "status":

@@ -2,7 +2,10 @@
 
 The supervisor listens on a free loopback port (the hub peer); the other eight connect to it
 and listen on an ephemeral port of their own, so zenoh's gossip links them directly. Every
-process gets the same config.json and the run directory. The launcher watches them: a process
+process gets the same config.json; the supervisor alone writes the run directory (the others
+send it their telemetry over the bus). On a topology's hosts with a `workdir` (no shared file
+system) config.json is shipped there and the supervisor's run directory brought back through
+the host's exec prefix (deploy.staging). The launcher watches the processes: a process
 that exits before the supervisor has finished fails the run at once (within ~50 ms), naming it;
 Ctrl-C stops all; on every way out each child is terminated (SIGTERM, then SIGKILL) and reaped.
 Logs of each process: <run dir>/logs/<name>.log.
@@ -24,6 +27,7 @@ from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
 from bus.security import identity_of
 from bus.transport import TransportConfig, TransportUnavailable
+from deploy.staging import RunStaging, StagingError
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
 
@@ -106,7 +110,7 @@ class ProcessGroup:
         self.stop()
 
 
-def role_argv(name: str, config_path: Path, run_dir: Path, bus: list[str]) -> list[str]:
+def role_argv(name: str, config_path: str | Path, run_dir: str | Path, bus: list[str]) -> list[str]:
     """`ddarm role ...` for node `name`; only the supervisor is given the run directory."""
     base = ddarm_command() + ["role"]
     if name.startswith("joint"):
@@ -154,6 +158,15 @@ def run_distributed(
         )
     )
     sup_host = topology.host_of("supervisor")
+    used = {topology.placement[n]: topology.hosts[topology.placement[n]] for n in NODE_NAMES}
+    trajectory_file = Path(trajectory).resolve() if Path(trajectory).exists() else None
+    staging = RunStaging(
+        used,
+        sup_host.name,
+        run_dir,
+        {"config.json": config_path},
+        {f"trajectory{trajectory_file.suffix}": trajectory_file} if trajectory_file else {},
+    )
     proto = "tls" if transport.tls_dir else "tcp"
     hub = f"{proto}/{sup_host.address}:{topology.zenoh_port or free_port()}"
     common = []
@@ -175,7 +188,14 @@ def run_distributed(
         print(f"ddarm: no candump log of the CAN links from this host: {e}", file=sys.stderr)
         monitor.__exit__()
         monitor.logs.clear()
-    with ProcessGroup() as group, monitor:
+    try:
+        staging.__enter__()  # config.json (and a trajectory file) to the hosts with a workdir
+    except StagingError as e:
+        monitor.__exit__()
+        raise LaunchFailed(f"cannot ship the run's files: {e}") from None
+    # leaving: processes stopped and reaped, then the CAN monitor closed, then the supervisor's
+    # run directory brought back and the hosts' folders removed
+    with staging, monitor, ProcessGroup() as group:
 
         def security(name: str) -> list[str]:
             if not transport.tls_dir:
@@ -184,14 +204,18 @@ def run_distributed(
             return [*args, "--access-control"] if transport.access_control else args
 
         sup = role_argv(
-            "supervisor", config_path, run_dir, ["--listen", hub, *common, *security("supervisor")]
+            "supervisor",
+            staging.path_on(sup_host.name, "config.json"),
+            staging.path_on(sup_host.name, ""),
+            ["--listen", hub, *common, *security("supervisor")],
         )
-        sup += [
-            "--trajectory",
-            str(Path(trajectory).resolve()) if Path(trajectory).exists() else trajectory,
-            "--schemes",
-            scheme_arg,
-        ]
+        if trajectory_file is None:
+            where = trajectory  # a built-in trajectory, by name
+        elif sup_host.name in staging.dirs:
+            where = staging.path_on(sup_host.name, f"trajectory{trajectory_file.suffix}")
+        else:
+            where = str(trajectory_file)
+        sup += ["--trajectory", where, "--schemes", scheme_arg]
 
         def record() -> None:
             """Write down every process started so far: pids.json, and the deploy state file
@@ -207,6 +231,11 @@ def run_distributed(
                             "exec": list(topology.host_of(n).exec_prefix),
                         }
                         for n, p in group.procs.items()
+                    },
+                    # the run's folders on hosts with a workdir (`deploy down` removes them too)
+                    "staged": {
+                        h: {"dir": d, "exec": list(topology.hosts[h].exec_prefix)}
+                        for h, d in staging.dirs.items()
                     },
                 },
                 indent=2,
@@ -227,11 +256,8 @@ def run_distributed(
             bus = ["--connect", hub, "--listen", f"{proto}/{host.address}:0", *common, *security(name)]
             for link, spec in host.can.items():  # this host's own channel of a CAN link
                 bus += [f"--{link}", spec]
-            group.start(
-                name,
-                [*host.exec_prefix, *role_argv(name, config_path, run_dir, bus)],
-                run_dir / "logs" / f"{name}.log",
-            )
+            argv = role_argv(name, staging.path_on(host.name, "config.json"), run_dir, bus)
+            group.start(name, [*host.exec_prefix, *argv], run_dir / "logs" / f"{name}.log")
             record()
         killed = False
         finished: list[str] = []
@@ -405,6 +431,13 @@ def _recorded(state_file: Path) -> dict[str, dict[str, Any]]:
     return dict(json.loads(state_file.read_text()).get("processes", {}))
 
 
+def _staged(state_file: Path) -> dict[str, dict[str, Any]]:
+    """The run's folders a launcher recorded on hosts with a workdir (host → dir, exec prefix)."""
+    if not state_file.exists():
+        return {}
+    return dict(json.loads(state_file.read_text()).get("staged", {}))
+
+
 def _on_host(proc: dict[str, Any], *argv: str) -> bool:
     """Run a command on the process's host (through its exec prefix); did it succeed?"""
     return subprocess.run([*proc["exec"], *argv], capture_output=True, timeout=15).returncode == 0
@@ -413,7 +446,8 @@ def _on_host(proc: dict[str, Any], *argv: str) -> bool:
 def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
     """`ddarm deploy down`: stop every process a (possibly dead) launcher recorded in state_file,
     on its host (through the host's exec prefix), SIGTERM then SIGKILL. Idempotent: a missing file
-    or processes already gone are fine. Returns what it did, a line per process."""
+    or processes already gone are fine. Also removes the run's folders on hosts with a workdir.
+    Returns what it did, a line per process ("stopped ...") and per folder ("removed ...")."""
     done = []
     alive = {}
     for name, proc in _recorded(state_file).items():
@@ -422,14 +456,17 @@ def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
             continue
         if _on_host(proc, "kill", "-TERM", str(proc["pid"])):
             alive[name] = proc
-            done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGTERM")
+            done.append(f"stopped {name} (pid {proc['pid']} on {proc['host']}): SIGTERM")
     end = time.monotonic() + grace
     while alive and time.monotonic() < end:
         alive = {n: p for n, p in alive.items() if _on_host(p, "kill", "-0", str(p["pid"]))}
         time.sleep(0.1)
     for name, proc in alive.items():
         _on_host(proc, "kill", "-KILL", str(proc["pid"]))
-        done.append(f"{name} (pid {proc['pid']} on {proc['host']}): SIGKILL")
+        done.append(f"stopped {name} (pid {proc['pid']} on {proc['host']}): SIGKILL")
+    for host, staged in _staged(state_file).items():  # the run's folders on hosts with a workdir
+        if _on_host(staged, "test", "-e", staged["dir"]) and _on_host(staged, "rm", "-rf", staged["dir"]):
+            done.append(f"removed {staged['dir']} on {host}")
     state_file.unlink(missing_ok=True)
     return done
 

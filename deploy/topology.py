@@ -9,6 +9,7 @@
     [hosts.marinco]
     exec = "ip netns exec ddarm-marinco"
     address = "10.77.0.2"
+    workdir = "/var/tmp/ddarm"           # optional: no shared file system with the launcher
 
     [hosts.console]
     exec = "ip netns exec ddarm-console"
@@ -29,13 +30,19 @@
 
 Every role must be placed. The supervisor listens on `address:zenoh_port` of its host (the hub
 peer; `zenoh_port` top-level, default: a free port); every other role connects to it and listens
-on an ephemeral port of its own host's address. The run directory must be on a file system all
-hosts share (true for network namespaces on one machine; on real machines, an NFS mount or the
-like — copying results back over ssh is not done yet).
+on an ephemeral port of its own host's address.
+
+Files: only the supervisor writes the run directory (the other roles send their telemetry to it
+over the bus). A host without `workdir` reads config.json from, and (if it runs the supervisor)
+writes, the launcher's own run directory: a file system shared with the launcher's machine (this
+machine itself, network namespaces, NFS). A host with `workdir` (an absolute path, plain
+characters only) shares nothing: the launcher ships config.json there through `exec` and brings
+the supervisor's run directory back at the end (deploy.staging).
 """
 
 from __future__ import annotations
 
+import re
 import shlex
 import tomllib
 from dataclasses import dataclass, field
@@ -45,6 +52,9 @@ from typing import Any
 from bus.config import ConfigError
 from bus.node import NODE_NAMES
 
+#: What a host's workdir (and every path derived from it) may contain: no spaces, no shell syntax.
+SAFE_PATH = re.compile(r"/[A-Za-z0-9_./+-]*")
+
 
 @dataclass(frozen=True)
 class Host:
@@ -52,6 +62,7 @@ class Host:
     exec_prefix: tuple[str, ...]
     address: str = "127.0.0.1"
     can: dict[str, str] = field(default_factory=dict)  # link → this host's CAN channel spec
+    workdir: str | None = None  # its own folder for the run's files (None: shares the launcher's)
 
 
 @dataclass(frozen=True)
@@ -90,11 +101,21 @@ def load_topology(path: str | Path) -> Topology:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)}")
     hosts = {}
     for hname, h in (data.get("hosts") or {}).items():
-        if not isinstance(h, dict) or set(h) - {"exec", "address", "can"}:
-            raise ConfigError(f"{path}: host {hname!r}: only 'exec', 'address' and 'can' are allowed")
+        if not isinstance(h, dict) or set(h) - {"exec", "address", "can", "workdir"}:
+            raise ConfigError(
+                f"{path}: host {hname!r}: only 'exec', 'address', 'workdir' and 'can' are allowed"
+            )
         prefix = h.get("exec", f"ssh {hname}")
         can = _links(path, f"hosts.{hname}.can", h.get("can", {}))
-        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), str(h.get("address", "127.0.0.1")), can)
+        workdir = h.get("workdir")
+        if workdir is not None and not (
+            isinstance(workdir, str) and SAFE_PATH.fullmatch(workdir) and "/../" not in f"{workdir}/"
+        ):
+            raise ConfigError(
+                f"{path}: host {hname!r}: workdir must be an absolute path of letters, digits and _ . / + -"
+            )
+        address = str(h.get("address", "127.0.0.1"))
+        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), address, can, workdir)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] tables")
     placement: dict[str, str] = {}

@@ -108,6 +108,61 @@ def test_three_namespace_hosts_reproduce_the_reference(three_hosts, tmp_path):
     assert "Traceback" not in log
 
 
+HIDE = """#!/bin/sh
+# hide.sh DIR CMD...: run CMD in a mount namespace of its own in which DIR is an empty tmpfs
+dir=$1; shift
+exec unshare --mount --propagation private sh -c 'mount -t tmpfs ddarm-hidden "$0" && exec "$@"' "$dir" "$@"
+"""
+
+
+@pytest.mark.timeout(300)
+def test_hosts_without_a_shared_file_system_get_their_files_through_exec(three_hosts, tmp_path):
+    """Each host has a workdir of its own and cannot see the launcher's run directory at all (an
+    empty tmpfs over it, in the roles' mount namespace): config.json is shipped through `exec`,
+    the nodes' telemetry reaches the supervisor over the bus, the supervisor's run directory comes
+    back through `exec`, and every host's folder is removed afterwards."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    hide = tmp_path / "hide.sh"
+    hide.write_text(HIDE)
+    text = three_hosts.read_text()
+    for h in HOSTS:
+        ns = host_exec(h, PREFIX)
+        text = text.replace(
+            f'exec = "{ns}"', f'exec = "{ns} sh {hide} {runs}"\nworkdir = "{tmp_path}/host-{h}"'
+        )
+    topo_path = tmp_path / "private.toml"
+    topo_path.write_text(text)
+    topology = load_topology(topo_path)
+    assert topology.hosts["arm"].workdir == f"{tmp_path}/host-arm"
+    (runs / "marker").write_text("launcher's")
+    blind = subprocess.run(
+        [*topology.hosts["arm"].exec_prefix, "ls", "-A", str(runs)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert blind.returncode == 0 and blind.stdout == "", "the hosts must not see the launcher's run base"
+    (runs / "marker").unlink()
+    sim = SimConfig()
+    run_dir, summary = run_distributed(
+        "T1", [Scheme.parse("IJC3")], sim, RuntimeConfig(), out_base=runs, quiet=True, topology=topology
+    )
+    assert summary["outcome"] == "completed"
+    dist = read_mcap(run_dir / "timeseries.mcap")["IJC3"]
+    ref = run_scheme(load_trajectory("T1"), Scheme.parse("IJC3"), sim)
+    assert np.abs(dist["q"] - ref["q"]).max() <= 1e-9
+    files = sorted(p.name for p in (run_dir / "telemetry" / "00-IJC3").iterdir())
+    assert files == sorted(["plant.npz", "dynamics.npz", *(f"joint{j}.npz" for j in range(1, 7))])
+    import json
+
+    pids = json.loads((run_dir / "pids.json").read_text())
+    assert pids["staged"]["console"]["dir"] == f"{tmp_path}/host-console/{run_dir.name}"
+    for h in HOSTS:  # removed afterwards (the workdir itself stays: it is the host's)
+        assert not (tmp_path / f"host-{h}" / run_dir.name).exists()
+    assert not ddarm_processes_with(str(tmp_path))
+
+
 def test_topology_errors_are_one_clear_line(tmp_path):
     bad = tmp_path / "t.toml"
     bad.write_text('[hosts.a]\naddress = "10.0.0.1"\n[roles]\nplant = "b"\n')
@@ -122,6 +177,9 @@ def test_topology_errors_are_one_clear_line(tmp_path):
     )
     topo = load_topology(good)
     assert topo.host_of("joint4").name == "a" and topo.host_of("joint4").exec_prefix == ()
+    bad.write_text(good.read_text().replace('exec = ""', 'exec = ""\nworkdir = "/tmp/a dir; rm -rf /"'))
+    with pytest.raises(ConfigError, match="workdir must be an absolute path"):
+        load_topology(bad)
     assert Path(topo.source) == good
 
 
