@@ -136,10 +136,11 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
         max_consecutive_misses=5,
         torque_wait=0.005,
         apply_deadline=0.008,
+        heartbeat_timeout=0.5,  # not the point here: a healthy node descheduled > 150 ms must not stop it
     )
     assert summary["outcome"] == "safe_stop"
     stop = summary["safe_stop"]
-    # the joints noticed first (5 misses × 10 ms < the 150 ms heartbeat timeout), or the watchdog did
+    # the joints noticed first (5 misses × 10 ms < the 500 ms heartbeat timeout), or the watchdog did
     assert (stop["kind"], stop["node"]) in {("fault", f"joint{j}") for j in range(1, 7)} | {
         ("heartbeat", "dynamics")
     }
