@@ -233,3 +233,17 @@ def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_p
             up.wait(timeout=10)
         for line in ddarm_processes_with(str(out)):  # never leave a process behind, even on failure
             subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
+
+
+def test_deploy_down_removes_the_folders_a_dead_launcher_left_on_hosts(tmp_path):
+    import json
+
+    from deploy.launch import stop_recorded
+
+    left = tmp_path / "host-arm" / "20261212T000000Z-run"
+    (left / "telemetry").mkdir(parents=True)
+    state = tmp_path / "deploy-x.json"
+    state.write_text(json.dumps({"processes": {}, "staged": {"arm": {"dir": str(left), "exec": []}}}))
+    assert stop_recorded(state) == [f"removed {left} on arm"]
+    assert not left.exists() and left.parent.exists() and not state.exists()
+    assert stop_recorded(state) == []  # idempotent
