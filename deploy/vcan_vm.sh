@@ -68,6 +68,9 @@ KERNEL=$(ls /boot/vmlinuz-* 2>/dev/null | sort -V | tail -n 1)
 
 # --- 2. The guest script, written to the results dir (bash, so args are quoted with %q) ------
 rm -rf "$RESULTS" && mkdir -p "$RESULTS"
+# matplotlib's font cache, built here in a second: the guest sees $HOME read-only and would
+# rebuild it under emulation (minutes) for the run's figures
+MPLCONFIGDIR="$RESULTS/mpl" .venv/bin/python -c 'import matplotlib.font_manager' 2>/dev/null || true
 XML="$RESULTS/vcan-junit.xml"
 cat > "$RESULTS/guest.sh" <<EOF
 set -euo pipefail
@@ -77,6 +80,7 @@ ip link set lo up
 ip link set lo multicast on
 out=\$(ip route add 239.0.0.0/8 dev lo 2>&1) || grep -q 'File exists' <<<"\$out" || { echo "\$out"; exit 1; }
 export DDARM_VCAN=1 DDARM_VCAN_OUT=$(printf '%q' "$RESULTS")  # tests may keep run dirs there
+export MPLCONFIGDIR=$(printf '%q' "$RESULTS/mpl")
 set +e
 .venv/bin/python -m pytest $(printf '%q ' "$@")--junitxml=$(printf '%q' "$XML") -p no:cacheprovider
 rc=\$?
