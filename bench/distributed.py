@@ -89,7 +89,13 @@ NO_SAFETY_STOPS = {"max_consecutive_misses": 10**9, "heartbeat_timeout": 2.0, "t
 
 
 def bench_period(
-    period: float, repeats: int, baseline_s: float, knobs: RealtimeKnobs, out: Path, links: dict[str, str]
+    period: float,
+    repeats: int,
+    baseline_s: float,
+    knobs: RealtimeKnobs,
+    out: Path,
+    links: dict[str, str],
+    heartbeat_period: float | None = None,
 ) -> dict:
     print(f"\n=== period {period * 1e3:g} ms ===", file=sys.stderr, flush=True)
     base = baseline.main(period, baseline_s, "timer,zenoh")
@@ -101,7 +107,9 @@ def bench_period(
         str(traj),
         ct3,
         sim,
-        RuntimeConfig(clock="realtime", knobs=knobs, links=links, **NO_SAFETY_STOPS),
+        RuntimeConfig(
+            clock="realtime", knobs=knobs, links=links, heartbeat_period=heartbeat_period, **NO_SAFETY_STOPS
+        ),
         out_base=out,
         quiet=True,
     )
@@ -214,9 +222,12 @@ def main(
     knobs: RealtimeKnobs,
     out: Path,
     links: dict[str, str] | None = None,
+    heartbeat_period: float | None = None,
 ) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
-    results = [bench_period(p, repeats, baseline_s, knobs, out, links or {}) for p in periods]
+    results = [
+        bench_period(p, repeats, baseline_s, knobs, out, links or {}, heartbeat_period) for p in periods
+    ]
     for r in results:
         print_report(r)
     path = out / f"bench-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.json"
@@ -239,6 +250,11 @@ if __name__ == "__main__":
     p.add_argument("--out", default="runs/bench")
     p.add_argument("--fieldbus", help="the fieldbus link, e.g. can:udp_multicast:239.74.163.2:43113")
     p.add_argument("--wiring", help="the wiring link, e.g. can:udp_multicast:239.74.163.2:43114")
+    p.add_argument(
+        "--heartbeat-period",
+        type=parse_duration,
+        help="every node's STATUS period in the realtime run (default: the runtime's, 10 ms)",
+    )
     a = p.parse_args()
     main(
         [parse_duration(x) for x in a.periods.split(",")],
@@ -247,4 +263,5 @@ if __name__ == "__main__":
         TUNED if a.knobs == "tuned" else RealtimeKnobs(),
         Path(a.out),
         {name: getattr(a, name) for name in ("fieldbus", "wiring") if getattr(a, name)},
+        a.heartbeat_period,
     )
