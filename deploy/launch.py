@@ -13,6 +13,7 @@ Logs of each process: <run dir>/logs/<name>.log.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import signal
@@ -193,9 +194,12 @@ def run_distributed(
     except StagingError as e:
         monitor.__exit__()
         raise LaunchFailed(f"cannot ship the run's files: {e}") from None
-    # leaving: processes stopped and reaped, then the CAN monitor closed, then the supervisor's
-    # run directory brought back and the hosts' folders removed
-    with staging, monitor, ProcessGroup() as group:
+    # Both are entered already (above): on leaving, the processes are stopped and reaped, then the
+    # CAN monitor closed, then the supervisor's run directory brought back, the hosts' folders removed.
+    with contextlib.ExitStack() as leaving:
+        leaving.push(staging)  # (push: its __exit__ only)
+        leaving.push(monitor)
+        group = leaving.enter_context(ProcessGroup())
 
         def security(name: str) -> list[str]:
             if not transport.tls_dir:
