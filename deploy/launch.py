@@ -428,18 +428,12 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
         print(f"ddarm: could not send the e-stop to {hub}: {e}", file=sys.stderr)
 
 
-def _recorded(state_file: Path) -> dict[str, dict[str, Any]]:
-    """The processes a launcher recorded (node → pid, host, exec prefix); {} without a file."""
+def _recorded(state_file: Path, what: str = "processes") -> dict[str, dict[str, Any]]:
+    """What a launcher recorded; {} without a file. "processes": node → pid, host, exec prefix;
+    "staged": host → dir, exec prefix (the run's folders on hosts with a workdir)."""
     if not state_file.exists():
         return {}
-    return dict(json.loads(state_file.read_text()).get("processes", {}))
-
-
-def _staged(state_file: Path) -> dict[str, dict[str, Any]]:
-    """The run's folders a launcher recorded on hosts with a workdir (host → dir, exec prefix)."""
-    if not state_file.exists():
-        return {}
-    return dict(json.loads(state_file.read_text()).get("staged", {}))
+    return dict(json.loads(state_file.read_text()).get(what, {}))
 
 
 def _on_host(proc: dict[str, Any], *argv: str) -> bool:
@@ -468,7 +462,7 @@ def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
     for name, proc in alive.items():
         _on_host(proc, "kill", "-KILL", str(proc["pid"]))
         done.append(f"stopped {name} (pid {proc['pid']} on {proc['host']}): SIGKILL")
-    for host, staged in _staged(state_file).items():  # the run's folders on hosts with a workdir
+    for host, staged in _recorded(state_file, "staged").items():  # the run's folders on hosts with a workdir
         if _on_host(staged, "test", "-e", staged["dir"]) and _on_host(staged, "rm", "-rf", staged["dir"]):
             done.append(f"removed {staged['dir']} on {host}")
     state_file.unlink(missing_ok=True)

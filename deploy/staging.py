@@ -25,7 +25,7 @@ import sys
 import tarfile
 from pathlib import Path
 
-from deploy.topology import SAFE_PATH, Host
+from deploy.topology import Host, is_safe_path
 
 
 class StagingError(RuntimeError):
@@ -48,7 +48,7 @@ def _run(host: Host, argv: list[str], stdin: bytes | None = None, timeout: float
 
 
 def _checked(path: str) -> str:
-    if not SAFE_PATH.fullmatch(path) or "/../" in f"{path}/":
+    if not is_safe_path(path):
         raise StagingError(f"unsafe path for a remote command line: {path!r}")
     return path
 
@@ -109,7 +109,6 @@ class RunStaging:
         self.dirs = {
             name: f"{h.workdir.rstrip('/')}/{run_dir.name}" for name, h in hosts.items() if h.workdir
         }
-        self.fetched: list[str] = []
 
     def path_on(self, host: str, name: str) -> str:
         """Where file or folder `name` of the run is, as seen on `host`."""
@@ -133,7 +132,7 @@ class RunStaging:
             sup = self.supervisor_host
             if sup in self.dirs:
                 try:
-                    self.fetched = fetch(self.hosts[sup], self.dirs[sup], self.run_dir, skip=self.LOCAL_ONLY)
+                    fetch(self.hosts[sup], self.dirs[sup], self.run_dir, skip=self.LOCAL_ONLY)
                 except StagingError as e:
                     print(f"ddarm: could not bring the run directory back: {e}", file=sys.stderr)
         finally:

@@ -56,6 +56,11 @@ from bus.node import NODE_NAMES
 SAFE_PATH = re.compile(r"/[A-Za-z0-9_./+-]*")
 
 
+def is_safe_path(path: object) -> bool:
+    """An absolute path of SAFE_PATH characters with no `..` step (fit for a remote command line)."""
+    return isinstance(path, str) and bool(SAFE_PATH.fullmatch(path)) and "/../" not in f"{path}/"
+
+
 @dataclass(frozen=True)
 class Host:
     name: str
@@ -108,9 +113,7 @@ def load_topology(path: str | Path) -> Topology:
         prefix = h.get("exec", f"ssh {hname}")
         can = _links(path, f"hosts.{hname}.can", h.get("can", {}))
         workdir = h.get("workdir")
-        if workdir is not None and not (
-            isinstance(workdir, str) and SAFE_PATH.fullmatch(workdir) and "/../" not in f"{workdir}/"
-        ):
+        if workdir is not None and not is_safe_path(workdir):
             raise ConfigError(
                 f"{path}: host {hname!r}: workdir must be an absolute path of letters, digits and _ . / + -"
             )
