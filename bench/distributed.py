@@ -3,7 +3,9 @@
 For each period (default 2 ms and 1 ms):
 
  1. the system's baselines, in the same run: a bare Python timer loop and a raw zenoh
-    ping-pong paced at the period (bench/baseline.py);
+    ping-pong paced at the period (bench/baseline.py), and the CPU one zenoh message costs to
+    send and to deliver at that pace (bench/message_cost.py): a CT tick's 14 sends and 24
+    deliveries at that cost, against the 2 cores × T the host has;
  2. CT3 on T1 repeated (default 10×, 30 s + settling) in realtime: per-hop and end-to-end
     latency percentiles, dynamics compute time, deadline misses and their rate, host overruns,
     CPU per process;
@@ -35,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import baseline  # noqa: E402
+from bench import baseline, message_cost  # noqa: E402
 from bus.config import RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
 from bus.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
@@ -99,6 +101,8 @@ def bench_period(
 ) -> dict:
     print(f"\n=== period {period * 1e3:g} ms ===", file=sys.stderr, flush=True)
     base = baseline.main(period, baseline_s, "timer,zenoh")
+    print("CPU per zenoh message ...", file=sys.stderr, flush=True)
+    cost = message_cost.measure("zenoh", period, max(500, round(baseline_s / period / 4)))
     traj = repeated_t1(out / f"t1x{repeats}.toml", repeats)
     sim = SimConfig(period=period, physics_substep=min(0.0005, period))
     ct3 = [Scheme.parse("CT3")]
@@ -137,6 +141,8 @@ def bench_period(
         "period_ms": period * 1e3,
         "ticks": rt["ticks"],
         "baseline": base,
+        "zenoh_message_cpu_us": cost,
+        "zenoh_cpu_demand": message_cost.cpu_demand(cost, period),
         "realtime_run_dir": str(rt_dir),
         "lockstep_run_dir": str(ls_dir),
         "latency_us": rt["latency_us"],
@@ -202,6 +208,13 @@ def print_report(r: dict) -> None:
         f"host overruns {r['overruns']}"
     )
     print(f"CPU per process (% of one core, while active): {r['cpu_percent']}")
+    c, need = r["zenoh_message_cpu_us"], r["zenoh_cpu_demand"]
+    print(
+        f"raw zenoh CPU per message here: send {c['send_cpu_us']} µs, delivery {c['receive_cpu_us']} µs → "
+        f"a CT tick's {need['CT']['sends']} sends + {need['CT']['deliveries']} deliveries need "
+        f"{need['CT']['cpu_us']:.0f} µs of the {need['budget_us']:.0f} µs ({need['cores']} cores × T) "
+        f"there are: {100 * need['CT']['fraction']:.0f} %, before any of ddarm's own work"
+    )
     print(
         "max |q_realtime − q_lockstep| per joint (rad): "
         f"{np.round(r['max_abs_q_realtime_vs_lockstep'], 5).tolist()}"
