@@ -10,10 +10,18 @@ A CAN link is written ``can:INTERFACE:CHANNEL[:PORT]`` (classic frames, bus/can/
 
 Each process opens one python-can bus per CAN link; a receive thread turns frames into ddarm
 messages (bus.can_frames.FrameAssembler) and calls the subscriptions whose key expression
-matches. Every frame a node puts is cut into frames by the DBC (bus.can_frames.FrameCodec).
-Nothing it receives can raise into the node: bad frames (unknown id, wrong length, a payload
-that does not decode, a wild tick, error frames) are dropped and counted (`stats()`); a bus-off
-error frame makes the transport reopen its bus (recovery), counted too.
+matches. On SocketCAN the bus only hands the process the frames it subscribes to: the ids its
+subscriptions want are set as the socket's acceptance filters (CAN_RAW_FILTER, as a CAN
+controller's acceptance masks), so the kernel drops the rest without waking the process (a CT
+tick's 16 frames woke every node of a link before: 120 wake-ups a tick across the nine, 36 now).
+Error frames still reach every node (python-can's error mask). Elsewhere (udp_multicast,
+virtual) every frame is received and the unwanted ones are skipped before decoding.
+
+Every message a node puts is cut into frames by the DBC (bus.can_frames.FrameCodec). Nothing it
+receives can raise into the node: bad frames (unknown id, wrong length, a payload that does not
+decode, a wild tick, error frames) are dropped and counted (`stats()`); a bus-off error frame
+makes the transport reopen its bus (recovery), counted too. (On SocketCAN an unknown id never
+gets past the acceptance filters, so it is dropped there, uncounted, as on a real controller.)
 
 A run binds its links by name (RuntimeConfig.links): "fieldbus" (supervisor, dynamics server,
 joints: keys ddarm/fieldbus/**), "wiring" (joints ↔ plant: ddarm/wiring/**), each "zenoh" or a
@@ -48,6 +56,16 @@ log = logging.getLogger(__name__)
 CAN_INTERFACES = ("socketcan", "udp_multicast", "virtual")
 DEFAULT_UDP_PORT = 43113
 CAN_ERR_BUSOFF = 0x40  # SocketCAN error class bit in an error frame's id (linux/can/error.h)
+#: An acceptance filter that passes no frame we send (only an extended id 0x1FFFFFFF): python-can
+#: reads an empty filter list as "pass everything", so a node that wants nothing gets this one.
+ACCEPT_NOTHING = ({"can_id": 0x1FFFFFFF, "can_mask": 0x1FFFFFFF, "extended": True},)
+
+
+def acceptance_filters(wanted_ids: list[int]) -> list[dict[str, Any]]:
+    """python-can filters that pass exactly these standard (11-bit) ids, data frames only."""
+    if not wanted_ids:
+        return list(ACCEPT_NOTHING)
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(wanted_ids)]
 
 
 @dataclass(frozen=True)
@@ -143,6 +161,7 @@ class CanTransport(Transport):
         self._ignored: frozenset[int] = frozenset(self.codec.key_by_id)
         self._send_lock = threading.Lock()
         self._bus = self.link.open_bus()
+        self._apply_acceptance_filters()
         self._stop = threading.Event()
         self._rx = threading.Thread(target=self._receive, name=f"can-rx {self.link}", daemon=True)
         self._rx.start()
@@ -171,6 +190,17 @@ class CanTransport(Transport):
             for frame_id, key in self.codec.key_by_id.items()
             if not any(key_matches(s.chunks, tuple(key.split("/"))) for s in self._subs)
         )
+        self._apply_acceptance_filters()
+
+    def wanted_ids(self) -> list[int]:
+        """The DBC ids some subscription here wants (the socket's acceptance filters on SocketCAN)."""
+        return sorted(set(self.codec.key_by_id) - self._ignored)
+
+    def _apply_acceptance_filters(self) -> None:
+        """On SocketCAN, let the kernel pass only the wanted ids (the rest never wake this process)."""
+        bus = getattr(self, "_bus", None)
+        if bus is not None and self.link.interface == "socketcan":
+            bus.set_filters(acceptance_filters(self.wanted_ids()))
 
     def send(self, payload: bytes, paced: bool = False) -> None:
         """Cut one ddarm message into its DBC frames and send them (a failed send is counted)."""
@@ -244,6 +274,7 @@ class CanTransport(Transport):
                     return
                 try:
                     self._bus = self.link.open_bus()
+                    self._apply_acceptance_filters()
                     return
                 except TransportUnavailable:
                     time.sleep(0.01 * (attempt + 1))

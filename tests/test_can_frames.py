@@ -12,7 +12,7 @@ import pytest
 from bus import messages as m
 from bus.can_frames import DBC_CLASSIC, DBC_FD, ENCODER_RESOLUTION, FrameAssembler, FrameCodec, Quantizer
 from bus.can_load import budget, classic_frame_bits, frame_time_s
-from bus.can_transport import CanLink, CanTransport, LinkRouter, open_bus
+from bus.can_transport import ACCEPT_NOTHING, CanLink, CanTransport, LinkRouter, acceptance_filters, open_bus
 from bus.config import ConfigError, RuntimeConfig, SimConfig
 from bus.segments import Segment
 from bus.transport import TransportConfig
@@ -199,6 +199,20 @@ def test_a_flood_of_frames_does_not_stall_the_link(virtual_link):
     assert wait_for(lambda: len(got) == 1, timeout=20)
     c = transport.counters
     assert c.unknown_id + c.wrong_length == 5000
+
+
+def test_acceptance_filters_pass_the_wanted_ids_only(virtual_link):
+    transport, *_ = virtual_link
+    codec = FrameCodec(False)
+    wanted = transport.wanted_ids()  # the fixture subscribes to every command and every segment
+    assert wanted == sorted(
+        [codec.command[j].frame_id for j in range(6)] + [codec.segment[j].frame_id for j in range(6)]
+    )
+    filters = acceptance_filters(wanted)
+    assert [f["can_id"] for f in filters] == wanted
+    assert all(f["can_mask"] == 0x7FF and f["extended"] is False for f in filters)
+    assert acceptance_filters([]) == list(ACCEPT_NOTHING)  # python-can reads [] as "everything"
+    assert ACCEPT_NOTHING[0]["extended"] is True  # we never send an extended id
 
 
 def test_bus_off_reopens_the_bus(virtual_link):

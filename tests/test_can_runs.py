@@ -9,6 +9,7 @@ import os
 import random
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -161,6 +162,43 @@ def vcan_missing() -> str | None:
     if missing:
         return f"no SocketCAN {', '.join(missing)} on this kernel: run deploy/vcan_vm.sh (a VM with vcan)"
     return None
+
+
+@pytest.mark.vcan
+@pytest.mark.timeout(300)
+def test_vcan_the_kernel_hands_a_node_only_the_frames_it_subscribes_to():
+    import can
+
+    from bus import messages as m
+    from bus.can_frames import FrameCodec
+    from bus.can_transport import CanTransport
+    from bus.transport import TransportConfig
+
+    why = vcan_missing()
+    if why:
+        pytest.skip(why)
+    keys = m.KeySpace()
+    codec = FrameCodec(False)
+    node = CanTransport(TransportConfig(backend="can", can_link="can:socketcan:vcan0"))
+    raw = can.Bus(interface="socketcan", channel="vcan0", receive_own_messages=False)
+    got = []
+    try:
+        node.subscribe(keys.command(2), lambda key, payload: got.append(m.decode(payload)))
+        for j in range(6):  # six commands, one of them this node's
+            for frame in codec.frames(m.encode_command(j, 7, 0, 0, 1, 0.25, 0)):
+                raw.send(can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False))
+        raw.send(can.Message(arbitration_id=0x7F0, data=b"\x00" * 8, is_extended_id=False))  # unknown id
+        raw.send(can.Message(arbitration_id=codec.command[2].frame_id, data=b"\x01", is_extended_id=False))
+        end = time.monotonic() + 30
+        while time.monotonic() < end and node.counters.wrong_length == 0:
+            time.sleep(0.01)
+        assert [(msg.header.joint, msg.header.k) for msg in got] == [(2, 7)]
+        # the kernel passed this node's id only: its good frame and its short one, nothing else
+        assert node.counters.frames == 2 and node.counters.wrong_length == 1
+        assert node.counters.unknown_id == 0
+    finally:
+        raw.shutdown()
+        node.close()
 
 
 @pytest.mark.vcan
