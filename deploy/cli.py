@@ -225,6 +225,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             out_base=args.out,
             transport=transport_config_from_args(args),
             quiet=args.json,
+            figures=not args.no_figures,
         )
     except LaunchFailed as e:
         print(f"ddarm run: {e}", file=sys.stderr)
@@ -299,6 +300,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             topology=topology,
             state_file=state,
             transport=transport_config_from_args(args),
+            figures=not args.no_figures,
         )
     except LaunchFailed as e:
         stop_recorded(state)
@@ -486,6 +488,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -133,12 +133,14 @@ def run_distributed(
     quiet: bool = False,
     topology: Topology | None = None,
     state_file: Path | None = None,
+    figures: bool = True,
 ) -> tuple[Path, dict[str, Any]]:
     """Run the schemes as nine processes; return (run_dir, summary). Raises LaunchFailed.
 
     kill_after=(name, seconds) SIGKILLs that process that long after start (for tests and
     demonstrations of the fail-fast path). topology places each role on a host (default: all
     on this machine, loopback); each process is started through its host's exec prefix.
+    figures=False: the supervisor writes no figures/ (faster; everything else is the same).
     """
     topology = topology or Topology.local()
     transport = transport or TransportConfig()
@@ -155,7 +157,13 @@ def run_distributed(
     config_path = run_dir / "config.json"
     config_path.write_text(
         json.dumps(
-            {"sim": sim.to_dict(), "runtime": runtime.to_dict(), "placement": topology.placement}, indent=2
+            {
+                "sim": sim.to_dict(),
+                "runtime": runtime.to_dict(),
+                "placement": topology.placement,
+                "figures": figures,
+            },
+            indent=2,
         )
     )
     sup_host = topology.host_of("supervisor")

@@ -35,6 +35,11 @@ def load_placement(path: str | Path) -> dict[str, str]:
     return dict(json.loads(Path(path).read_text()).get("placement", {}))
 
 
+def load_figures(path: str | Path) -> bool:
+    """Whether the supervisor writes the run's figures (config.json "figures", default true)."""
+    return bool(json.loads(Path(path).read_text()).get("figures", True))
+
+
 def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
     """Apply CPU affinity, SCHED_FIFO and timer slack to this process; say what took effect."""
     import ctypes
@@ -112,6 +117,7 @@ def main(
                 trajectory or "T1",
                 schemes or "CT3",
                 load_placement(config_path),
+                figures=load_figures(config_path),
             )
         node: Any
         if role == "plant":
@@ -144,8 +150,10 @@ def run_supervisor(
     trajectory_spec: str,
     scheme_list: str,
     placement: dict[str, str] | None = None,
+    figures: bool = True,
 ) -> int:
-    """Orchestrate every scheme, assemble and score the runs, write the run directory."""
+    """Orchestrate every scheme, assemble and score the runs, write the run directory (with its
+    figures/ unless figures=False)."""
     from supervisor.evaluation import tracking_accuracy
     from supervisor.node import RunFailed, SafetyStop, SupervisorNode
     from supervisor.rundir import provenance, write_json, write_run_directory
@@ -249,6 +257,7 @@ def run_supervisor(
         ),
         runs,
         {"kind": "distributed"},
+        figures=figures,
     )
     node.close()
     return 4 if stop_record is not None else 0

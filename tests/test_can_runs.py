@@ -62,9 +62,12 @@ def reference(scheme: str, links: dict[str, str] | None):
     )
 
 
-def check_against_reference(run_dir: Path, summary: dict, links: dict[str, str]) -> dict[str, float]:
+def check_against_reference(
+    run_dir: Path, summary: dict, links: dict[str, str], distance_to_unquantized: bool = True
+) -> dict[str, float]:
     """Every scheme ≡ the quantized reference (≤ 1e-9 rad), every hop 6 messages per tick, no
-    bad frame; returns how far each lands from the unquantized reference (rad)."""
+    bad frame; returns how far each lands from the unquantized reference (rad), unless
+    distance_to_unquantized=False (that reference is not computed then: {})."""
     runs = read_mcap(run_dir / "timeseries.mcap")
     distance = {}
     for entry in summary["schemes"]:
@@ -81,7 +84,8 @@ def check_against_reference(run_dir: Path, summary: dict, links: dict[str, str])
         for node, counters in entry["can"].items():
             bad = {k: v for k, v in counters.items() if v and not k.endswith(("frames", "frames_sent"))}
             assert not bad, f"{name}: {node} counted bad frames {bad}"
-        distance[name] = float(np.abs(runs[name]["q"] - reference(name, None)["q"]).max())
+        if distance_to_unquantized:
+            distance[name] = float(np.abs(runs[name]["q"] - reference(name, None)["q"]).max())
     assert not ddarm_processes_with(str(run_dir))
     return distance
 
@@ -90,7 +94,8 @@ def check_against_reference(run_dir: Path, summary: dict, links: dict[str, str])
 def udp_run(udp_links, tmp_path_factory):
     schemes = [Scheme.parse(s) for s in ALL_SCHEMES]
     runtime = RuntimeConfig(clock="lockstep", links=udp_links)
-    return run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path_factory.mktemp("udp"), quiet=True)
+    out = tmp_path_factory.mktemp("udp")
+    return run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True, figures=False)
 
 
 @pytest.mark.timeout(900)
@@ -214,9 +219,10 @@ def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
         clock="lockstep", links=links, lockstep_timeout=600.0, timeout_scale=30.0, heartbeat_period=0.5
     )
     out = Path(os.environ.get("DDARM_VCAN_OUT", tmp_path))  # in the VM: a folder the host can watch
-    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True)
-    distance = check_against_reference(run_dir, summary, links)
-    print("\nvcan: quantized run vs the unquantized reference, max |Δq| (rad):", distance)
+    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True, figures=False)
+    # under emulation each in-process reference takes minutes: the quantized one only (the host's
+    # udp_multicast test reports the distance to the unquantized one, the same frames)
+    check_against_reference(run_dir, summary, links, distance_to_unquantized=False)
     lines = decode_with_cantools(run_dir / "can" / "fieldbus.log")
     assert lines and all(" :: " in line for line in lines)
 

@@ -1,5 +1,6 @@
 """The distributed runtime against the in-process reference (nine processes over zenoh, lockstep)."""
 
+import dataclasses
 import subprocess
 import time
 
@@ -68,8 +69,9 @@ def test_lockstep_nine_schemes_reproduce_the_reference(tmp_path):
 def test_negative_control_one_tick_of_delay_on_one_link_breaks_the_match(tmp_path):
     runtime = RuntimeConfig(clock="lockstep", sim_latency={"command": SIM.period})
     run_dir, summary = run_distributed(
-        "T1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True
+        "T1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True, figures=False
     )
+    assert not (run_dir / "figures").exists() and (run_dir / "timeseries.mcap").exists()  # figures=False
     dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     err = np.abs(dist["q"] - reference("CT3")["q"]).max()
     assert err > 1e-6, f"a tick of extra delay should change the trajectory, but it differs by only {err:.3g}"
@@ -117,8 +119,12 @@ def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path)
     relaxed = RuntimeConfig(
         clock="realtime", max_consecutive_misses=10**9, heartbeat_timeout=2.0, tracking_error_limit=1e9
     )
+    # nor the amplifier watchdog: CI once saw a loaded host start so slowly that every axis got no
+    # command for its first 10 ticks, braked (a latched trip) and took no torque for the rest of the
+    # run, so nothing was "applied" (tests/test_plant_safety.py tests the watchdog)
+    sim = dataclasses.replace(SIM, safety=dataclasses.replace(SIM.safety, watchdog_ticks=0))  # 0: off
     run_dir, summary = run_distributed(
-        "T1", [Scheme.parse("CT3")], SIM, relaxed, out_base=tmp_path, quiet=True
+        "T1", [Scheme.parse("CT3")], sim, relaxed, out_base=tmp_path, quiet=True
     )
     assert summary["clock"] == "realtime" and summary["outcome"] == "completed"
     assert summary["ticks"] == len(reference("CT3").t)

@@ -133,14 +133,16 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
         sim=sim,
         clock="realtime",
         process_faults=hang,
-        max_consecutive_misses=5,
+        # 20 (libfranka's): CI once saw 5 in a row (50 ms without τ) on a loaded host before the hang
+        max_consecutive_misses=20,
         torque_wait=0.005,
         apply_deadline=0.008,
         heartbeat_timeout=0.5,  # not the point here: a healthy node descheduled > 150 ms must not stop it
     )
     assert summary["outcome"] == "safe_stop"
     stop = summary["safe_stop"]
-    # the joints noticed first (5 misses × 10 ms < the 500 ms heartbeat timeout), or the watchdog did
+    assert stop["process_faults"], ("the arm was stopped before the hang", stop)
+    # the joints noticed first (20 misses × 10 ms < the 500 ms heartbeat timeout), or the watchdog did
     assert (stop["kind"], stop["node"]) in {("fault", f"joint{j}") for j in range(1, 7)} | {
         ("heartbeat", "dynamics")
     }
