@@ -20,13 +20,14 @@ Usage: .venv/bin/python bench/distributed.py [--periods 2ms,1ms] [--repeats 10]
            [--baseline-seconds 20] [--knobs default|tuned] [--out runs/bench]
            [--fieldbus LINK] [--wiring LINK]     (CAN links: the bus load is printed too)
 
-The safety stops are turned off for the benchmark's runs (it measures the runtime; on this VM
-realtime CT misses often enough to trip them).
+The safety stops and the plant's amplifier watchdog are turned off for the benchmark's runs (it
+measures the runtime; on this VM realtime CT misses often enough to trip them).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import sys
@@ -38,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import baseline, message_cost  # noqa: E402
-from bus.config import RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.config import RealtimeKnobs, RuntimeConfig, SafetyConfig, Scheme, SimConfig  # noqa: E402
 from bus.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import run_distributed  # noqa: E402
@@ -86,8 +87,10 @@ def cpu_table(stats: dict) -> dict[str, float]:
 
 
 # The benchmark measures the runtime, not its safety responses: on this 2-core VM realtime CT misses
-# often enough to trip them (tests/test_safety.py tests those).
+# often enough to trip them (tests/test_safety.py tests those). That includes the plant's amplifier
+# watchdog: an axis without commands for 10 ticks brakes for good, and then nothing is "applied".
 NO_SAFETY_STOPS = {"max_consecutive_misses": 10**9, "heartbeat_timeout": 2.0, "tracking_error_limit": 1e9}
+NO_AMPLIFIER_WATCHDOG = {"watchdog_ticks": 0}
 
 
 def bench_period(
@@ -104,7 +107,11 @@ def bench_period(
     print("CPU per zenoh message ...", file=sys.stderr, flush=True)
     cost = message_cost.measure("zenoh", period, max(500, round(baseline_s / period / 4)))
     traj = repeated_t1(out / f"t1x{repeats}.toml", repeats)
-    sim = SimConfig(period=period, physics_substep=min(0.0005, period))
+    sim = SimConfig(
+        period=period,
+        physics_substep=min(0.0005, period),
+        safety=dataclasses.replace(SafetyConfig(), **NO_AMPLIFIER_WATCHDOG),
+    )
     ct3 = [Scheme.parse("CT3")]
     print("realtime run ...", file=sys.stderr, flush=True)
     rt_dir, rt = run_distributed(
