@@ -133,16 +133,20 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
         sim=sim,
         clock="realtime",
         process_faults=hang,
-        # 20 (libfranka's): CI once saw 5 in a row (50 ms without τ) on a loaded host before the hang
-        max_consecutive_misses=20,
+        # 50 in a row (0.5 s without τ): CI saw 20 in a row (joint states 5–25 ms late for 0.2 s
+        # just after the start) on this 2-core VM before the hang; 1 s heartbeat timeout likewise
+        max_consecutive_misses=50,
         torque_wait=0.005,
         apply_deadline=0.008,
-        heartbeat_timeout=0.5,  # not the point here: a healthy node descheduled > 150 ms must not stop it
+        heartbeat_timeout=1.0,
+        # nor the tracking bound: CT3's wrist at a 10 ms period, fed late torques, once drifted
+        # 1.1 rad off its path before the hang (the tracking-error test covers that response)
+        tracking_error_limit=1e9,
     )
     assert summary["outcome"] == "safe_stop"
     stop = summary["safe_stop"]
     assert stop["process_faults"], ("the arm was stopped before the hang", stop)
-    # the joints noticed first (20 misses × 10 ms < the 500 ms heartbeat timeout), or the watchdog did
+    # the joints noticed first (50 misses × 10 ms < the 1 s heartbeat timeout), or the watchdog did
     assert (stop["kind"], stop["node"]) in {("fault", f"joint{j}") for j in range(1, 7)} | {
         ("heartbeat", "dynamics")
     }
@@ -156,14 +160,17 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_heartbeat_loss_detected_within_the_bound_in_realtime(tmp_path):
-    # A 300 ms timeout, not the 150 ms default: with nine processes on two cores a healthy peer
-    # is now and then descheduled for ~150 ms (CI once saw joint3 declared lost before the killed
-    # joint5); the bound checked is relative to the configured timeout either way.
+    # A 300 ms timeout, not the 150 ms default, and a 10 ms period: with nine processes on two
+    # cores a healthy peer is now and then descheduled for ~150 ms (CI once saw joint3 declared
+    # lost before the killed joint5), and at 2 ms, loaded by IJC3's 3500 messages a second, for
+    # 300 ms (the idle dynamics server, once); the bound checked is relative to the configured
+    # timeout either way.
     runtime = RuntimeConfig(clock="realtime", heartbeat_timeout=0.3)
     kill = [{"action": "kill", "node": "joint5", "at": 0.5, "scheme": "IJC3"}]
     _, summary = run(
         tmp_path,
         schemes="IJC3",
+        sim=dataclasses.replace(SIM, period=0.01),
         clock="realtime",
         process_faults=kill,
         tracking_error_limit=1e9,
