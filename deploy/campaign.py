@@ -67,8 +67,14 @@ def run_campaign(
         }
         for scheme in schemes:  # a run of its own each: a safe stop of one must not end the others
             try:
-                run_dir, summary = run_distributed(
-                    trajectory, [scheme], point_sim, point_runtime, out_base=out / "points", quiet=True
+                run_dir, summary = run_distributed(  # no per-run figures: the campaign draws its own
+                    trajectory,
+                    [scheme],
+                    point_sim,
+                    point_runtime,
+                    out_base=out / "points",
+                    quiet=True,
+                    figures=False,
                 )
             except LaunchFailed as e:
                 point.setdefault("errors", {})[scheme.name] = str(e)

@@ -15,7 +15,10 @@ The plant owns time. Two clocks, one code path into Plant.advance():
             effect at simulated time max(its sim_time, kT + compute_delay), rounded up to a
             physics substep; a later instant falls into a later period. Nothing depends on the
             wall clock, so the run is bit-for-bit the in-process reference's (same config).
-            A braked axis no longer holds the tick up (its joint may be dead).
+            A braked axis's input holds the tick up too (its commands are counted, not taken):
+            its joint is alive (the watchdog trips on inputs that arrived LOST or bad), and were
+            it not, the heartbeat watchdog stops the arm. Not waiting for it would let sample
+            k+1 overtake τ(k) at that joint, a fallback that depends on the host's timing.
   realtime  sample k is published when the wall clock reaches t0 + kT; a command is taken into
             its amplifier when it arrives ("applied"), i.e. at the substep of its arrival after
             the published sample; the period's physics is integrated just before sample k+1.
@@ -157,7 +160,7 @@ COUNTERS = (
     "commands_ignored_in_stop",
 )
 
-#: Lockstep, running on its own (safe stop, or every axis braked): periods per on_timeout, and
+#: Lockstep, running on its own (a safe stop): periods per on_timeout, and
 #: the pause between batches (s) in which the node's lock is free for the handlers.
 FREE_RUN_TICKS = 8
 #: A safe stop brakes an axis that has not been slower than at the stop's start at any sample of
@@ -318,7 +321,7 @@ class PlantNode(RoleNode):
         else:
             assert self.rec is not None
             self.rec["publish_ns"][k] = now
-            self.got[:] = self.plant.braked  # a braked axis holds nothing up
+            self.got[:] = False  # lockstep: every joint's input of tick k, braked axes' too
             self.tick_unusable[:] = False
         self.sample_pub.put(encode_sample(k, sample_time, sim_time, now, s.counts, s.q_meas, v_meas))
         if self.stopping:
@@ -445,7 +448,7 @@ class PlantNode(RoleNode):
         self._taken(j, kc)
 
     def _taken(self, j: int, kc: int) -> None:
-        if kc == self.k and not self.got[j]:  # (a braked axis's is in from the start)
+        if kc == self.k and not self.got[j]:
             self.got[j] = True
             if self.runtime.clock == "lockstep" and self.got.all():
                 self._advance()
@@ -623,8 +626,8 @@ class PlantNode(RoleNode):
     # -- timed work ----------------------------------------------------------------------------
 
     def _free_running(self) -> bool:
-        """Lockstep with nothing to wait for: a safe stop, or every axis braked."""
-        return self.stopping or bool(self.got.all())
+        """Lockstep with no joint to wait for: a safe stop (the plant ignores the joints then)."""
+        return self.stopping
 
     def next_timeout(self) -> float:
         if self.state != State.ACTIVE or self.done:

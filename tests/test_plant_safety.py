@@ -304,11 +304,13 @@ def test_the_watchdog_brakes_an_axis_after_M_unusable_ticks_and_the_others_keep_
     assert r.node.counters["watchdog_trips"] == 1
     assert r.last_status()["braked"] == [4] and r.last_status()["watchdog"] == {"4": 11}
     q_lock = r.node.plant.q_lock[3]
-    for _ in range(10):
-        r.tick(skip={3})  # the braked axis no longer holds the tick up: its joint may be dead
-    for _ in range(5):
+    r.tick(skip={3})  # the braked axis's input still holds the lockstep tick up ...
+    assert r.k == 11
+    r.tick(skip={0, 1, 2, 4, 5})  # ... until it comes in (the others answered tick 11 already)
+    assert r.k == 12
+    for _ in range(14):
         r.tick()  # a later command does not release the brake
-    assert r.node.counters["commands_to_braked"] == 5
+    assert r.node.counters["commands_to_braked"] == 15
     assert r.node.plant.braked.tolist() == [False, False, False, True, False, False]
     assert abs(r.node.plant.data.qpos[3] - q_lock) < 1e-3
     assert np.all(r.node.rec["braked"][11:26, 3] == 1.0) and np.all(r.node.rec["braked"][:11, 3] == 0.0)
@@ -323,17 +325,20 @@ def test_the_watchdog_brakes_an_axis_after_M_unusable_ticks_and_the_others_keep_
     assert r.node.status_extra()["braked"] == [] and r.node.status_extra()["watchdog"] == {}
 
 
-def test_with_every_axis_braked_by_its_watchdog_the_lockstep_plant_runs_on_by_itself(rig):
+def test_with_every_axis_braked_the_lockstep_plant_still_waits_for_every_joint(rig):
+    # the joints are alive (their inputs arrived LOST): the lockstep tick stays in step with them,
+    # so that no sample overtakes a torque at a joint (a host-timing-dependent fallback)
     sim = SimConfig(safety=SafetyConfig(watchdog_ticks=2))
     r = rig(sim=sim, n_ticks=30)
     r.control("activate")
     r.tick(lost=set(range(6)))
     r.tick(lost=set(range(6)))
     assert r.node.plant.braked.all() and r.k == 2
-    assert r.node.next_timeout() == 0.0  # nothing to wait for
+    assert r.node.next_timeout() > 0.0 and r.k == 2  # waiting for tick 2's inputs, not running on
     while not r.node.done:
-        r.node.on_timeout()
+        r.tick()
     assert r.node.k == 30 and r.node.state == State.ACTIVE
+    assert r.node.counters["commands_to_braked"] == 28 * 6
 
 
 def test_the_realtime_watchdog_trips_an_axis_without_a_usable_command_newer_than_k_minus_M(tmp_path):
