@@ -381,10 +381,16 @@ def cmd_bus_load(args: argparse.Namespace) -> int:
 
 
 def cmd_role(args: argparse.Namespace) -> int:
+    """Run one role; when it returns (its files written, its sessions closed), end the process at
+    once with os._exit: interpreter finalization tearing down zenoh's native threads (or a daemon
+    thread inside a native call) can abort the process ("FATAL: exception not rethrown", SIGABRT;
+    CI saw it once in a supervisor after an e-stop), which the launcher reads as a crash."""
+    import os
+
     from bus.transport import transport_config_from_args
     from deploy.roles import main as role_main
 
-    return role_main(
+    rc = role_main(
         args.role,
         args.joint,
         args.config,
@@ -394,6 +400,9 @@ def cmd_role(args: argparse.Namespace) -> int:
         schemes=args.schemes,
         links={name: getattr(args, name) for name in ("fieldbus", "wiring") if getattr(args, name)},
     )
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
