@@ -19,7 +19,8 @@
 #   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
 #                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
-#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 3900)
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 4200: the test took 45 min on a
+#                    good day; on 2026-12-15 a CT tick took 0.8 s, not 0.3: with the host suite CI stays under 90 min)
 #   VCAN_EXPECT      exit 1 unless exactly this many passed and none failed, errored or was
 #                    skipped (default, with the default arguments: the number of vcan tests
 #                    pytest collects here on the host, which must be > 0)
@@ -35,7 +36,7 @@ ROOT=$(pwd)
 VIRTME_NG_VERSION=1.42
 RESULTS=${VCAN_RESULTS:-/tmp/ddarm-vcan}
 MEMORY=${VCAN_VM_MEMORY:-3G}
-TIMEOUT=${VCAN_VM_TIMEOUT:-3900}
+TIMEOUT=${VCAN_VM_TIMEOUT:-4200}
 if [[ $# -eq 0 ]]; then
     set -- -m vcan tests
     if [[ -z ${VCAN_EXPECT:-} && -x .venv/bin/python ]]; then

@@ -207,7 +207,7 @@ def test_vcan_the_kernel_hands_a_node_only_the_frames_it_subscribes_to():
 
 
 @pytest.mark.vcan
-@pytest.mark.timeout(3800)
+@pytest.mark.timeout(4100)
 def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
     why = vcan_missing()
     if why:
