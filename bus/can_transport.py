@@ -13,7 +13,8 @@ messages (bus.can_frames.FrameAssembler) and calls the subscriptions whose key e
 matches. On SocketCAN the bus only hands the process the frames it subscribes to: the ids its
 subscriptions want are set as the socket's acceptance filters (CAN_RAW_FILTER, as a CAN
 controller's acceptance masks), so the kernel drops the rest without waking the process (a CT
-tick's 16 frames woke every node of a link before: 120 wake-ups a tick across the nine, 36 now).
+tick's 16 frames reached every node of a link before: 120 deliveries across the nine, 36 now,
+counted from the subscriptions).
 Error frames still reach every node (python-can's error mask). Elsewhere (udp_multicast,
 virtual) every frame is received and the unwanted ones are skipped before decoding.
 
@@ -198,9 +199,8 @@ class CanTransport(Transport):
 
     def _apply_acceptance_filters(self) -> None:
         """On SocketCAN, let the kernel pass only the wanted ids (the rest never wake this process)."""
-        bus = getattr(self, "_bus", None)
-        if bus is not None and self.link.interface == "socketcan":
-            bus.set_filters(acceptance_filters(self.wanted_ids()))
+        if self.link.interface == "socketcan":
+            self._bus.set_filters(acceptance_filters(self.wanted_ids()))
 
     def send(self, payload: bytes, paced: bool = False) -> None:
         """Cut one ddarm message into its DBC frames and send them (a failed send is counted)."""
