@@ -36,6 +36,7 @@ def run_scheme(
     dynamics: InverseDynamics | None = None,
     progress: ProgressFn | None = None,
     quantizer: Quantizer | None = None,
+    fallbacks: np.ndarray | None = None,
 ) -> SchemeRun:
     """Simulate `scheme` on `trajectory` in one process and record every tick.
 
@@ -45,8 +46,11 @@ def run_scheme(
     quantizer: what CAN links do to the numbers (bus.can_frames.Quantizer, e.g. for_links of a
     run's links): segments, joint states, torques and commands pass through the DBC's encode →
     decode where a CAN run sends them, so a lockstep CAN run can be compared to this one.
+    fallbacks: (n, 6), non-zero where joint j applied its declared fallback τ_j = J_j u_j at
+    tick k instead of the dynamics server's τ_j(k) (a distributed run's "fallback" series): the
+    deadline misses of a run with link faults, replayed, so that run can be compared too.
     """
-    q0 = trajectory.q[0]
+    q0 = trajectory.q_start
     plant = Plant(config)
     plant.reset(q0)
     tables = trajectory.tables()
@@ -59,7 +63,7 @@ def run_scheme(
     rec = {name: np.zeros((n, 6)) for name in SERIES}
     q_meas, v_hat, u = np.zeros(6), np.zeros(6), np.zeros(6)
     q_sent, v_sent, u_sent = np.zeros(6), np.zeros(6), np.zeros(6)
-    tau_applied = np.zeros(6)
+    tau_applied, tau_ijc = np.zeros(6), np.zeros(6)
     for k in range(n):
         sample = plant.sample()
         for j, joint in enumerate(joints):
@@ -69,7 +73,7 @@ def run_scheme(
             if quantizer is not None:
                 q_sent[j], v_sent[j], u_sent[j] = quantizer.state(j, k, st.q, st.v_hat, st.u)
             rec["q_d"][k, j], rec["v_d"][k, j], rec["a_d"][k, j] = st.q_d, st.v_d, st.a_d
-            rec["tau_inertial"][k, j] = st.tau_ijc
+            rec["tau_inertial"][k, j] = tau_ijc[j] = st.tau_ijc
         if scheme.uses_dynamics_server:
             assert dynamics is not None
             if quantizer is None:
@@ -82,6 +86,10 @@ def run_scheme(
             rec["tau_inertial"][k] = inertial
             rec["tau_velocity"][k] = velocity
             rec["tau_gravity"][k] = gravity
+            if fallbacks is not None and fallbacks[k].any():
+                missed = fallbacks[k] != 0
+                tau_cmd = np.where(missed, tau_ijc, tau_cmd)
+                rec["fallback"][k] = missed
         else:
             tau_cmd = rec["tau_inertial"][k].copy()
         for j, joint in enumerate(joints):

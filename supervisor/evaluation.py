@@ -41,6 +41,7 @@ SERIES = (
     "tau_velocity",  # C̃(q,v)v (RCT, IJC: 0)
     "tau_gravity",  # g̃(q)    (IJC: 0)
     "saturated",  # 1.0 where the commanded torque hit the limit, else 0.0
+    "fallback",  # 1.0 where the joint applied its declared fallback J u (no τ(k) by its deadline)
 )
 
 

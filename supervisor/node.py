@@ -387,7 +387,7 @@ class SupervisorNode(RoleNode):
             label=label,
             scheme=scheme.name,
             n_ticks=n_ticks,
-            q0=[float(x) for x in trajectory.q[0]],
+            q0=[float(x) for x in trajectory.q_start],
             segments=counts,
             clock=self.runtime.clock,
         )

@@ -200,7 +200,7 @@ def assemble(
         plant["q_meas"],
         plant["tau"],
     )
-    for name in ("v_hat", "u", "saturated"):
+    for name in ("v_hat", "u", "saturated", "fallback"):
         series[name] = stack(name)
     # Desired values from the trajectory itself, by the same evaluator and tick times the joints
     # use (so identical in lockstep, and defined even where a realtime joint missed a sample).

@@ -30,6 +30,14 @@ acceleration at each), with T = t_{i+1} − t_i, s = τ/T, dq = q_{i+1} − q_i:
 
 and a hold at q_1 from t = 0 until t_1. At rest from t_n on.
 
+With `cut = [t_from, t_to]` (s, on the waypoint path's time): the trajectory is that window of
+the path, re-timed so that t = 0 at t_from. Each segment piece is re-expanded about its new start
+(c'_i = Σ_{k≥i} C(k, i) c_k δ^(k−i) for a start moved δ into the segment), so a cut that begins
+inside a quintic has all six coefficients non-zero. A cut starts and ends in motion: the arm is
+at rest at q_d(0) before t = 0 and q_d holds its value at rest after t_to (steps in v_d and a_d
+at both ends, which the feedback takes up). Its use: a short test trajectory that sends every
+field of the segment frames (the vcan lane's `V1`). Rule: 0 ≤ t_from < t_to ≤ the path's end.
+
 Every trajectory is checked against the arm: waypoint angles inside the joint ranges of
 `bus.arm.arm_limits()` (these paths never overshoot their waypoints) and peak |acceleration|
 ≤ `bus.arm.MAX_JOINT_ACCELERATION` (10 rad/s²). Problems raise `TrajectoryError`, whose
@@ -52,9 +60,9 @@ from bus.segments import Segment, SegmentTable
 
 #: The shipped trajectories, by name ("T1", "T2").
 TRAJECTORY_DIR = Path(__file__).resolve().parent / "trajectories"
-SHIPPED = {"T1": "t1.toml", "T2": "t2.toml"}
+SHIPPED = {"T1": "t1.toml", "T2": "t2.toml", "V1": "v1.toml"}
 
-_TOP_KEYS = {"name", "blend", "waypoint"}
+_TOP_KEYS = {"name", "blend", "cut", "waypoint"}
 _WAYPOINT_KEYS = {"t", "q"}
 #: Tolerance on the time rules (s) and on the acceleration limit (rad/s²).
 _T_TOL = 1e-9
@@ -85,6 +93,11 @@ class Trajectory:
     segments: tuple[tuple[Segment, ...], ...]
 
     @property
+    def q_start(self) -> np.ndarray:
+        """(6,) desired angles at t = 0, rad: where the arm starts, at rest."""
+        return np.array([segs[0].at(0.0)[0] for segs in self.segments])
+
+    @property
     def t_end(self) -> float:
         """Time (s) from which every joint is at rest at its final position."""
         return max(segs[-1].t_end for segs in self.segments)
@@ -97,7 +110,7 @@ class Trajectory:
 def load_trajectory(spec: str | Path) -> Trajectory:
     """Read and validate a trajectory.
 
-    spec: "T1" or "T2" (any case) for the shipped files in supervisor/trajectories/, or the
+    spec: "T1", "T2" or "V1" (any case) for the shipped files in supervisor/trajectories/, or the
     path of a TOML trajectory file. Returns a `Trajectory`; raises `TrajectoryError`.
     """
     key = str(spec).strip().upper()
@@ -228,9 +241,44 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
             f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²",
         )
 
+    if "cut" in data:
+        segments = _cut(segments, _window(data["cut"], segments, label))
+
     t.setflags(write=False)
     q.setflags(write=False)
     return Trajectory(name, source, t, q, blend, segments)
+
+
+def _window(value: Any, segments, label: str) -> tuple[float, float]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise _error(label, f"cut must be [t_from, t_to] (s), got {value!r}")
+    t_from, t_to = (_number(x, "cut", label) for x in value)
+    path_end = max(segs[-1].t_end for segs in segments)
+    if not 0 <= t_from < t_to <= path_end + _T_TOL:
+        raise _error(label, f"cut {value!r} must satisfy 0 <= t_from < t_to <= the path's end ({path_end:.6g} s)")
+    return t_from, min(t_to, path_end)
+
+
+def _shifted(coeffs: tuple[float, ...], delta: float) -> tuple[float, float, float, float, float, float]:
+    """Coefficients of the same polynomial in τ' = τ − delta: c'_i = Σ_{k≥i} C(k, i) c_k δ^(k−i)."""
+    out = [sum(math.comb(k, i) * coeffs[k] * delta ** (k - i) for k in range(i, 6)) for i in range(6)]
+    return (out[0], out[1], out[2], out[3], out[4], out[5])
+
+
+def _cut(segments, window: tuple[float, float]):
+    """The pieces of every joint's segments inside [t_from, t_to], re-timed to start at t = 0."""
+    t_from, t_to = window
+    per_joint = []
+    for segs in segments:
+        pieces = []
+        for seg in segs:
+            start, end = max(seg.t_start, t_from), min(seg.t_end, t_to)
+            if end - start <= _T_TOL:
+                continue
+            coeffs = _shifted(seg.coeffs, start - seg.t_start) if start > seg.t_start else seg.coeffs
+            pieces.append(Segment(seg.joint, start - t_from, end - start, coeffs))
+        per_joint.append(tuple(pieces))
+    return tuple(per_joint)
 
 
 def _blend_segments(t: np.ndarray, q: np.ndarray, b: float):
