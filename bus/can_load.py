@@ -146,7 +146,8 @@ def measured(log_path: Path, codec: FrameCodec, period: float, n_ticks: int) -> 
             setup_s += t
             continue
         tick = int(values["Tick"])
-        if tick + 1000 < last_tick:  # the next scheme's run started from tick 0
+        if tick + 16 < last_tick:  # the next scheme's run started from tick 0 (a run's own frames
+            # arrive at most a few ticks out of order; a run has more than 16 ticks)
             run += 1
         last_tick = tick
         per_tick[run * 65536 + tick] += t

@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
 # Run pytest inside a small virtme-ng VM that has real SocketCAN (vcan0, vcan1).
 #
-# Usage: deploy/vcan_vm.sh [PYTEST ARGS...]        (default: -m vcan tests)
+# Usage: deploy/vcan_vm.sh [PYTEST ARGS...]        (default: -m vcan tests/test_vcan.py)
 #        deploy/vcan_vm.sh --help
 #
 # Why a VM: this machine's kernel has no CONFIG_CAN, so `ip link add vcan0 type vcan` fails.
 # The VM boots Debian's kernel (linux-image-amd64) over this machine's own filesystem (read
 # only, /tmp as a throwaway overlay), so the guest runs the project's .venv as is. KVM hangs
 # here, so qemu runs in software emulation (--disable-kvm): tests inside must not assert timing.
+#
+# Before the VM boots, the host runs the CAN lane over udp_multicast and computes its in-process
+# references (`python tests/can_lane.py $VCAN_RESULTS/reference`, ~30 s here; each would take
+# minutes under emulation); the guest gets them as DDARM_VCAN_REFERENCE.
 #
 # Inside the guest: vcan0 and vcan1 up, loopback up with multicast and 239.0.0.0/8 routed to it
 # (for python-can udp_multicast), DDARM_VCAN=1 exported, then, from the repo root:
@@ -19,8 +23,10 @@
 #   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
 #                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
-#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 4200: the test took 45 min on a
-#                    good day; on 2026-12-15 a CT tick took 0.8 s, not 0.3: with the host suite CI stays under 90 min)
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1200: the lane budgets 12 min
+#                    of VM, boot included, for 738 lockstep ticks at a slow day's 0.8 s a tick)
+#   VCAN_REFERENCE   a folder of references already computed (skips the host's lane run; e.g.
+#                    to run a negative control: references of one DBC, the VM on another)
 #   VCAN_EXPECT      exit 1 unless exactly this many passed and none failed, errored or was
 #                    skipped (default, with the default arguments: the number of vcan tests
 #                    pytest collects here on the host, which must be > 0)
@@ -36,11 +42,11 @@ ROOT=$(pwd)
 VIRTME_NG_VERSION=1.42
 RESULTS=${VCAN_RESULTS:-/tmp/ddarm-vcan}
 MEMORY=${VCAN_VM_MEMORY:-3G}
-TIMEOUT=${VCAN_VM_TIMEOUT:-4200}
+TIMEOUT=${VCAN_VM_TIMEOUT:-1200}
 if [[ $# -eq 0 ]]; then
-    set -- -m vcan tests
+    set -- -m vcan tests/test_vcan.py
     if [[ -z ${VCAN_EXPECT:-} && -x .venv/bin/python ]]; then
-        VCAN_EXPECT=$(.venv/bin/python -m pytest -m vcan --collect-only -q -p no:cacheprovider tests 2>/dev/null \
+        VCAN_EXPECT=$(.venv/bin/python -m pytest -m vcan --collect-only -q -p no:cacheprovider tests/test_vcan.py 2>/dev/null \
             | grep -c '::' || true)
         [[ $VCAN_EXPECT -gt 0 ]] || { echo "vcan VM: pytest collects no vcan tests here" >&2; exit 1; }
         echo "vcan VM: expecting $VCAN_EXPECT vcan tests to pass"
@@ -73,6 +79,13 @@ rm -rf "$RESULTS" && mkdir -p "$RESULTS"
 # rebuild it under emulation (minutes) for the run's figures
 MPLCONFIGDIR="$RESULTS/mpl" .venv/bin/python -c 'import matplotlib.font_manager' 2>/dev/null || true
 XML="$RESULTS/vcan-junit.xml"
+REFERENCE=${VCAN_REFERENCE:-$RESULTS/reference}
+if [[ -z ${VCAN_REFERENCE:-} ]]; then
+    echo "vcan VM: the CAN lane on the host (udp_multicast) for the guest's references"
+    ref_start=$SECONDS
+    .venv/bin/python tests/can_lane.py "$REFERENCE"
+    echo "vcan VM: references in $((SECONDS - ref_start)) s"
+fi
 cat > "$RESULTS/guest.sh" <<EOF
 set -euo pipefail
 modprobe vcan
@@ -81,6 +94,7 @@ ip link set lo up
 ip link set lo multicast on
 out=\$(ip route add 239.0.0.0/8 dev lo 2>&1) || grep -q 'File exists' <<<"\$out" || { echo "\$out"; exit 1; }
 export DDARM_VCAN=1 DDARM_VCAN_OUT=$(printf '%q' "$RESULTS")  # tests may keep run dirs there
+export DDARM_VCAN_REFERENCE=$(printf '%q' "$REFERENCE")
 export MPLCONFIGDIR=$(printf '%q' "$RESULTS/mpl")
 set +e
 .venv/bin/python -m pytest $(printf '%q ' "$@")--junitxml=$(printf '%q' "$XML") -p no:cacheprovider

@@ -255,7 +255,9 @@ def _window(value: Any, segments, label: str) -> tuple[float, float]:
     t_from, t_to = (_number(x, "cut", label) for x in value)
     path_end = max(segs[-1].t_end for segs in segments)
     if not 0 <= t_from < t_to <= path_end + _T_TOL:
-        raise _error(label, f"cut {value!r} must satisfy 0 <= t_from < t_to <= the path's end ({path_end:.6g} s)")
+        raise _error(
+            label, f"cut {value!r} must satisfy 0 <= t_from < t_to <= the path's end ({path_end:.6g} s)"
+        )
     return t_from, min(t_to, path_end)
 
 

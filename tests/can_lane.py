@@ -79,30 +79,34 @@ def loopback_multicast() -> str | None:
     return None
 
 
-def run(links: dict[str, str], out_base: Path, **slow_host: float):
+def run(links: dict[str, str], out_base: Path, schemes: tuple[str, ...] = SCHEMES, **slow_host: float):
     """The lane's distributed run: (run_dir, summary); no figures."""
     from deploy.launch import run_distributed
 
-    schemes = [Scheme.parse(s) for s in SCHEMES]
     return run_distributed(
-        TRAJECTORY, schemes, SIM, runtime(links, **slow_host), out_base=out_base, quiet=True, figures=False
+        TRAJECTORY,
+        [Scheme.parse(s) for s in schemes],
+        SIM,
+        runtime(links, **slow_host),
+        out_base=out_base,
+        quiet=True,
+        figures=False,
     )
 
 
-def references(fallbacks: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-    """The quantized in-process reference of each scheme, the run's fallbacks (scheme → (n, 6))
-    replayed: scheme → {"q", "tau", "fallback"}."""
+def references(fallbacks: dict[str, np.ndarray], quantized: bool = True) -> dict[str, dict[str, np.ndarray]]:
+    """The in-process reference of each scheme (scheme → (n, 6) fallbacks, the run's, replayed),
+    through classic CAN's quantization unless quantized=False: scheme → {"q", "tau", "fallback"}."""
     from deploy.reference import run_scheme
     from dynamics_server.model import InverseDynamics
 
     traj = load_trajectory(TRAJECTORY)
-    quantizer = Quantizer.for_links({"fieldbus": "can:virtual:x", "wiring": "can:virtual:y"}, SIM.period)
+    links = {"fieldbus": "can:virtual:x", "wiring": "can:virtual:y"}
+    quantizer = Quantizer.for_links(links, SIM.period) if quantized else None
     dynamics = InverseDynamics(SIM.mismatch, SIM.mismatch_seed)
     out = {}
-    for name in SCHEMES:
-        ref = run_scheme(
-            traj, Scheme.parse(name), SIM, dynamics, quantizer=quantizer, fallbacks=fallbacks.get(name)
-        )
+    for name, mask in fallbacks.items():
+        ref = run_scheme(traj, Scheme.parse(name), SIM, dynamics, quantizer=quantizer, fallbacks=mask)
         out[name] = {"q": ref["q"], "tau": ref["tau"], "fallback": ref["fallback"]}
     return out
 
@@ -122,7 +126,7 @@ def load_references(folder: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def silent_signals(logs: list[Path], dbc: Path = DBC_CLASSIC) -> list[str]:
-    """"FRAME.Signal" of every DBC signal that is zero (or absent) in every frame of the logs."""
+    """ "FRAME.Signal" of every DBC signal that is zero (or absent) in every frame of the logs."""
     import can
     import cantools
 
@@ -144,23 +148,31 @@ def check(run_dir: Path, summary: dict, refs: dict[str, dict[str, np.ndarray]] |
     from supervisor.report import read_mcap
 
     runs = read_mcap(run_dir / "timeseries.mcap")
-    fallbacks = {name: runs[name]["fallback"] for name in SCHEMES}
+    fallbacks = {e["scheme"]: runs[e["scheme"]]["fallback"] for e in summary["schemes"]}
     if refs is None:
         refs = references(fallbacks)
-    assert [e["scheme"] for e in summary["schemes"]] == list(SCHEMES), summary["schemes"]
+    assert list(fallbacks) == list(refs), f"the run has {list(fallbacks)}, the references {list(refs)}"
     for entry in summary["schemes"]:
         name = entry["scheme"]
         ref = refs[name]
-        np.testing.assert_array_equal(fallbacks[name], ref["fallback"], err_msg=f"{name}: other ticks fell back")
+        np.testing.assert_array_equal(
+            fallbacks[name], ref["fallback"], err_msg=f"{name}: other ticks fell back"
+        )
         err = np.abs(runs[name]["q"] - ref["q"]).max()
         assert err <= 1e-9, f"{name}: the CAN run differs from the quantized reference by {err:.3g} rad"
         np.testing.assert_allclose(runs[name]["tau"], ref["tau"], atol=1e-9, err_msg=name)
         for hop, count in entry["message_counts"].items():
-            assert count == 6 * entry["ticks"], f"{name}: hop {hop} carried {count} for {entry['ticks']} ticks"
+            assert count == 6 * entry["ticks"], (
+                f"{name}: hop {hop} carried {count} for {entry['ticks']} ticks"
+            )
         misses = entry["deadline_misses"]
         assert misses["joint_fallbacks"] == misses["total"] == int(fallbacks[name].sum()), misses
         for node, counters in entry["can"].items():
-            bad = {k: v for k, v in counters.items() if v and not k.endswith(("frames", "frames_sent", "clipped"))}
+            bad = {
+                k: v
+                for k, v in counters.items()
+                if v and not k.endswith(("frames", "frames_sent", "clipped"))
+            }
             assert not bad, f"{name}: {node} counted bad frames {bad}"
     ct_fallbacks = int(fallbacks["CT3"].sum())
     assert 0 < ct_fallbacks < 0.2 * fallbacks["CT3"].size, f"CT3 fell back {ct_fallbacks} times"

@@ -1,51 +1,36 @@
 """Lockstep runs with the fieldbus and the wiring on CAN reproduce the quantized reference.
 
 udp_multicast runs here on the host (multicast on loopback: the fixture turns it on as root, or
-skips saying how). SocketCAN vcan tests (marker `vcan`) need vcan0 and vcan1: this kernel has no
-SocketCAN, so `deploy/vcan_vm.sh` runs them inside a small VM (CI does).
+skips saying how). The SocketCAN vcan tests are in test_vcan.py.
 """
 
-import os
 import random
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import can_lane
 import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
 from bus.can_frames import DBC_CLASSIC, Quantizer
-from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme
 from deploy.launch import run_distributed
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics
 from supervisor.report import read_mcap
 from supervisor.trajectory import load_trajectory
 
-T1 = load_trajectory("T1")
-SIM = SimConfig()
-
-
-def loopback_multicast() -> str | None:
-    """Make sure 239.0.0.0/8 multicast is routed on lo; None if ready, else why not."""
-    route = subprocess.run(["ip", "route", "show", "239.0.0.0/8"], capture_output=True, text=True, timeout=10)
-    if "dev lo" in route.stdout:
-        return None
-    if os.geteuid() != 0:
-        return (
-            "udp_multicast on loopback needs (as root): "
-            "ip link set lo multicast on; ip route add 239.0.0.0/8 dev lo"
-        )
-    subprocess.run(["ip", "link", "set", "lo", "multicast", "on"], check=True, timeout=10)
-    subprocess.run(["ip", "route", "add", "239.0.0.0/8", "dev", "lo"], check=True, timeout=10)
-    return None
+#: The CAN lane's short trajectory and configuration (tests/can_lane.py): every joint moving,
+#: 246 ticks a scheme; the tests below run it without the lane's fieldbus jitter.
+V1 = load_trajectory(can_lane.TRAJECTORY)
+SIM = can_lane.SIM
 
 
 @pytest.fixture(scope="module")
 def udp_links():
-    why = loopback_multicast()
+    why = can_lane.loopback_multicast()
     if why:
         pytest.skip(why)
     port = random.randrange(20000, 40000, 2)  # a fresh pair of ports: no other run's frames
@@ -58,7 +43,7 @@ def udp_links():
 def reference(scheme: str, links: dict[str, str] | None):
     quantizer = Quantizer.for_links(links, SIM.period) if links else None
     return run_scheme(
-        T1, Scheme.parse(scheme), SIM, InverseDynamics(SIM.mismatch, SIM.mismatch_seed), quantizer=quantizer
+        V1, Scheme.parse(scheme), SIM, InverseDynamics(SIM.mismatch, SIM.mismatch_seed), quantizer=quantizer
     )
 
 
@@ -82,7 +67,11 @@ def check_against_reference(
             )
         assert entry["deadline_misses"]["total"] == 0
         for node, counters in entry["can"].items():
-            bad = {k: v for k, v in counters.items() if v and not k.endswith(("frames", "frames_sent"))}
+            bad = {
+                k: v
+                for k, v in counters.items()
+                if v and not k.endswith(("frames", "frames_sent", "clipped"))
+            }
             assert not bad, f"{name}: {node} counted bad frames {bad}"
         if distance_to_unquantized:
             distance[name] = float(np.abs(runs[name]["q"] - reference(name, None)["q"]).max())
@@ -92,18 +81,25 @@ def check_against_reference(
 
 @pytest.fixture(scope="module")
 def udp_run(udp_links, tmp_path_factory):
-    schemes = [Scheme.parse(s) for s in ALL_SCHEMES]
-    runtime = RuntimeConfig(clock="lockstep", links=udp_links)
-    out = tmp_path_factory.mktemp("udp")
-    return run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True, figures=False)
+    """The CAN lane (tests/can_lane.py: V1, every joint moving, fieldbus jitter) with all nine schemes."""
+    return can_lane.run(udp_links, tmp_path_factory.mktemp("udp"), schemes=ALL_SCHEMES)
 
 
 @pytest.mark.timeout(900)
-def test_udp_multicast_nine_schemes_reproduce_the_quantized_reference(udp_run, udp_links):
+def test_udp_multicast_nine_schemes_reproduce_the_quantized_reference(udp_run):
+    """The nine schemes over CAN (udp_multicast): each ≡ the quantized reference with the run's
+    fallbacks replayed (≤ 1e-9 rad), one message per joint, tick and hop, no bad frame, every
+    DBC signal non-zero at least once (tests/can_lane.py: what the vcan VM checks of three);
+    and the quantization shows, but stays small, against the unquantized reference."""
     run_dir, summary = udp_run
-    distance = check_against_reference(run_dir, summary, udp_links)
+    refs = can_lane.check(run_dir, summary)
+    assert sum(int(r["fallback"].sum()) for r in refs.values()) > 0
+    runs = read_mcap(run_dir / "timeseries.mcap")
+    unquantized = can_lane.references({n: r["fallback"] for n, r in refs.items()}, quantized=False)
+    distance = {n: float(np.abs(runs[n]["q"] - u["q"]).max()) for n, u in unquantized.items()}
     print("\nquantized CAN run vs the unquantized reference, max |Δq| (rad):", distance)
-    assert all(0 < d < 1e-3 for d in distance.values()), distance  # quantization shows, and stays small
+    assert all(0 < d < 1e-3 for d in distance.values()), distance
+    assert not ddarm_processes_with(str(run_dir))
 
 
 def test_bus_load_of_the_run_within_budget(udp_run):
@@ -151,80 +147,12 @@ def test_can_fd_float64_frames_reproduce_the_unquantized_reference(udp_links, tm
     fd_links = {name: spec.replace("can:", "canfd:", 1) for name, spec in udp_links.items()}
     runtime = RuntimeConfig(clock="lockstep", links=fd_links)
     run_dir, summary = run_distributed(
-        "T1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True
+        "V1", [Scheme.parse("CT3")], SIM, runtime, out_base=tmp_path, quiet=True, figures=False
     )
     dist = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     err = np.abs(dist["q"] - reference("CT3", None)["q"]).max()
     assert err <= 1e-9, f"CAN FD carries float64: the run should be the reference, but differs by {err:.3g}"
     assert summary["can_bus_load"]["fieldbus"]["budget_per_tick"]["CT3"]["frames"] == 7
-
-
-# ------------------------------------------------------------------------------ SocketCAN vcan
-
-
-def vcan_missing() -> str | None:
-    missing = [n for n in ("vcan0", "vcan1") if not Path(f"/sys/class/net/{n}").exists()]
-    if missing:
-        return f"no SocketCAN {', '.join(missing)} on this kernel: run deploy/vcan_vm.sh (a VM with vcan)"
-    return None
-
-
-@pytest.mark.vcan
-@pytest.mark.timeout(300)
-def test_vcan_the_kernel_hands_a_node_only_the_frames_it_subscribes_to():
-    import can
-
-    from bus import messages as m
-    from bus.can_frames import FrameCodec
-    from bus.can_transport import CanTransport
-    from bus.transport import TransportConfig
-
-    why = vcan_missing()
-    if why:
-        pytest.skip(why)
-    keys = m.KeySpace()
-    codec = FrameCodec(False)
-    node = CanTransport(TransportConfig(backend="can", can_link="can:socketcan:vcan0"))
-    raw = can.Bus(interface="socketcan", channel="vcan0", receive_own_messages=False)
-    got = []
-    try:
-        node.subscribe(keys.command(2), lambda key, payload: got.append(m.decode(payload)))
-        for j in range(6):  # six commands, one of them this node's
-            for frame in codec.frames(m.encode_command(j, 7, 0, 0, 1, 0.25, 0)):
-                raw.send(can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False))
-        raw.send(can.Message(arbitration_id=0x7F0, data=b"\x00" * 8, is_extended_id=False))  # unknown id
-        raw.send(can.Message(arbitration_id=codec.command[2].frame_id, data=b"\x01", is_extended_id=False))
-        end = time.monotonic() + 30
-        while time.monotonic() < end and node.counters.wrong_length == 0:
-            time.sleep(0.01)
-        assert [(msg.header.joint, msg.header.k) for msg in got] == [(2, 7)]
-        # the kernel passed this node's id only: its good frame and its short one, nothing else
-        assert node.counters.frames == 2 and node.counters.wrong_length == 1
-        assert node.counters.unknown_id == 0
-    finally:
-        raw.shutdown()
-        node.close()
-
-
-@pytest.mark.vcan
-@pytest.mark.timeout(4100)
-def test_vcan_ct3_rct3_ijc3_reproduce_the_quantized_reference(tmp_path):
-    why = vcan_missing()
-    if why:
-        pytest.skip(why)
-    links = {"fieldbus": "can:socketcan:vcan0", "wiring": "can:socketcan:vcan1"}
-    schemes = [Scheme.parse(s) for s in ("CT3", "RCT3", "IJC3")]
-    # software emulation is ~50× slower: nine processes take minutes to import their libraries
-    runtime = RuntimeConfig(
-        clock="lockstep", links=links, lockstep_timeout=600.0, timeout_scale=30.0, heartbeat_period=0.5
-    )
-    out = Path(os.environ.get("DDARM_VCAN_OUT", tmp_path))  # in the VM: a folder the host can watch
-    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=out, quiet=True, figures=False)
-    # under emulation each in-process reference takes minutes: the quantized one only (the host's
-    # udp_multicast test reports the distance to the unquantized one, the same frames)
-    check_against_reference(run_dir, summary, links, distance_to_unquantized=False)
-    lines = decode_with_cantools(run_dir / "can" / "fieldbus.log")
-    assert lines and all(" :: " in line for line in lines)
 
 
 @pytest.mark.timeout(300)
@@ -242,7 +170,7 @@ def test_topology_binds_links_and_a_host_may_name_its_own_channel(udp_links, tmp
     topology = load_topology(topo)
     assert topology.links_of("plant") == {"fieldbus": fieldbus, "wiring": own_wiring}
     run_dir, summary = run_distributed(
-        "T1",
+        "V1",
         [Scheme.parse("CT3")],
         SIM,
         RuntimeConfig(clock="lockstep"),
