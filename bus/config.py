@@ -217,6 +217,22 @@ class SimConfig:
 
 HOPS = ("sample", "state", "torque", "command")
 
+#: The deadlines' defaults, as fractions of the period T (an explicit RuntimeConfig value wins):
+#: a joint waits 0.75 T for τ(k); a command must reach the plant within 0.9 T of its sample
+#: (before the next one); the dynamics server has 0.5 T (the Marinco's 1 ms at 2 ms).
+TORQUE_WAIT_FRACTION = 0.75
+APPLY_DEADLINE_FRACTION = 0.9
+DYNAMICS_BUDGET_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Deadlines:
+    """A run's deadlines, s, resolved for its period (RuntimeConfig.deadlines)."""
+
+    torque_wait: float
+    apply_deadline: float
+    dynamics_budget: float
+
 
 @dataclass(frozen=True)
 class RuntimeConfig:
@@ -226,11 +242,13 @@ class RuntimeConfig:
       on simulated time) or "realtime" (the plant samples every T of wall-clock time).
     torque_wait: how long after receiving sample k a joint waits for the dynamics server's τ(k)
       before it applies its declared fallback (τ = J u, the IJC torque), s. Wall time in
-      realtime, simulated time in lockstep.
+      realtime, simulated time in lockstep. None (default): 0.75 T.
     apply_deadline: a command reaching the plant later than this after sample k is published
       counts as a deadline miss there (it is still applied: zero-order hold until then), s.
+      None (default): 0.9 T, before the next sample.
     dynamics_budget: the dynamics server must publish τ(k) within this of its six inputs being
-      complete (the Marinco's 1 ms), s; a miss is counted.
+      complete, s; a miss is counted. None (default): 0.5 T (the Marinco's 1 ms at 2 ms).
+      The three as used: `deadlines(T)`.
     lockstep_timeout: wall-clock time the lockstep plant waits for a tick's commands before it
       reports which joints are missing and the run fails, s.
     overrun_threshold: the realtime plant waking this fraction of T late is a host overrun
@@ -268,9 +286,9 @@ class RuntimeConfig:
     """
 
     clock: str = "lockstep"
-    torque_wait: float = 0.0007
-    apply_deadline: float = 0.001
-    dynamics_budget: float = 0.001
+    torque_wait: float | None = None
+    apply_deadline: float | None = None
+    dynamics_budget: float | None = None
     lockstep_timeout: float = 10.0
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
@@ -339,8 +357,22 @@ class RuntimeConfig:
         if not self.tracking_error_limit > 0:
             raise ConfigError("tracking_error_limit must be > 0 rad")
         for name in ("torque_wait", "apply_deadline", "dynamics_budget", "lockstep_timeout"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0")
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a finite time > 0 s")
+
+    def deadlines(self, period: float) -> Deadlines:
+        """The deadlines for control period T = `period` (s): each explicit value, else its
+        fraction of T (TORQUE_WAIT_FRACTION, APPLY_DEADLINE_FRACTION, DYNAMICS_BUDGET_FRACTION)."""
+
+        def pick(value: float | None, fraction: float) -> float:
+            return value if value is not None else fraction * period
+
+        return Deadlines(
+            torque_wait=pick(self.torque_wait, TORQUE_WAIT_FRACTION),
+            apply_deadline=pick(self.apply_deadline, APPLY_DEADLINE_FRACTION),
+            dynamics_budget=pick(self.dynamics_budget, DYNAMICS_BUDGET_FRACTION),
+        )
 
     @property
     def beat_period(self) -> float:

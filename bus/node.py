@@ -327,6 +327,7 @@ class RoleNode(Node):
     ):
         super().__init__(name, transport, keys)
         self.sim, self.runtime = sim, runtime
+        self.deadlines = runtime.deadlines(sim.period)  # torque wait, apply deadline, budget (s)
         self.heartbeat_period = runtime.beat_period
         self.telemetry_sent: list[str] = []
         self._telemetry_pub = transport.publisher(self.keys.telemetry(name), reliable=True)

@@ -419,19 +419,19 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "--torque-wait",
         dest="torque_wait",
         type=parse_duration,
-        help="how long a joint waits for τ(k) after its sample before the IJC fallback (0.7ms)",
+        help="how long a joint waits for τ(k) after its sample before the IJC fallback (default 0.75 T)",
     )
     p.add_argument(
         "--apply-deadline",
         dest="apply_deadline",
         type=parse_duration,
-        help="a command later than this after the sample is a miss at the plant (1ms)",
+        help="a command later than this after the sample is a miss at the plant (default 0.9 T)",
     )
     p.add_argument(
         "--dynamics-budget",
         dest="dynamics_budget",
         type=parse_duration,
-        help="the dynamics server's budget from inputs complete to τ published (1ms)",
+        help="the dynamics server's budget from inputs complete to τ published (default 0.5 T)",
     )
     p.add_argument(
         "--gc",

@@ -169,7 +169,7 @@ class DynamicsNode(RoleNode):
             compute_ns,
         )
         self.counters["computed"] += 1
-        if publish_ns - complete_ns > self.runtime.dynamics_budget * 1e9:
+        if publish_ns - complete_ns > self.deadlines.dynamics_budget * 1e9:
             self.counters["budget_misses"] += 1
         del self.slots[k]
         for old in [t for t in self.slots if t < k]:

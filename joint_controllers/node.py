@@ -196,7 +196,7 @@ class JointNode(RoleNode):
                 self.joint, k, h.sample_time, sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u
             )
         )
-        self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.runtime.torque_wait * 1e9))
+        self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.deadlines.torque_wait * 1e9))
 
     def _on_torque(self, msg: Torque, recv_ns: int) -> None:
         k = msg.header.k
@@ -209,7 +209,7 @@ class JointNode(RoleNode):
         assert self.rec is not None
         self.rec["torque_recv_ns"][k] = recv_ns
         self.rec["torque_latency_ns"][k] = hop_latency_ns(recv_ns, msg.header.send_ns)
-        deadline_sim = sample_time + self.runtime.torque_wait
+        deadline_sim = sample_time + self.deadlines.torque_wait
         if self.runtime.clock == "lockstep" and msg.header.sim_time > deadline_sim + 1e-12:
             self.rec["late_torque"][k] = 1.0
             self._fallback()
@@ -241,7 +241,7 @@ class JointNode(RoleNode):
         self._command(
             k,
             sample_time,
-            max(sample_sim_time, sample_time + self.runtime.torque_wait),
+            max(sample_sim_time, sample_time + self.deadlines.torque_wait),
             float(self.rec["tau_ijc"][k]),
             FLAG_FALLBACK,
         )

@@ -393,11 +393,11 @@ class PlantNode(RoleNode):
         if self.runtime.clock == "lockstep":
             t_apply = max(msg.header.sim_time, msg.header.sample_time + self.sim.compute_delay)
             substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)
-            late = t_apply - msg.header.sample_time > self.runtime.apply_deadline + 1e-12
+            late = t_apply - msg.header.sample_time > self.deadlines.apply_deadline + 1e-12
         else:
             offset_ns = recv_ns - self.last_publish_ns
             substep = self.k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
-            late = (recv_ns - int(rec["publish_ns"][kc])) > self.runtime.apply_deadline * 1e9
+            late = (recv_ns - int(rec["publish_ns"][kc])) > self.deadlines.apply_deadline * 1e9
         rec["apply_substep"][kc, j] = substep - kc * self.n_sub
         rec["applied_ns"][kc, j] = time.monotonic_ns() if self.runtime.clock == "realtime" else recv_ns
         rec["late"][kc, j] = 1.0 if late else 0.0

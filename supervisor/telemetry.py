@@ -221,7 +221,7 @@ def assemble(
     budget = 0
     if scheme.uses_dynamics_server:
         compute = hops["dynamics_compute"]
-        budget = int(((compute >= 0) & (compute > runtime.dynamics_budget * 1e9)).sum())
+        budget = int(((compute >= 0) & (compute > runtime.deadlines(sim.period).dynamics_budget * 1e9)).sum())
     stats = {
         "ticks": int(n),
         "deadline_misses": {

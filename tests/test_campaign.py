@@ -12,7 +12,8 @@ from deploy.campaign import run_campaign
 @pytest.mark.timeout(600)
 def test_a_latency_sweep_keeps_ijc_and_stops_ct_past_its_wait(tmp_path):
     # one-way fieldbus latency 0 and 1 ms: a CT tick crosses the fieldbus twice, so at 1 ms every
-    # τ(k) arrives after the default 0.7 ms wait: the joints fall back 20 times in a row → safe stop.
+    # τ(k) arrives 2 ms after its sample, past the default 0.75 T = 1.5 ms wait: the joints fall
+    # back 20 times in a row → safe stop.
     # IJC3 never uses the fieldbus: the same at every latency.
     out, points = run_campaign(
         "T1",

@@ -24,10 +24,10 @@ SIM = SimConfig()
 TAU_MAX = np.asarray(arm_limits().tau_max)
 
 
-def run(tmp_path, schemes="CT3", sim=SIM, **runtime):
+def run(tmp_path, schemes="CT3", sim=SIM, trajectory="T1", **runtime):
     runtime.setdefault("clock", "lockstep")
     run_dir, summary = run_distributed(
-        "T1",
+        trajectory,
         [Scheme.parse(s) for s in schemes.split(",")],
         sim,
         RuntimeConfig(**runtime),
@@ -45,9 +45,10 @@ def plant_file(run_dir: Path, label: str = "00-CT3") -> dict:
 
 @pytest.mark.timeout(600)
 def test_lost_torques_fall_back_and_the_run_is_the_same_for_the_same_seed(tmp_path):
+    # on V1 (601 ticks, every joint moving), not T1 (1876): three runs of what the point needs
     faults = {"fieldbus": {"drop": 0.03}, "wiring": {"drop": 0.01}}
-    a_dir, a = run(tmp_path / "a", faults=faults, fault_seed=5)
-    b_dir, b = run(tmp_path / "b", faults=faults, fault_seed=5)
+    a_dir, a = run(tmp_path / "a", trajectory="V1", faults=faults, fault_seed=5)
+    b_dir, b = run(tmp_path / "b", trajectory="V1", faults=faults, fault_seed=5)
     assert a["outcome"] == b["outcome"] == "completed"
     ea, eb = a["schemes"][0], b["schemes"][0]
     assert ea["deadline_misses"]["joint_fallbacks"] > 20  # lost τ(k) → IJC fallback, counted
@@ -61,13 +62,13 @@ def test_lost_torques_fall_back_and_the_run_is_the_same_for_the_same_seed(tmp_pa
     plant = plant_file(a_dir)
     assert int(np.nansum(plant["lost"])) > 0  # lost commands held (zero-order hold), counted
     assert a["faults"]["injected"]  # what was injected is recorded
-    c_dir, _ = run(tmp_path / "c", faults=faults, fault_seed=6)
+    c_dir, _ = run(tmp_path / "c", trajectory="V1", faults=faults, fault_seed=6)
     assert not np.array_equal(qa, read_mcap(c_dir / "timeseries.mcap")["CT3"]["q"])
 
 
 @pytest.mark.timeout(300)
 def test_n_consecutive_deadline_misses_stop_the_arm_safely(tmp_path):
-    # 1 ms of fieldbus latency: every τ(k) misses the 0.7 ms torque wait
+    # 1 ms of fieldbus latency each way: every τ(k), 2 ms after its sample, misses the 0.75 T = 1.5 ms wait
     run_dir, summary = run(tmp_path, faults={"fieldbus": {"delay": 0.001}}, max_consecutive_misses=20)
     assert summary["outcome"] == "safe_stop"
     stop = summary["safe_stop"]
