@@ -174,8 +174,15 @@ def run_supervisor(
     stop_record: dict[str, Any] | None = None
     runs, entries, histograms = [], [], {}
     all_hops: dict[str, list[Any]] = {}
+
+    def report_steps() -> None:  # where the time went (slow hosts: the emulated vcan VM)
+        steps = ", ".join(f"{what} {s:.1f} s" for what, s in node.step_seconds.items())
+        print(f"  steps so far: {steps}", file=sys.stderr, flush=True)
+        node.step_seconds.clear()
+
     try:
         node.wait_ready()
+        report_steps()
         # Clock offsets correct the hop latencies only between nodes on different hosts: on one
         # host CLOCK_MONOTONIC is shared, and an estimate (± half a round trip) would add noise.
         here = (placement or {}).get("supervisor")
@@ -214,6 +221,7 @@ def run_supervisor(
                 file=sys.stderr,
                 flush=True,
             )
+            report_steps()
             if stop_record is not None:
                 print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
                 break

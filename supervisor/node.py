@@ -113,6 +113,7 @@ class SupervisorNode(RoleNode):
         self.last_seen: dict[str, float] = {}
         self.acks: dict[str, tuple[str, Any]] = {}
         self.progress = progress
+        self.step_seconds: dict[str, float] = {}  # wall time of each step waited for, s
         self.clock_offsets: dict[str, tuple[int, int]] = {}
         self._clock_replies: dict[str, tuple[int, int]] = {}
         self._clock_seq: int | None = None
@@ -127,7 +128,14 @@ class SupervisorNode(RoleNode):
     def pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
         """Handle STATUS messages until `until()` holds; RunFailed on error, silence or timeout
         (SafetyStop while watching; see the module docstring). `timeout` (s) is scaled by
-        runtime.timeout_scale."""
+        runtime.timeout_scale. Each step's wall time is kept in `step_seconds` (what → s)."""
+        started = time.monotonic()
+        try:
+            self._pump(until, timeout, what)
+        finally:
+            self.step_seconds[what] = self.step_seconds.get(what, 0.0) + time.monotonic() - started
+
+    def _pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
         end = time.monotonic() + timeout * self.runtime.timeout_scale
         silence_limit = (
             self.runtime.watchdog_timeout
