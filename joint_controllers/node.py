@@ -12,6 +12,12 @@ sample (wall time in realtime; simulated time, on the messages' sim_time, in loc
 is not there by then the joint applies its declared fallback, the IJC torque J u, flags the
 command FLAG_FALLBACK and counts a deadline miss; a τ(k) arriving later is counted late and
 dropped. Every torque is clamped to the joint's limit before it leaves.
+
+Warm-up of the misses-in-a-row stop (realtime only): a cold start (first calls, page faults,
+links warming) can miss many torques in a row although nothing is wrong. So the row counts only
+once the joint is warm: WARM_ON_TIME torques in a row on time, or WARM_MAX_S after its first
+sample, whichever comes first. Misses before that are deadline misses as always (fallback,
+counted) and also `warmup_misses`; they do not add to the row. Lockstep is warm from tick 0.
 """
 
 from __future__ import annotations
@@ -61,6 +67,12 @@ JOINT_FIELDS: dict[str, tuple[int, ...]] = {
 }
 
 
+#: Realtime: the misses-in-a-row stop counts once this many torques in a row were on time ...
+WARM_ON_TIME = 50
+#: ... or this long after the joint's first sample of the run, s.
+WARM_MAX_S = 2.0
+
+
 class JointNode(RoleNode):
     """Joint `joint` (0-based) as a bus node."""
 
@@ -94,8 +106,12 @@ class JointNode(RoleNode):
             lost_samples=0,
             stall_misses=0,
             bad_torques=0,
+            warmup_misses=0,
         )
         self.consecutive_misses = 0
+        self.on_time_in_a_row = 0
+        self.first_sample_ns: int | None = None
+        self.warm = runtime.clock == "lockstep"
         self.fault: dict[str, Any] | None = None
 
     def on_configure(self, body: dict[str, Any]) -> None:
@@ -111,6 +127,9 @@ class JointNode(RoleNode):
         for c in self.counters:
             self.counters[c] = 0
         self.consecutive_misses = 0
+        self.on_time_in_a_row = 0
+        self.first_sample_ns = None
+        self.warm = self.runtime.clock == "lockstep"
         self.fault = None
 
     def on_activate(self, body: dict[str, Any]) -> None:
@@ -175,6 +194,8 @@ class JointNode(RoleNode):
         if self.pending is not None:  # the previous tick never got its torque: fall back now
             self._fallback()
         self.counters["samples"] += 1
+        if self.first_sample_ns is None:
+            self.first_sample_ns = recv_ns
         j = self.joint
         v_meas = None if math.isnan(msg.v_meas[j]) else msg.v_meas[j]
         st = self.controller.update(k, msg.q_meas[j], v_meas)
@@ -221,19 +242,28 @@ class JointNode(RoleNode):
             return
         self.pending = None
         self.consecutive_misses = 0
+        self.on_time_in_a_row += 1
+        if self.on_time_in_a_row >= WARM_ON_TIME:
+            self.warm = True
         self._command(k, sample_time, msg.header.sim_time, tau, 0)
 
     def _fallback(self, host_stalled: bool = False) -> None:
         """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. N misses
         in a row (max_consecutive_misses) ask for a safe stop; a miss because this host itself
         stalled (host_stalled: the joint woke a period or more past its deadline) is counted
-        apart and does not add to the row."""
+        apart and does not add to the row; nor does a miss before the joint is warm (module
+        docstring)."""
         assert self.pending is not None and self.rec is not None
         k, sample_time, sample_sim_time, _ = self.pending
         self.pending = None
         self.counters["deadline_misses"] += 1
+        self.on_time_in_a_row = 0
+        if not self.warm and self.first_sample_ns is not None:
+            self.warm = time.monotonic_ns() - self.first_sample_ns >= WARM_MAX_S * 1e9
         if host_stalled:
             self.counters["stall_misses"] += 1
+        elif not self.warm:
+            self.counters["warmup_misses"] += 1
         else:
             self.consecutive_misses += 1
             if self.consecutive_misses >= self.runtime.max_consecutive_misses:

@@ -1,0 +1,103 @@
+"""Realtime: a joint's misses-in-a-row stop counts only once the joint is warm (50 torques on
+time in a row, or 2 s after its first sample); its misses before that are counted apart. Driven
+through the node's own handlers on an inproc bus, with a fake clock: no timing of this host."""
+
+import numpy as np
+import pytest
+
+from bus import messages as m
+from bus.config import RuntimeConfig, SimConfig
+from bus.inproc import InProcTransport
+from bus.segments import Segment
+from bus.transport import TransportConfig
+from joint_controllers import node as joint_node
+from joint_controllers.node import WARM_MAX_S, WARM_ON_TIME, JointNode
+
+SIM = SimConfig(period=0.01)
+N_TICKS = 400
+
+
+class FakeClock:
+    def __init__(self):
+        self.ns = 10**12
+
+    def monotonic_ns(self) -> int:
+        return self.ns
+
+
+@pytest.fixture
+def joint(monkeypatch):
+    clock = FakeClock()
+    monkeypatch.setattr(joint_node.time, "monotonic_ns", clock.monotonic_ns)
+    with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup")) as transport:
+        node = JointNode(0, transport, SIM, RuntimeConfig(clock="realtime", max_consecutive_misses=5))
+        control = {
+            "label": "00-CT3",
+            "scheme": "CT3",
+            "n_ticks": N_TICKS,
+            "q0": [0.0] * 6,
+            "segments": [1] * 6,
+        }
+        node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "configure", **control}, 0), 0)
+        seg = Segment(0, 0.0, 10.0, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        node.handle("s", m.encode_segment(seg, 0, 1, 0), 0)
+        node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "activate"}, 0), 0)
+        assert node.state == "active"
+        yield node, clock
+
+
+def sample(node, clock, k):
+    node.handle(
+        "x",
+        m.encode_sample(k, k * SIM.period, k * SIM.period, clock.ns, [0] * 6, [0.0] * 6, [np.nan] * 6),
+        clock.ns,
+    )
+
+
+def tick(node, clock, k, on_time: bool):
+    """Sample k; then τ(k) 1 ms later (on time), or the 7.5 ms torque wait running out."""
+    sample(node, clock, k)
+    if on_time:
+        clock.ns += 1_000_000
+        node.handle("t", m.encode_torque(k, k * SIM.period, k * SIM.period, clock.ns, [0.1] * 6, 0), clock.ns)
+        clock.ns += 9_000_000
+    else:
+        clock.ns += round(node.deadlines.torque_wait * 1e9) + 1000
+        node.on_timeout()
+        clock.ns += 10_000_000 - round(node.deadlines.torque_wait * 1e9) - 1000
+
+
+def test_a_cold_start_misses_many_in_a_row_without_a_stop_then_the_row_counts(joint):
+    node, clock = joint
+    for k in range(20):  # cold: 20 misses in a row, 4 × the stop's N = 5
+        tick(node, clock, k, on_time=False)
+    assert node.counters["deadline_misses"] == node.counters["warmup_misses"] == 20
+    assert node.fault is None and not node.warm
+    for k in range(20, 20 + WARM_ON_TIME):  # 50 on time: warm
+        assert not node.warm
+        tick(node, clock, k, on_time=True)
+    assert node.warm
+    k0 = 20 + WARM_ON_TIME
+    for k in range(k0, k0 + 5):  # now 5 misses in a row stop the arm
+        tick(node, clock, k, on_time=False)
+    assert node.counters["warmup_misses"] == 20 and node.counters["deadline_misses"] == 25
+    assert node.fault is not None and node.fault["kind"] == "deadline_misses"
+    assert node.fault["tick"] == k0 + 4 and node.fault["consecutive"] == 5
+
+
+def test_a_joint_never_on_time_is_warm_after_two_seconds_and_then_stops(joint):
+    node, clock = joint
+    ticks_cold = round(WARM_MAX_S / SIM.period)  # 200 ticks of 10 ms
+    for k in range(ticks_cold):
+        tick(node, clock, k, on_time=False)
+        assert node.fault is None, k
+    for k in range(ticks_cold, ticks_cold + 5):
+        tick(node, clock, k, on_time=False)
+    assert node.warm and node.fault is not None and node.fault["kind"] == "deadline_misses"
+    assert node.counters["warmup_misses"] >= ticks_cold - 1
+
+
+def test_lockstep_is_warm_from_the_first_tick(monkeypatch):
+    with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup-ls")) as transport:
+        node = JointNode(0, transport, SIM, RuntimeConfig(clock="lockstep"))
+        assert node.warm
