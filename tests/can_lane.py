@@ -2,20 +2,23 @@
 
 What it is: trajectory V1 (246 ticks a scheme: every joint moving, every segment coefficient
 non-zero), 2 mrad of encoder noise (with V1's start, every amplifier saturates at least once),
-CT3, RCT3 and IJC3, lockstep, fieldbus and wiring on classic CAN, and a seeded
-exponential jitter on the fieldbus (mean 0.2 ms where a joint waits 0.7 ms for τ(k)), so that a
-few torques arrive after their joint's deadline and that joint applies its declared fallback
-J_j u_j, flagged in its COMMAND frame. Lockstep fault decisions are seeded per link, key, tick and
-receiver, so the same ticks fall back on any transport and host: the host computes the run's
-in-process references (with those fallbacks replayed, `deploy.reference.run_scheme(fallbacks=)`)
-and the VM, where each takes minutes under emulation, is handed them.
+CT3 (every frame type: segments, joint states, torques, encoders, commands) and IJC3 (no
+dynamics server; its feedback saturates the amplifiers CT3's does not), lockstep, fieldbus and
+wiring on classic CAN, and a seeded exponential jitter on the fieldbus (mean 0.2 ms where a
+joint waits 0.7 ms for τ(k)), so that a few torques arrive after their joint's deadline and
+that joint applies its declared fallback J_j u_j, flagged in its COMMAND frame. (RCT3 sends
+CT3's frames; the host runs all nine schemes this way over udp_multicast.) Lockstep fault
+decisions are seeded per link, key, tick and receiver, so the same ticks fall back on any
+transport and host: the host computes the run's in-process references (the fallbacks replayed,
+`deploy.reference.run_scheme(fallbacks=)`) and the VM, where each would take minutes under
+emulation, is handed them.
 
 What it proves, per scheme: the CAN run ≡ the quantized reference (≤ 1e-9 rad, τ ≤ 1e-9 N·m),
 every hop carries one message per joint and tick, no bad frame (a τ beyond its TORQUE signal's
 range is clipped to it, as the DBC says, and counted: the joint clamps it to its amplifier's
-smaller limit anyway, and the quantized reference clips it the same way), the fallbacks are exactly the
-deadline misses counted; and over the run's candump logs, every signal of every frame of the DBC
-is non-zero at least once (so a wrong scale, offset or bit position anywhere shows).
+smaller limit anyway, and the quantized reference clips it the same way), the fallbacks are
+exactly the deadline misses counted; and over the run's candump logs, every signal of every
+frame of the DBC is non-zero at least once (so a wrong scale, offset or bit position shows).
 
     python tests/can_lane.py DIR     run it over udp_multicast here, check it, write DIR/*.npz
 """
@@ -38,7 +41,7 @@ from bus.config import RuntimeConfig, Scheme, SimConfig
 from supervisor.trajectory import load_trajectory
 
 TRAJECTORY = "V1"
-SCHEMES = ("CT3", "RCT3", "IJC3")
+SCHEMES = ("CT3", "IJC3")
 #: 10 ticks of settling, V1's 0.45 s, 10 ticks of tail: 246 ticks a scheme; encoder noise (the
 #: plant's, so the reference has it too) that makes joints 3 and 6 saturate too.
 SIM = SimConfig(settle_time=0.02, tail_time=0.02, encoder_noise_std=0.002)

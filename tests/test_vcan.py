@@ -68,7 +68,7 @@ def test_vcan_the_kernel_hands_a_node_only_the_frames_it_subscribes_to(vcan):
 @pytest.mark.timeout(1200)
 def test_vcan_lane_reproduces_the_quantized_reference(vcan, tmp_path):
     """The CAN lane (tests/can_lane.py) over SocketCAN, fieldbus on vcan0 and wiring on vcan1:
-    CT3, RCT3 and IJC3 on V1 ≡ the quantized reference with the same fallbacks (≤ 1e-9 rad),
+    CT3 and IJC3 on V1 ≡ the quantized reference with the same fallbacks (≤ 1e-9 rad),
     one message per joint, tick and hop, no bad frame, every DBC signal non-zero at least once."""
     # software emulation is ~50× slower: nine processes take minutes to import their libraries
     slow_host = {"lockstep_timeout": 600.0, "timeout_scale": 30.0, "heartbeat_period": 0.5}
