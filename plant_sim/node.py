@@ -35,8 +35,10 @@ joint ≠ the key's, sample_time ≠ k·T, sim_time not in [k·T, k·T + 1 s]) i
 also in `corrupt_commands`, and filed under the key's joint and its sample's tick.
 
 Amplifier watchdog (safety.watchdog_ticks = M > 0). An axis trips after M consecutive ticks
-without a usable command: lockstep, ticks k−M..k−1 all LOST or bad; realtime, at sample k the
-axis's newest usable command is of a tick < k − M. A trip, at sample k, engages that axis's
+without a usable command: lockstep, ticks k−M..k−1 all LOST or bad; realtime, at sample k more
+than M samples published on time came after the axis's newest usable command. A sample published
+late, catching up after a stall of the plant's own host (an overrun), does not count: the joints,
+on the same host, could not answer it in time either. A trip, at sample k, engages that axis's
 brake (Plant.engage_brake: motor 0 N·m, axis locked) for the rest of the run (commands for it
 are then counted in `commands_to_braked` and not taken), counts `watchdog_trips` and records
 {joint: k} in status "watchdog". Only the next configure releases the brakes.
@@ -214,6 +216,7 @@ class PlantNode(RoleNode):
         self.got = np.zeros(6, dtype=bool)  # lockstep: joint j's input of tick k is in
         self.newest_cmd_tick = np.full(6, -1)  # newest tick with a command or LOST (dups are stale)
         self.newest_usable_tick = np.full(6, -1)  # newest tick with a usable command (watchdog)
+        self.on_time_samples: list[int] = []  # realtime: samples 0..k published on time, at k
         self.tick_unusable = np.zeros(6, dtype=bool)  # lockstep: tick k's input was LOST or bad
         self.missing_run = np.zeros(6, dtype=int)  # lockstep: consecutive unusable ticks
         self.last_tau = np.zeros(6)  # the torque each amplifier last took, N·m
@@ -466,12 +469,17 @@ class PlantNode(RoleNode):
                 self._trip(j, self.k)
 
     def _realtime_watchdog(self, k: int) -> None:
-        """At sample k: trip every axis whose newest usable command is of a tick < k − M."""
+        """At sample k: trip every axis with more than M on-time samples after its newest usable
+        command (catch-up samples after an overrun do not count; module docstring)."""
         m = self.sim.safety.watchdog_ticks
         if not m:
             return
+        on_time = self.on_time_samples
+        now = on_time[k] if k < len(on_time) else k + 1  # (unit tests may call it directly)
         for j in range(6):
-            if not self.plant.is_braked(j) and self.newest_usable_tick[j] < k - m:
+            newest = int(self.newest_usable_tick[j])
+            since = now - (on_time[newest] if 0 <= newest < len(on_time) else newest + 1)
+            if not self.plant.is_braked(j) and since > m:
                 self._trip(j, k)
 
     def _trip(self, j: int, k: int) -> None:
@@ -673,6 +681,8 @@ class PlantNode(RoleNode):
         overrun = late_ns > self.runtime.overrun_threshold * self.period_ns
         if overrun:
             self.counters["overruns"] += 1
+        so_far = self.on_time_samples[-1] if self.on_time_samples else 0
+        self.on_time_samples.append(so_far + (0 if overrun else 1))
         if not self.stopping:
             self.rec["wake_late_ns"][self.k] = late_ns
             if overrun:

@@ -134,8 +134,10 @@ def test_sigstop_dynamics_server_joints_fall_back_then_safe_stop(tmp_path):
         sim=sim,
         clock="realtime",
         process_faults=hang,
-        # 50 in a row (0.5 s without τ): CI saw 20 in a row (joint states 5–25 ms late for 0.2 s
-        # just after the start) on this 2-core VM before the hang; 1 s heartbeat timeout likewise
+        # 50 in a row (0.5 s without τ), and the joints' warm-up: a cold start's misses (CI saw 50
+        # in a row at tick 54, joint states 5–25 ms late just after the start, before the hang)
+        # do not count toward the row until 50 torques came on time (or 2 s passed); the 1 s
+        # heartbeat timeout, likewise
         max_consecutive_misses=50,
         torque_wait=0.005,
         apply_deadline=0.008,

@@ -1,0 +1,98 @@
+"""Realtime: samples the plant publishes late to catch up after a stall of its own host do not
+count toward an axis's amplifier watchdog (the joints could not answer them in time either);
+on-time samples without a command still do. Driven through the node's handlers on an inproc
+bus with a fake clock: nothing here depends on this host's timing."""
+
+import numpy as np
+import pytest
+
+from bus.config import RuntimeConfig, SimConfig
+from bus.inproc import InProcTransport
+from bus.messages import KeySpace, Sample, decode, encode_command
+from bus.node import State
+from bus.transport import TransportConfig
+from plant_sim import node as plant_node
+from plant_sim.node import PlantNode
+
+SIM = SimConfig()
+PERIOD_NS = round(SIM.period * 1e9)
+KEYS = KeySpace()
+M = SIM.safety.watchdog_ticks
+
+
+class FakeClock:
+    def __init__(self):
+        self.ns = 10**12
+
+    def monotonic_ns(self) -> int:
+        return self.ns
+
+
+@pytest.fixture
+def plant(monkeypatch):
+    clock = FakeClock()
+    monkeypatch.setattr(plant_node.time, "monotonic_ns", clock.monotonic_ns)
+    with InProcTransport(TransportConfig(backend="inproc", hub="test-plant-catchup")) as transport:
+        samples: list[Sample] = []
+        transport.subscribe(KEYS.sample, lambda key, payload: samples.append(decode(payload)))
+        node = PlantNode(transport, SIM, RuntimeConfig(clock="realtime"))
+        node.on_configure({"label": "rt", "n_ticks": 400, "q0": [0.0] * 6})
+        node.on_activate({})
+        node.state = State.ACTIVE
+        clock.ns = node.t0_ns
+        yield node, clock, samples
+
+
+def answer(node, clock, sample: Sample, joints=range(6)):
+    k = sample.header.k
+    for j in joints:
+        payload = encode_command(j, k, k * SIM.period, k * SIM.period, clock.ns, 0.0, 0)
+        node.handle(KEYS.command(j), payload, clock.ns)
+
+
+def on_time_tick(node, clock, samples, joints=range(6)):
+    """The sample on time, the joints' commands 0.5 ms later, then the clock on to the next."""
+    node.on_timeout()
+    clock.ns += PERIOD_NS // 4
+    answer(node, clock, samples[-1], joints)
+    clock.ns += PERIOD_NS - PERIOD_NS // 4
+
+
+def test_catch_up_samples_after_a_host_stall_do_not_trip_the_amplifier_watchdog(plant):
+    node, clock, samples = plant
+    for _ in range(20):
+        on_time_tick(node, clock, samples)
+    clock.ns += 30 * PERIOD_NS  # the host stalls for 60 ms: 30 samples are overdue
+    for _ in range(31):  # the plant catches up, one sample per call, back to back
+        node.on_timeout()
+    assert node.counters["overruns"] >= 30
+    answer(node, clock, samples[-1])  # the joints, woken too, answer the newest sample
+    clock.ns = node.t0_ns + node.k * PERIOD_NS
+    for _ in range(20):
+        on_time_tick(node, clock, samples)
+    assert node.counters["watchdog_trips"] == 0 and not node.plant.braked.any()
+
+
+def test_on_time_samples_without_a_command_still_trip_the_watchdog(plant):
+    node, clock, samples = plant
+    for _ in range(20):
+        on_time_tick(node, clock, samples)
+    for _ in range(M + 2):  # joint 3 goes silent for M + 2 on-time samples
+        on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
+    assert node.plant.braked.tolist() == [False, False, True, False, False, False]
+    assert node.counters["watchdog_trips"] == 1 and node.counters["overruns"] == 0
+    assert int(node.watchdog["3"]) == 20 + M  # its newest command was of tick 19
+
+
+def test_a_stall_does_not_hide_a_silent_axis_for_long(plant):
+    node, clock, samples = plant
+    for _ in range(20):
+        on_time_tick(node, clock, samples)
+    clock.ns += 30 * PERIOD_NS
+    for _ in range(31):
+        node.on_timeout()
+    clock.ns = node.t0_ns + node.k * PERIOD_NS
+    for _ in range(M + 2):  # after the stall joint 3 stays silent: its on-time samples count
+        on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
+    assert node.plant.braked.tolist() == [False, False, True, False, False, False]
+    assert np.count_nonzero(node.plant.braked) == 1
