@@ -201,6 +201,10 @@ class Node:
         target = body.get("nodes")
         if target is not None and self.name not in target:
             return
+        if command == "resend_telemetry":  # not a transition: any state
+            if target is not None:  # addressed to nodes by name, never a broadcast
+                self.resend_telemetry(body)
+            return
         if command == "clock":  # a clock probe, not a transition: answer with our clock at once
             self.publish_status(
                 clock_seq=body.get("seq"), clock_t0=body.get("t0"), clock_node=time.monotonic_ns()
@@ -249,6 +253,9 @@ class Node:
             for link, stats in can_stats().items():
                 meta.update({f"can_{link}_{k}": v for k, v in stats.items() if isinstance(v, int)})
         return meta
+
+    def resend_telemetry(self, body: dict[str, Any]) -> None:
+        """CONTROL resend_telemetry: nodes that send telemetry (RoleNode) put it again."""
 
     def end_of_activity(self) -> None:
         """Called by roles at deactivate: re-enable the garbage collector if it was held off."""
@@ -330,13 +337,27 @@ class RoleNode(Node):
         self.deadlines = runtime.deadlines(sim.period)  # torque wait, apply deadline, budget (s)
         self.heartbeat_period = runtime.beat_period
         self.telemetry_sent: list[str] = []
+        self.telemetry_kept: dict[tuple[str, str], bytes] = {}  # (label, file) → TELEMETRY sent
         self._telemetry_pub = transport.publisher(self.keys.telemetry(name), reliable=True)
 
     def send_telemetry(self, label: str, file: str, rec: Recorder, **meta: Any) -> None:
         """Send `rec` (its arrays, plus `meta` as meta_* arrays) as .npz file `file` of run `label`."""
         data = rec.npz_bytes(**meta)
-        self._telemetry_pub.put(encode_telemetry(self.name, label, file, data, time.monotonic_ns()))
+        payload = encode_telemetry(self.name, label, file, data, time.monotonic_ns())
+        self.telemetry_kept = {k: v for k, v in self.telemetry_kept.items() if k[0] == label}
+        self.telemetry_kept[(label, file)] = payload  # this run's, for resend_telemetry
+        self._telemetry_pub.put(payload)
         self.telemetry_sent.append(file)
+
+    def resend_telemetry(self, body: dict[str, Any]) -> None:
+        """CONTROL resend_telemetry {"label", "files": [...]}: put those files again (the
+        supervisor asks when an acknowledged file has not arrived: a starved host's link can
+        lapse with a message in flight). Files not kept are ignored."""
+        label = str(body.get("label", ""))
+        for file in body.get("files", []):
+            payload = self.telemetry_kept.get((label, str(file)))
+            if payload is not None:
+                self._telemetry_pub.put(payload)
 
     def ack_extra(self, command: str) -> dict[str, Any]:
         if command != "deactivate":

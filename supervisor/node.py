@@ -439,8 +439,35 @@ class SupervisorNode(RoleNode):
             raise
         self.watching = False
         self.send("deactivate", run_index=run_index)
-        self.pump(self.deactivated(NODES, run_index, label), 30.0, f"{scheme.name}: deactivate and telemetry")
+        self.collect_telemetry(run_index, label, f"{scheme.name}: deactivate and telemetry")
         return label
+
+    def collect_telemetry(self, run_index: int, label: str, what: str, timeout: float = 30.0) -> None:
+        """Wait for every node's deactivate ack and the telemetry files it lists; a file listed
+        but not in after a tenth of `timeout` (scaled) is asked for again (CONTROL
+        resend_telemetry to that node: a starved host's link can lapse with it in flight), at
+        most 9 times; StepTimeout after `timeout` in all."""
+        done = self.deactivated(NODES, run_index, label)
+        for attempt in range(10):
+            try:
+                self.pump(done, timeout / 10, what)
+                return
+            except StepTimeout:
+                if attempt == 9:
+                    raise
+            for node in NODES:
+                if self.acks.get(node) != ("deactivate", run_index):
+                    continue
+                missing = sorted(
+                    set(self.telemetry_expected[node]) - self.telemetry_received.get((node, label), set())
+                )
+                if missing:
+                    print(
+                        f"supervisor: {node}'s {', '.join(missing)} not in yet: asked again",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    self.send("resend_telemetry", nodes=[node], label=label, files=missing)
 
     def safe_stop(self, stop: SafetyStop, run_index: int, label: str) -> dict[str, Any]:
         """Stop the arm at the plant, wait for its brakes, deactivate the live nodes (they write
