@@ -9,6 +9,7 @@ import pytest
 
 from bus.arm import MAX_JOINT_ACCELERATION, arm_limits
 from supervisor.feasibility import required_torques, saturation_report
+from supervisor.trajectory import TRAJECTORY_DIR as TRAJECTORY_FILES
 from supervisor.trajectory import Trajectory, TrajectoryError, load_trajectory, sample
 
 ZERO6 = [0.0] * 6
@@ -256,3 +257,27 @@ def test_unreadable_file_raises(tmp_path):
 def test_errors_are_value_errors():
     assert issubclass(TrajectoryError, ValueError)
     assert math.isclose(MAX_JOINT_ACCELERATION, 10.0)
+
+
+def test_a_cut_is_the_paths_window_retimed_with_every_piece_reexpanded(tmp_path):
+    v1 = load_trajectory("V1")
+    path = tmp_path / "path.toml"  # V1's via-points without the cut
+    text = (TRAJECTORY_FILES / "v1.toml").read_text()
+    path.write_text(text.replace("cut = [0.6, 1.05]", ""))
+    full = load_trajectory(path)
+    t = np.linspace(0.0, v1.t_end - 1e-9, 157)
+    for a, b in zip(sample(v1, t), sample(full, t + 0.6), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    assert v1.t_end == pytest.approx(0.45)
+    np.testing.assert_allclose(v1.q_start, sample(full, np.array([0.6]))[0][0])
+    for segs in v1.segments:  # a piece of a quintic (all six coefficients) and the next segment
+        assert len(segs) == 2 and segs[0].t_start == 0.0 and segs[1].t_start == pytest.approx(0.4)
+        assert all(c != 0 for c in segs[0].coeffs)
+
+
+@pytest.mark.parametrize("cut", ["[0.5]", "[0.7, 0.6]", "[-0.1, 0.5]", "[0.1, 9.0]", "[0.1, nan]", '"a"'])
+def test_a_bad_cut_is_one_clear_error(tmp_path, cut):
+    path = tmp_path / "bad.toml"
+    path.write_text((TRAJECTORY_FILES / "v1.toml").read_text().replace("cut = [0.6, 1.05]", f"cut = {cut}"))
+    with pytest.raises(TrajectoryError, match="cut"):
+        load_trajectory(path)
