@@ -9,6 +9,7 @@ import pytest
 from processes import ddarm_processes_with
 
 from bus.config import ConfigError, RuntimeConfig, Scheme, SimConfig
+from bus.node import NODE_NAMES
 from bus.transport import TransportConfig
 from deploy.launch import run_distributed
 from deploy.netns import create_hosts, delete_hosts, host_exec
@@ -222,7 +223,10 @@ def test_deploy_down_after_a_failed_up_leaves_nothing_running(three_hosts, tmp_p
         status = deploy("status")
         assert status.stdout.count("running") == 9, status.stdout
         down = deploy("down")
-        assert down.returncode == 0 and down.stdout.count("stopped") == 9, down.stdout + down.stderr
+        # each of the nine stopped once (a process slow to end on SIGTERM is then sent SIGKILL:
+        # a second line for it)
+        stopped = {line.split()[1] for line in down.stdout.splitlines() if line.startswith("stopped ")}
+        assert down.returncode == 0 and stopped == set(NODE_NAMES), down.stdout + down.stderr
         time.sleep(0.3)
         assert not ddarm_processes_with(str(out))
         again = deploy("down")
