@@ -2,6 +2,7 @@
 time in a row, or 2 s after its first sample); its misses before that are counted apart. Driven
 through the node's own handlers on an inproc bus, with a fake clock: no timing of this host."""
 
+import fake_clock
 import numpy as np
 import pytest
 
@@ -17,18 +18,9 @@ SIM = SimConfig(period=0.01)
 N_TICKS = 400
 
 
-class FakeClock:
-    def __init__(self):
-        self.ns = 10**12
-
-    def monotonic_ns(self) -> int:
-        return self.ns
-
-
 @pytest.fixture
 def joint(monkeypatch):
-    clock = FakeClock()
-    monkeypatch.setattr(joint_node.time, "monotonic_ns", clock.monotonic_ns)
+    clock = fake_clock.install(monkeypatch, joint_node)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup")) as transport:
         node = JointNode(0, transport, SIM, RuntimeConfig(clock="realtime", max_consecutive_misses=5))
         control = {

@@ -3,6 +3,7 @@ count toward an axis's amplifier watchdog (the joints could not answer them in t
 on-time samples without a command still do. Driven through the node's handlers on an inproc
 bus with a fake clock: nothing here depends on this host's timing."""
 
+import fake_clock
 import numpy as np
 import pytest
 
@@ -20,18 +21,9 @@ KEYS = KeySpace()
 M = SIM.safety.watchdog_ticks
 
 
-class FakeClock:
-    def __init__(self):
-        self.ns = 10**12
-
-    def monotonic_ns(self) -> int:
-        return self.ns
-
-
 @pytest.fixture
 def plant(monkeypatch):
-    clock = FakeClock()
-    monkeypatch.setattr(plant_node.time, "monotonic_ns", clock.monotonic_ns)
+    clock = fake_clock.install(monkeypatch, plant_node)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-plant-catchup")) as transport:
         samples: list[Sample] = []
         transport.subscribe(KEYS.sample, lambda key, payload: samples.append(decode(payload)))
