@@ -145,6 +145,19 @@ def silent_signals(logs: list[Path], dbc: Path = DBC_CLASSIC) -> list[str]:
     return [f"{f.name}.{s.name}" for f in db.messages for s in f.signals if (f.name, s.name) not in seen]
 
 
+def assert_links_clean(entry: dict) -> None:
+    """One scheme's summary entry: every hop carried one message per joint and tick, and no node
+    counted a bad frame (a clipped τ is counted but not bad: module docstring)."""
+    name, ticks = entry["scheme"], entry["ticks"]
+    for hop, count in entry["message_counts"].items():
+        assert count == 6 * ticks, f"{name}: hop {hop} carried {count} for {ticks} ticks"
+    for node, counters in entry["can"].items():
+        bad = {
+            k: v for k, v in counters.items() if v and not k.endswith(("frames", "frames_sent", "clipped"))
+        }
+        assert not bad, f"{name}: {node} counted bad frames {bad}"
+
+
 def check(run_dir: Path, summary: dict, refs: dict[str, dict[str, np.ndarray]] | None = None) -> dict:
     """Assert the lane's claims (module docstring) of a finished run; return the references used
     (computed here from the run's fallbacks unless given)."""
@@ -164,19 +177,9 @@ def check(run_dir: Path, summary: dict, refs: dict[str, dict[str, np.ndarray]] |
         err = np.abs(runs[name]["q"] - ref["q"]).max()
         assert err <= 1e-9, f"{name}: the CAN run differs from the quantized reference by {err:.3g} rad"
         np.testing.assert_allclose(runs[name]["tau"], ref["tau"], atol=1e-9, err_msg=name)
-        for hop, count in entry["message_counts"].items():
-            assert count == 6 * entry["ticks"], (
-                f"{name}: hop {hop} carried {count} for {entry['ticks']} ticks"
-            )
+        assert_links_clean(entry)
         misses = entry["deadline_misses"]
         assert misses["joint_fallbacks"] == misses["total"] == int(fallbacks[name].sum()), misses
-        for node, counters in entry["can"].items():
-            bad = {
-                k: v
-                for k, v in counters.items()
-                if v and not k.endswith(("frames", "frames_sent", "clipped"))
-            }
-            assert not bad, f"{name}: {node} counted bad frames {bad}"
     ct_fallbacks = int(fallbacks["CT3"].sum())
     assert 0 < ct_fallbacks < 0.2 * fallbacks["CT3"].size, f"CT3 fell back {ct_fallbacks} times"
     silent = silent_signals([run_dir / "can" / "fieldbus.log", run_dir / "can" / "wiring.log"])

@@ -4,7 +4,6 @@ udp_multicast runs here on the host (multicast on loopback: the fixture turns it
 skips saying how). The SocketCAN vcan tests are in test_vcan.py.
 """
 
-import random
 import subprocess
 import sys
 from pathlib import Path
@@ -33,11 +32,7 @@ def udp_links():
     why = can_lane.loopback_multicast()
     if why:
         pytest.skip(why)
-    port = random.randrange(20000, 40000, 2)  # a fresh pair of ports: no other run's frames
-    return {
-        "fieldbus": f"can:udp_multicast:239.74.163.2:{port}",
-        "wiring": f"can:udp_multicast:239.74.163.2:{port + 1}",
-    }
+    return can_lane.udp_links()
 
 
 def reference(scheme: str, links: dict[str, str] | None):
@@ -47,36 +42,19 @@ def reference(scheme: str, links: dict[str, str] | None):
     )
 
 
-def check_against_reference(
-    run_dir: Path, summary: dict, links: dict[str, str], distance_to_unquantized: bool = True
-) -> dict[str, float]:
-    """Every scheme ≡ the quantized reference (≤ 1e-9 rad), every hop 6 messages per tick, no
-    bad frame; returns how far each lands from the unquantized reference (rad), unless
-    distance_to_unquantized=False (that reference is not computed then: {})."""
+def check_against_reference(run_dir: Path, summary: dict, links: dict[str, str]) -> None:
+    """Every scheme ≡ the quantized reference (≤ 1e-9 rad), no deadline miss, every hop 6
+    messages per tick, no bad frame; no process of the run left."""
     runs = read_mcap(run_dir / "timeseries.mcap")
-    distance = {}
     for entry in summary["schemes"]:
         name = entry["scheme"]
         ref = reference(name, links)
         err = np.abs(runs[name]["q"] - ref["q"]).max()
         assert err <= 1e-9, f"{name}: the CAN run differs from the quantized reference by {err:.3g} rad"
         np.testing.assert_allclose(runs[name]["tau"], ref["tau"], atol=1e-9)
-        for hop, count in entry["message_counts"].items():
-            assert count == 6 * entry["ticks"], (
-                f"{name}: hop {hop} carried {count} for {entry['ticks']} ticks"
-            )
         assert entry["deadline_misses"]["total"] == 0
-        for node, counters in entry["can"].items():
-            bad = {
-                k: v
-                for k, v in counters.items()
-                if v and not k.endswith(("frames", "frames_sent", "clipped"))
-            }
-            assert not bad, f"{name}: {node} counted bad frames {bad}"
-        if distance_to_unquantized:
-            distance[name] = float(np.abs(runs[name]["q"] - reference(name, None)["q"]).max())
+        can_lane.assert_links_clean(entry)
     assert not ddarm_processes_with(str(run_dir))
-    return distance
 
 
 @pytest.fixture(scope="module")
