@@ -439,15 +439,17 @@ class SupervisorNode(RoleNode):
             raise
         self.watching = False
         self.send("deactivate", run_index=run_index)
-        self.collect_telemetry(run_index, label, f"{scheme.name}: deactivate and telemetry")
+        self.collect_telemetry(NODES, run_index, label, 30.0, f"{scheme.name}: deactivate and telemetry")
         return label
 
-    def collect_telemetry(self, run_index: int, label: str, what: str, timeout: float = 30.0) -> None:
-        """Wait for every node's deactivate ack and the telemetry files it lists; a file listed
-        but not in after a tenth of `timeout` (scaled) is asked for again (CONTROL
+    def collect_telemetry(
+        self, nodes: list[str], run_index: int, label: str, timeout: float, what: str
+    ) -> None:
+        """Wait for the deactivate ack of every node in `nodes` and the telemetry files it lists;
+        a file listed but not in after a tenth of `timeout` (scaled) is asked for again (CONTROL
         resend_telemetry to that node: a starved host's link can lapse with it in flight), at
         most 9 times; StepTimeout after `timeout` in all."""
-        done = self.deactivated(NODES, run_index, label)
+        done = self.deactivated(nodes, run_index, label)
         for attempt in range(10):
             try:
                 self.pump(done, timeout / 10, what)
@@ -455,7 +457,7 @@ class SupervisorNode(RoleNode):
             except StepTimeout:
                 if attempt == 9:
                     raise
-            for node in NODES:
+            for node in nodes:
                 if self.acks.get(node) != ("deactivate", run_index):
                     continue
                 missing = sorted(
@@ -492,8 +494,10 @@ class SupervisorNode(RoleNode):
             alive = [n for n in NODES if n not in self.lost]
             self.send("deactivate", run_index=run_index, nodes=alive)
             try:
-                self.pump(
-                    self.deactivated(alive, run_index, label),
+                self.collect_telemetry(
+                    alive,
+                    run_index,
+                    label,
                     5.0,
                     "the live nodes to deactivate (and send their telemetry) after the safe stop",
                 )
