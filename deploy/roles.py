@@ -196,6 +196,13 @@ def run_supervisor(
                 stop_record = node.stop_record
                 assert stop_record is not None
                 label = stop_record["label"]
+                if "phase" in stop_record:  # e-stopped before the arm moved: nothing to score
+                    entries.append(
+                        {"scheme": scheme.name, "ticks": 0, "deadline_misses": {"total": 0}, "outcome": "safe_stop"}
+                    )
+                    print(f"  {scheme.name}: SAFE STOP before the arm moved", file=sys.stderr, flush=True)
+                    print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
+                    break
             run, stats, hops = assemble(
                 run_dir / "telemetry" / label,
                 scheme,
@@ -248,6 +255,8 @@ def run_supervisor(
     summary["outcome"] = "safe_stop" if stop_record is not None else "completed"
     if stop_record is not None:
         summary["safe_stop"] = stop_record
+    elif node.estop_request is not None:  # came as the last scheme ended: the arm was at rest
+        summary["estop_after_completion"] = node.estop_request.record()
     faults = {n: f for n, f in stats_faults(run_dir / "telemetry").items()}
     if runtime.faults or runtime.dynamics_slow or faults:
         summary["faults"] = {"config": runtime.faults, "seed": runtime.fault_seed, "injected": faults}

@@ -109,6 +109,7 @@ class SupervisorNode(RoleNode):
         self.process_faults_done: list[dict[str, Any]] = []
         self._resume: list[tuple[float, int, str]] = []  # (when, pid, node) to SIGCONT
         self.stop_record: dict[str, Any] | None = None
+        self.estop_request: SafetyStop | None = None  # an e-stop while the arm was not active
         self.status: dict[str, dict[str, Any]] = {}
         self.last_seen: dict[str, float] = {}
         self.acks: dict[str, tuple[str, Any]] = {}
@@ -324,6 +325,14 @@ class SupervisorNode(RoleNode):
             if node == "plant" and kind in ("heartbeat", "error"):
                 raise RunFailed(f"the plant was lost during the safe stop: {message}")
             return
+        if kind == "estop" and not self.watching:
+            # the arm is not moving (configuring, or between schemes): nothing to brake now, but
+            # the run must not put it in motion again
+            if self.estop_request is None:
+                print(f"supervisor: {message} while the arm is not active: no scheme starts", file=sys.stderr)
+                plant_tick = int(self.status.get("plant", {}).get("tick", 0))
+                self.estop_request = SafetyStop(kind, node, message, tick=plant_tick, detected_ns=time.monotonic_ns())
+            return
         if not self.watching:
             raise RunFailed(message)
         plant_tick = int(self.status.get("plant", {}).get("tick", 0))
@@ -388,6 +397,7 @@ class SupervisorNode(RoleNode):
         """One scheme, start to end; returns the telemetry label (its subfolder)."""
         label = f"{run_index:02d}-{scheme.name}"
         n_ticks = self.sim.tick_count(trajectory.t_end)
+        self._stop_if_estopped(label, "before configure")
         counts = [len(segs) for segs in trajectory.segments]
         self.send(
             "configure",
@@ -416,6 +426,7 @@ class SupervisorNode(RoleNode):
             30.0,
             f"{scheme.name}: activate",
         )
+        self._stop_if_estopped(label, "configure")
         budget = 60.0 + n_ticks * self.sim.period * (30.0 if self.runtime.clock == "lockstep" else 3.0)
 
         def plant_done() -> bool:
@@ -441,6 +452,22 @@ class SupervisorNode(RoleNode):
         self.send("deactivate", run_index=run_index)
         self.collect_telemetry(NODES, run_index, label, 30.0, f"{scheme.name}: deactivate and telemetry")
         return label
+
+    def _stop_if_estopped(self, label: str, phase: str) -> None:
+        """An e-stop that came while the arm was not active: the scheme does not start (the plant
+        is never activated, the arm never moved); raise it as this scheme's SafetyStop."""
+        stop = self.estop_request
+        if stop is None:
+            return
+        self.stop_record = {
+            **stop.record(),
+            "label": label,
+            "phase": phase,
+            "plant": {"note": "never activated: the arm did not move"},
+            "during_stop": [],
+            "process_faults": self.process_faults_done,
+        }
+        raise stop
 
     def collect_telemetry(
         self, nodes: list[str], run_index: int, label: str, timeout: float, what: str

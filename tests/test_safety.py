@@ -5,9 +5,11 @@ deterministic; realtime for the heartbeat bound (asserting the reported detectio
 
 import dataclasses
 import json
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -211,6 +213,33 @@ def nine_up(run_dir: Path) -> bool:
         return False
 
 
+class StderrLines:
+    """A process's stderr read on a thread, so a test can wait for a line while it runs."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=self._read, args=(proc.stderr,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            self.lines.append(line)
+
+    def wait_for_tick(self, scheme: str, tick: int, timeout: float) -> None:
+        """Until the launcher's progress says `scheme: tick k/n` with k >= tick: the arm is active."""
+        pattern = re.compile(rf"{scheme}: tick (\d+)/")
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any((hit := pattern.search(line)) and int(hit.group(1)) >= tick for line in list(self.lines)):
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"no progress to {scheme} tick {tick} in {timeout} s: {''.join(self.lines)[-2000:]}")
+
+    def text(self) -> str:
+        self._thread.join(timeout=60)
+        return "".join(self.lines)
+
+
 @pytest.mark.timeout(300)
 def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
     cmd = [
@@ -226,6 +255,7 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
         str(tmp_path),
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stderr = StderrLines(proc)
     try:
         run_dir = None
         end = time.monotonic() + 120
@@ -235,7 +265,7 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
                 run_dir = dirs[0]
             time.sleep(0.1)
         assert run_dir is not None
-        time.sleep(6.0)  # well into the run
+        stderr.wait_for_tick("CT3", 100, 120)  # the arm is active (of 1876 ticks)
         estop = subprocess.run(
             [sys.executable, "-m", "deploy.cli", "estop", "--run-dir", str(run_dir)],
             capture_output=True,
@@ -243,11 +273,13 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
             timeout=60,
         )
         assert estop.returncode == 0, estop.stderr
-        out, err = proc.communicate(timeout=120)
+        out = proc.stdout.read()
+        proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
             proc.terminate()  # the launcher stops and reaps its nine processes
-            proc.communicate(timeout=60)
+            proc.wait(timeout=60)
+    err = stderr.text()
     assert proc.returncode == 4, err
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["outcome"] == "safe_stop" and summary["safe_stop"]["kind"] == "estop"
@@ -255,19 +287,17 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
     assert not ddarm_processes_with(str(run_dir))
 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stderr = StderrLines(proc)
     try:
-        end = time.monotonic() + 120
-        while time.monotonic() < end:  # the second run's nine processes are up
-            if any(nine_up(d) for d in tmp_path.iterdir() if d != run_dir):
-                break
-            time.sleep(0.1)
-        time.sleep(6.0)  # well into the run, as above
+        stderr.wait_for_tick("CT3", 100, 120)  # the second run's arm is active, as above
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        proc.stdout.read()
+        proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
             proc.terminate()  # the launcher stops and reaps its nine processes
-            proc.communicate(timeout=60)
+            proc.wait(timeout=60)
+    err = stderr.text()
     assert proc.returncode == 130, err
     latest = max((d for d in tmp_path.iterdir() if d != run_dir), key=lambda d: d.stat().st_mtime)
     summary = json.loads((latest / "summary.json").read_text())
