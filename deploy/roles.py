@@ -198,7 +198,12 @@ def run_supervisor(
                 label = stop_record["label"]
                 if "phase" in stop_record:  # e-stopped before the arm moved: nothing to score
                     entries.append(
-                        {"scheme": scheme.name, "ticks": 0, "deadline_misses": {"total": 0}, "outcome": "safe_stop"}
+                        {
+                            "scheme": scheme.name,
+                            "ticks": 0,
+                            "deadline_misses": {"total": 0},
+                            "outcome": "safe_stop",
+                        }
                     )
                     print(f"  {scheme.name}: SAFE STOP before the arm moved", file=sys.stderr, flush=True)
                     print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)

@@ -331,7 +331,9 @@ class SupervisorNode(RoleNode):
             if self.estop_request is None:
                 print(f"supervisor: {message} while the arm is not active: no scheme starts", file=sys.stderr)
                 plant_tick = int(self.status.get("plant", {}).get("tick", 0))
-                self.estop_request = SafetyStop(kind, node, message, tick=plant_tick, detected_ns=time.monotonic_ns())
+                self.estop_request = SafetyStop(
+                    kind, node, message, tick=plant_tick, detected_ns=time.monotonic_ns()
+                )
             return
         if not self.watching:
             raise RunFailed(message)

@@ -11,7 +11,6 @@ from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.inproc import InProcTransport
 from bus.transport import TransportConfig
 from supervisor.node import SafetyStop, SupervisorNode
-
 from supervisor.trajectory import load_trajectory
 
 

@@ -233,7 +233,9 @@ class StderrLines:
             if any((hit := pattern.search(line)) and int(hit.group(1)) >= tick for line in list(self.lines)):
                 return
             time.sleep(0.05)
-        raise AssertionError(f"no progress to {scheme} tick {tick} in {timeout} s: {''.join(self.lines)[-2000:]}")
+        raise AssertionError(
+            f"no progress to {scheme} tick {tick} in {timeout} s: {''.join(self.lines)[-2000:]}"
+        )
 
     def text(self) -> str:
         self._thread.join(timeout=60)
