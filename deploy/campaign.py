@@ -40,8 +40,10 @@ def run_campaign(
     noises: list[float],
     out_base: str | Path = "runs",
     quiet: bool = False,
+    prefork: bool = False,
 ) -> tuple[Path, list[dict[str, Any]]]:
-    """Run every point of latencies × losses × noises; return (campaign dir, points)."""
+    """Run every point of latencies × losses × noises; return (campaign dir, points).
+    prefork: each point's roles forked from this process (deploy.prefork)."""
     out = new_run_dir(out_base, f"faults-{Path(trajectory).stem}")
     points: list[dict[str, Any]] = []
     grid = list(itertools.product(noises, losses, latencies))
@@ -75,6 +77,7 @@ def run_campaign(
                     out_base=out / "points",
                     quiet=True,
                     figures=False,
+                    prefork=prefork,
                 )
             except LaunchFailed as e:
                 point.setdefault("errors", {})[scheme.name] = str(e)

@@ -226,6 +226,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             transport=transport_config_from_args(args),
             quiet=args.json,
             figures=not args.no_figures,
+            prefork=args.prefork,
         )
     except LaunchFailed as e:
         print(f"ddarm run: {e}", file=sys.stderr)
@@ -301,6 +302,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             state_file=state,
             transport=transport_config_from_args(args),
             figures=not args.no_figures,
+            prefork=args.prefork,
         )
     except LaunchFailed as e:
         stop_recorded(state)
@@ -341,6 +343,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
         noises,
         out_base=args.out,
         quiet=args.json,
+        prefork=args.prefork,
     )
     if args.json:
         print(json.dumps(points, indent=2))
@@ -498,6 +501,12 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
+    p.add_argument(
+        "--prefork",
+        action="store_true",
+        help="fork this host's roles from one process that has imported their libraries "
+        "(one import instead of nine: a faster start on slow hosts such as the vcan VM)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,6 +28,7 @@ from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
 from bus.security import identity_of
 from bus.transport import TransportConfig, TransportUnavailable
+from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.staging import RunStaging, StagingError
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir
@@ -63,11 +64,15 @@ def describe_exit(rc: int) -> str:
 class ProcessGroup:
     """Child processes by name; `stop()` terminates and reaps every one, always."""
 
-    def __init__(self) -> None:
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+    def __init__(self, prefork: Prefork | None = None) -> None:
+        self.procs: dict[str, subprocess.Popen[bytes] | ForkedProcess] = {}
         self._logs: list[Any] = []
+        self.prefork = prefork  # roles it holds are forked from it, not started afresh
 
     def start(self, name: str, argv: list[str], log: Path | None) -> None:
+        if self.prefork is not None and name in self.prefork.children:
+            self.procs[name] = self.prefork.start(name, argv, None if log is None else str(log))
+            return
         out = open(log, "wb") if log is not None else None  # noqa: SIM115 (closed in stop)
         if out is not None:
             self._logs.append(out)
@@ -103,6 +108,8 @@ class ProcessGroup:
         for f in self._logs:
             f.close()
         self._logs.clear()
+        if self.prefork is not None:
+            self.prefork.close()  # the ones never started
 
     def __enter__(self) -> ProcessGroup:
         return self
@@ -134,6 +141,7 @@ def run_distributed(
     topology: Topology | None = None,
     state_file: Path | None = None,
     figures: bool = True,
+    prefork: bool = False,
 ) -> tuple[Path, dict[str, Any]]:
     """Run the schemes as nine processes; return (run_dir, summary). Raises LaunchFailed.
 
@@ -141,6 +149,8 @@ def run_distributed(
     demonstrations of the fail-fast path). topology places each role on a host (default: all
     on this machine, loopback); each process is started through its host's exec prefix.
     figures=False: the supervisor writes no figures/ (faster; everything else is the same).
+    prefork=True: the roles on this host (no exec prefix) are forked from this process once it
+    has imported their libraries (deploy.prefork: one import instead of nine; slow hosts).
     """
     topology = topology or Topology.local()
     transport = transport or TransportConfig()
@@ -190,6 +200,15 @@ def run_distributed(
     scheme_arg = ",".join(s.name for s in schemes)
     started = time.monotonic()
     runtime.check_links(sim)
+    local = [n for n in NODE_NAMES if not topology.host_of(n).exec_prefix]
+    # forked before the CAN monitor starts its threads (deploy.prefork says why)
+    warm = None
+    if prefork and local:
+        try:
+            warm = Prefork(local, ddarm_command())
+        except PreforkUnsafe as e:
+            print(f"ddarm: --prefork: not forking: {e}; starting each role afresh", file=sys.stderr)
+    group = ProcessGroup(warm)
     monitor = CanMonitor(runtime.links, run_dir / "can")
     try:
         monitor.__enter__()
@@ -197,17 +216,23 @@ def run_distributed(
         print(f"ddarm: no candump log of the CAN links from this host: {e}", file=sys.stderr)
         monitor.__exit__()
         monitor.logs.clear()
+    except BaseException:
+        group.stop()
+        raise
     try:
         staging.__enter__()  # config.json (and a trajectory file) to the hosts with a workdir
-    except StagingError as e:
+    except BaseException as e:
         monitor.__exit__()
-        raise LaunchFailed(f"cannot ship the run's files: {e}") from None
-    # Both are entered already (above): on leaving, the processes are stopped and reaped, then the
+        group.stop()
+        if isinstance(e, StagingError):
+            raise LaunchFailed(f"cannot ship the run's files: {e}") from None
+        raise
+    # All entered already (above): on leaving, the processes are stopped and reaped, then the
     # CAN monitor closed, then the supervisor's run directory brought back, the hosts' folders removed.
     with contextlib.ExitStack() as leaving:
         leaving.push(staging)  # (push: its __exit__ only)
         leaving.push(monitor)
-        group = leaving.enter_context(ProcessGroup())
+        leaving.enter_context(group)
 
         def security(name: str) -> list[str]:
             if not transport.tls_dir:

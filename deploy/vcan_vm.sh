@@ -97,6 +97,7 @@ out=\$(ip route add 239.0.0.0/8 dev lo 2>&1) || grep -q 'File exists' <<<"\$out"
 export DDARM_VCAN=1 DDARM_VCAN_OUT=$(printf '%q' "$RESULTS")  # tests may keep run dirs there
 export DDARM_VCAN_REFERENCE=$(printf '%q' "$REFERENCE")
 export MPLCONFIGDIR=$(printf '%q' "$RESULTS/mpl")
+export OPENBLAS_NUM_THREADS=1  # no BLAS pool: the test process forks the roles (deploy.prefork)
 set +e
 .venv/bin/python -m pytest $(printf '%q ' "$@")--junitxml=$(printf '%q' "$XML") -p no:cacheprovider
 rc=\$?

@@ -82,8 +82,15 @@ def loopback_multicast() -> str | None:
     return None
 
 
-def run(links: dict[str, str], out_base: Path, schemes: tuple[str, ...] = SCHEMES, **slow_host: float):
-    """The lane's distributed run: (run_dir, summary); no figures."""
+def run(
+    links: dict[str, str],
+    out_base: Path,
+    schemes: tuple[str, ...] = SCHEMES,
+    prefork: bool = False,
+    **slow_host: float,
+):
+    """The lane's distributed run: (run_dir, summary); no figures. prefork: the roles forked
+    from this process once it imported their libraries (deploy.prefork; the emulated VM)."""
     from deploy.launch import run_distributed
 
     return run_distributed(
@@ -94,6 +101,7 @@ def run(links: dict[str, str], out_base: Path, schemes: tuple[str, ...] = SCHEME
         out_base=out_base,
         quiet=True,
         figures=False,
+        prefork=prefork,
     )
 
 

@@ -70,11 +70,12 @@ def test_vcan_lane_reproduces_the_quantized_reference(vcan, tmp_path):
     """The CAN lane (tests/can_lane.py) over SocketCAN, fieldbus on vcan0 and wiring on vcan1:
     CT3 and IJC3 on V1 ≡ the quantized reference with the same fallbacks (≤ 1e-9 rad),
     one message per joint, tick and hop, no bad frame, every DBC signal non-zero at least once."""
-    # software emulation is ~50× slower: nine processes take minutes to import their libraries
+    # software emulation is ~50× slower: an interpreter takes ~1 min to import the roles'
+    # libraries, so the nine are forked from this one once it has (prefork); ticks are slow too
     slow_host = {"lockstep_timeout": 600.0, "timeout_scale": 30.0, "heartbeat_period": 0.5}
     out = Path(os.environ.get("DDARM_VCAN_OUT", tmp_path))  # in the VM: a folder the host can watch
     handed_in = os.environ.get("DDARM_VCAN_REFERENCE")
     refs = can_lane.load_references(Path(handed_in)) if handed_in else None
-    run_dir, summary = can_lane.run(VCAN_LINKS, out, **slow_host)
+    run_dir, summary = can_lane.run(VCAN_LINKS, out, prefork=True, **slow_host)
     can_lane.check(run_dir, summary, refs)
     assert not ddarm_processes_with(str(run_dir))
