@@ -54,6 +54,9 @@ from supervisor.trajectory import Trajectory
 NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 
 
+TELEMETRY_REASK_S = 3.0  # a node's file not in this long after its deactivate ack: ask again
+
+
 class RunFailed(RuntimeError):
     """The distributed run cannot go on; the message names the node and the reason."""
 
@@ -109,6 +112,7 @@ class SupervisorNode(RoleNode):
         self.process_faults_done: list[dict[str, Any]] = []
         self._resume: list[tuple[float, int, str]] = []  # (when, pid, node) to SIGCONT
         self.stop_record: dict[str, Any] | None = None
+        self.ack_seen: dict[str, float] = {}  # node → when its last ack arrived (monotonic s)
         self.estop_request: SafetyStop | None = None  # an e-stop while the arm was not active
         self.status: dict[str, dict[str, Any]] = {}
         self.last_seen: dict[str, float] = {}
@@ -201,6 +205,7 @@ class SupervisorNode(RoleNode):
             self.last_seen[node] = arrived
             if "ack" in body:
                 self.acks[node] = (body["ack"], body.get("run"))
+                self.ack_seen[node] = arrived
                 if body["ack"] == "deactivate":
                     self.telemetry_expected[node] = [str(f) for f in body.get("telemetry", [])]
             if body.get("clock_seq") is not None and body["clock_seq"] == getattr(self, "_clock_seq", None):
@@ -474,31 +479,54 @@ class SupervisorNode(RoleNode):
     def collect_telemetry(
         self, nodes: list[str], run_index: int, label: str, timeout: float, what: str
     ) -> None:
-        """Wait for the deactivate ack of every node in `nodes` and the telemetry files it lists;
-        a file listed but not in after a tenth of `timeout` (scaled) is asked for again (CONTROL
-        resend_telemetry to that node: a starved host's link can lapse with it in flight), at
-        most 9 times; StepTimeout after `timeout` in all."""
+        """Wait for the deactivate ack of every node in `nodes` and the telemetry files it lists.
+        A node puts its files before its ack, so a file listed but still not in TELEMETRY_REASK_S
+        (wall) after the ack came is asked for again (CONTROL resend_telemetry to that node: a
+        starved host's link can lapse with it in flight), and again every TELEMETRY_REASK_S;
+        StepTimeout after `timeout` (scaled) in all, naming what is missing."""
         done = self.deactivated(nodes, run_index, label)
-        for attempt in range(10):
+        scale = self.runtime.timeout_scale
+        end = time.monotonic() + timeout * scale
+        asked: dict[str, float] = {}
+        while True:
+            left = end - time.monotonic()
             try:
-                self.pump(done, timeout / 10, what)
+                self.pump(done, max(0.0, min(0.5, left)) / scale, what)
                 return
             except StepTimeout:
-                if attempt == 9:
-                    raise
+                if left <= 0.5:
+                    missing = self._missing_telemetry(nodes, run_index, label)
+                    raise StepTimeout(
+                        f"timed out after {timeout * scale:g} s waiting for {what} (missing: {missing})"
+                    ) from None
+            now = time.monotonic()
             for node in nodes:
-                if self.acks.get(node) != ("deactivate", run_index):
+                acked = self.acks.get(node) == ("deactivate", run_index)
+                since = max(self.ack_seen.get(node, now), asked.get(node, 0.0))
+                if not acked or now - since < TELEMETRY_REASK_S:
                     continue
-                missing = sorted(
+                files = sorted(
                     set(self.telemetry_expected[node]) - self.telemetry_received.get((node, label), set())
                 )
-                if missing:
+                if files:
                     print(
-                        f"supervisor: {node}'s {', '.join(missing)} not in yet: asked again",
+                        f"supervisor: {node}'s {', '.join(files)} not in {now - self.ack_seen[node]:.1f} s "
+                        "after its ack: asked again",
                         file=sys.stderr,
                         flush=True,
                     )
-                    self.send("resend_telemetry", nodes=[node], label=label, files=missing)
+                    self.send("resend_telemetry", nodes=[node], label=label, files=files)
+                    asked[node] = now
+
+    def _missing_telemetry(self, nodes: list[str], run_index: int, label: str) -> str:
+        out = []
+        for node in nodes:
+            if self.acks.get(node) != ("deactivate", run_index):
+                out.append(f"{node}'s ack")
+            else:
+                have = self.telemetry_received.get((node, label), set())
+                out += [f"{node}'s {f}" for f in self.telemetry_expected[node] if f not in have]
+        return ", ".join(out) or "nothing"
 
     def safe_stop(self, stop: SafetyStop, run_index: int, label: str) -> dict[str, Any]:
         """Stop the arm at the plant, wait for its brakes, deactivate the live nodes (they write

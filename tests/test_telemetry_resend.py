@@ -29,3 +29,52 @@ def test_a_role_node_resends_the_files_it_is_asked_for_and_only_this_runs():
         control(nodes=["joint5"], label="01-IJC3", files=["joint3.npz"])  # another node's request
         control(label="01-IJC3", files=["joint3.npz"])  # not addressed: ignored
         assert len(got) == 3
+
+
+def test_the_supervisor_asks_again_for_a_file_not_in_after_the_ack_and_gets_it(tmp_path, monkeypatch):
+    """A node acks deactivate listing joint3.npz, whose first put was lost: TELEMETRY_REASK_S
+    after the ack the supervisor asks joint3 (only) again, and collect_telemetry returns once the
+    resent file is in; a file that never comes ends in StepTimeout naming it."""
+    import numpy as np
+    import pytest
+
+    from supervisor import node as supervisor_node
+    from supervisor.node import StepTimeout, SupervisorNode
+
+    monkeypatch.setattr(supervisor_node, "TELEMETRY_REASK_S", 0.3)
+    with InProcTransport(TransportConfig(backend="inproc", hub="test-telemetry-reask")) as transport:
+        sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
+        status = transport.publisher("ddarm/status/joint3", reliable=True)
+        telemetry = transport.publisher("ddarm/telemetry/joint3", reliable=True)
+        rec = Recorder(4, {"q": ()})
+        rec["q"][:] = np.arange(4.0)
+        file = m.encode_telemetry("joint3", "00-CT3", "joint3.npz", rec.npz_bytes(), 0)
+        asked = []
+
+        def on_control(key, payload):
+            body = m.decode(payload).body
+            if body.get("command") == "resend_telemetry":
+                asked.append(body)
+                telemetry.put(file)  # the resend gets through
+
+        transport.subscribe("ddarm/control", on_control)
+        ack = {
+            "node": "joint3",
+            "state": "inactive",
+            "ack": "deactivate",
+            "run": 0,
+            "telemetry": ["joint3.npz"],
+        }
+        status.put(m.encode_json(m.MessageType.STATUS, ack, 0))  # its first put was lost
+        sup.collect_telemetry(["joint3"], 0, "00-CT3", 10.0, "joint3's telemetry")
+        assert [a["nodes"] for a in asked] == [["joint3"]] and asked[0]["files"] == ["joint3.npz"]
+        assert (tmp_path / "00-CT3" / "joint3.npz").exists()
+
+        second_ack = {**ack, "run": 1, "telemetry": ["joint3.npz"]}
+        asked.clear()
+        monkeypatch.setattr(telemetry, "put", lambda payload: None)  # now every put is lost
+        status.put(m.encode_json(m.MessageType.STATUS, second_ack, 0))
+        with pytest.raises(StepTimeout, match="missing: joint3's joint3.npz"):
+            sup.collect_telemetry(["joint3"], 1, "01-CT3", 2.0, "joint3's telemetry")
+        assert len(asked) >= 2  # asked every TELEMETRY_REASK_S until the time-out
+        sup.close()
