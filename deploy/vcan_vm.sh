@@ -23,9 +23,9 @@
 #   VCAN_RESULTS     results dir, emptied first; the only dir the guest writes back; holds
 #                    vcan-junit.xml, vm.log (guest output) (default /tmp/ddarm-vcan)
 #   VCAN_VM_MEMORY   guest memory (default 3G)
-#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1200: the lane took 845 s on
-#                    2026-12-16, boot included; its 492 lockstep ticks take 6.6 min at a slow
-#                    day's 0.8 s a tick, the start-up ~8.5 min)
+#   VCAN_VM_TIMEOUT  seconds before the VM is killed (default 1200, a hang: the lane took
+#                    215 s on 2026-12-16, boot included, its roles forked (--prefork); its 492
+#                    lockstep ticks take 6.6 min at a slow day's 0.8 s a tick, the rest ~2 min)
 #   VCAN_REFERENCE   a folder of references already computed (skips the host's lane run; e.g.
 #                    to run a negative control: references of one DBC, the VM on another)
 #   VCAN_EXPECT      exit 1 unless exactly this many passed and none failed, errored or was
