@@ -366,6 +366,16 @@ class RoleNode(Node):
         return {"telemetry": sent}
 
 
+def warm_start_tick(key: str, msg: Message, keys: KeySpace) -> int | None:
+    """The trajectory's start tick s if `msg` is the plant's STATUS naming it (the realtime warm
+    start, plant_sim.node: wire tick s is row 0 of every record), else None."""
+    if key != keys.status("plant") or not isinstance(msg, Json) or msg.header.type != MessageType.STATUS:
+        return None
+    warm = msg.body.get("warm_start")
+    tick = warm.get("start_tick") if isinstance(warm, dict) else None
+    return tick if isinstance(tick, int) and not isinstance(tick, bool) and tick >= 0 else None
+
+
 class Recorder:
     """Per-tick telemetry, allocated in configure, filled in the loop, saved at deactivate.
 

@@ -219,6 +219,9 @@ def run_supervisor(
                 until_tick=None if stop_record is None else stop_record["plant"].get("started_tick"),
             )
             stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
+            warm = node.status.get("plant", {}).get("warm_start")
+            if warm:  # realtime: how long the loop ran, arm held, before the trajectory's t = 0
+                stats["warm_start"] = warm
             stats["heartbeats"] = node.heartbeat_report()
             if stop_record is not None:
                 stats["safe_stop"] = stop_record
@@ -227,9 +230,10 @@ def run_supervisor(
             histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}
             for h, v in hops.items():
                 all_hops.setdefault(h, []).append(v.ravel())
+            warmed = f" after a {warm['seconds']:g} s warm start ({warm['ended_by']})" if warm else ""
             print(
                 f"  {scheme.name}: {'SAFE STOP' if stop_record else 'done'}, {stats['ticks']} ticks, "
-                f"{stats['deadline_misses']['total']} deadline misses",
+                f"{stats['deadline_misses']['total']} deadline misses{warmed}",
                 file=sys.stderr,
                 flush=True,
             )

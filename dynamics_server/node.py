@@ -29,7 +29,7 @@ from bus.messages import (
     encode_torque,
     hop_latency_ns,
 )
-from bus.node import Recorder, RoleNode, State
+from bus.node import Recorder, RoleNode, State, warm_start_tick
 from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
 
@@ -69,6 +69,8 @@ class DynamicsNode(RoleNode):
         self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
         self.torque_pub = transport.publisher(self.keys.torque)
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
+        self.listen(self.keys.status("plant"))  # the warm start's start tick (realtime)
+        self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
         self.slots: dict[int, _Slot] = {}
         self.rec: Recorder | None = None
         self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0)
@@ -80,6 +82,7 @@ class DynamicsNode(RoleNode):
         self.n_ticks = int(body["n_ticks"])
         self.slots = {}
         self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
+        self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs"):
             self.counters[c] = 0
         self.last_input = np.zeros((6, 3))
@@ -109,7 +112,11 @@ class DynamicsNode(RoleNode):
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
         """A lost joint state (lockstep fault injection): reuse that joint's newest input (q, v̂,
         u held from its last tick, counted), so τ(k) still goes out at the simulated time the
-        loss was noticed."""
+        loss was noticed. The plant's STATUS naming the warm start's start tick: rows from there."""
+        start = warm_start_tick(key, msg, self.keys)
+        if start is not None and self.base is None:
+            self.base = start
+            return
         if isinstance(msg, Lost) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
             self.counters["lost_inputs"] += 1
             h = msg.header
@@ -130,7 +137,8 @@ class DynamicsNode(RoleNode):
     ) -> None:
         if self.state != State.ACTIVE or self.rec is None:
             return
-        if not self.scheme.uses_dynamics_server or not 0 <= k < self.n_ticks:
+        row = None if self.base is None or k < self.base else k - self.base  # None: warm start
+        if not self.scheme.uses_dynamics_server or (row is not None and row >= self.n_ticks):
             self.counters["stray"] += 1
             return
         slot = self.slots.get(k)
@@ -141,11 +149,14 @@ class DynamicsNode(RoleNode):
         slot.have[j] = True
         slot.sim_time = max(slot.sim_time, sim_time)
         slot.sample_time = sample_time
-        self.rec["state_latency_ns"][k, j] = hop_latency_ns(recv_ns, send_ns)
+        if row is not None:
+            self.rec["state_latency_ns"][row, j] = hop_latency_ns(recv_ns, send_ns)
         if slot.have.all():
-            self._compute(k, slot, recv_ns)
+            self._compute(k, slot, recv_ns, row)
 
-    def _compute(self, k: int, slot: _Slot, complete_ns: int) -> None:
+    def _compute(self, k: int, slot: _Slot, complete_ns: int, row: int | None) -> None:
+        """τ(k) for wire tick k, published; recorded in `row` (None: a warm-start tick, computed
+        and sent all the same, not recorded nor counted)."""
         assert self.rec is not None
         t0 = time.perf_counter_ns()
         tau, inertial, velocity, gravity = self.model.compute(self.scheme.torque_law, slot.q, slot.v, slot.u)
@@ -160,17 +171,18 @@ class DynamicsNode(RoleNode):
         compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
-        rec = self.rec
-        rec["tau"][k], rec["tau_inertial"][k] = tau, inertial
-        rec["tau_velocity"][k], rec["tau_gravity"][k] = velocity, gravity
-        rec["complete_ns"][k], rec["publish_ns"][k], rec["compute_ns"][k] = (
-            complete_ns,
-            publish_ns,
-            compute_ns,
-        )
-        self.counters["computed"] += 1
-        if publish_ns - complete_ns > self.deadlines.dynamics_budget * 1e9:
-            self.counters["budget_misses"] += 1
+        if row is not None:
+            rec = self.rec
+            rec["tau"][row], rec["tau_inertial"][row] = tau, inertial
+            rec["tau_velocity"][row], rec["tau_gravity"][row] = velocity, gravity
+            rec["complete_ns"][row], rec["publish_ns"][row], rec["compute_ns"][row] = (
+                complete_ns,
+                publish_ns,
+                compute_ns,
+            )
+            self.counters["computed"] += 1
+            if publish_ns - complete_ns > self.deadlines.dynamics_budget * 1e9:
+                self.counters["budget_misses"] += 1
         del self.slots[k]
         for old in [t for t in self.slots if t < k]:
             del self.slots[old]

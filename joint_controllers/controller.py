@@ -90,6 +90,7 @@ class JointController:
             q0=q0,
         )
         self.last: JointState | None = None
+        self.q_hold = float(q0)  # the warm start's position hold, rad
 
     @staticmethod
     def effective_kalman(config: SimConfig, kv: float) -> KalmanConfig:
@@ -143,6 +144,30 @@ class JointController:
         )
         self.last = state
         return state
+
+    def hold(self, q_meas: float, v_meas: float | None = None) -> JointState:
+        """A position hold at q(0) for the realtime warm start (before the trajectory's tick 0):
+        the filter steps as in update, the law runs with q_d = q(0), v_d = a_d = 0,
+        u = k_p (q(0) − q) − k_v v̂ for the u3 law (the scheme's own law, in general). Returns
+        the JointState (k = −1, t = NaN); `last` is left as it was. Loop-safe."""
+        q_hat, v_hat = self.estimator.update(q_meas, v_meas)
+        if not math.isfinite(q_meas):
+            q_meas = q_hat
+        u = commanded_acceleration(
+            self.scheme.accel_law, self.kp, self.kv, self.q_hold, 0.0, 0.0, q_meas, v_hat
+        )
+        return JointState(
+            k=-1,
+            t=math.nan,
+            q=q_meas,
+            q_hat=q_hat,
+            v_hat=v_hat,
+            q_d=self.q_hold,
+            v_d=0.0,
+            a_d=0.0,
+            u=u,
+            tau_ijc=ijc_torque(self.J, u),
+        )
 
     def torque_command(self, tau: float) -> tuple[float, bool]:
         """Clamp a torque (N·m) to this joint's amplifier limit: (τ_clamped, saturated).

@@ -13,6 +13,15 @@ is not there by then the joint applies its declared fallback, the IJC torque J u
 command FLAG_FALLBACK and counts a deadline miss; a τ(k) arriving later is counted late and
 dropped. Every torque is clamped to the joint's limit before it leaves.
 
+The warm start (realtime, plant_sim.node): until the plant names the start tick s in its STATUS,
+and for wire ticks below s, a sample is a warm-start tick: the arm is held at q(0) and the joint
+runs the same loop on a position hold there (JointController.hold: the filter steps, q_d = q(0),
+v_d = a_d = 0), sends its state and command with the sample's wire tick, falls back at the
+deadline as always, and records and counts nothing but `warm_start_samples` and
+`warm_start_misses`. Wire tick K ≥ s is row K − s of the records (the trajectory's tick). A start
+tick named after the joint has handled its sample (too late to start on it) is a fault
+("warm_start_late") and stops the arm safely.
+
 Warm-up of the misses-in-a-row stop (realtime only): a cold start (first calls, page faults,
 links warming) can miss many torques in a row although nothing is wrong. So the row counts only
 once the joint is warm: WARM_ON_TIME torques in a row on time, or WARM_MAX_S after its first
@@ -41,7 +50,7 @@ from bus.messages import (
     encode_joint_state,
     hop_latency_ns,
 )
-from bus.node import Recorder, RoleNode, State
+from bus.node import Recorder, RoleNode, State, warm_start_tick
 from bus.segments import Segment, SegmentTable
 from bus.transport import Transport
 from joint_controllers.controller import JointController
@@ -91,6 +100,11 @@ class JointNode(RoleNode):
         self.listen(self.keys.sample)
         self.listen(self.keys.torque)
         self.listen(self.keys.segment(joint))
+        self.listen(self.keys.status("plant"))  # the warm start's start tick (realtime)
+        self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
+        self.last_warm_k: int | None = None  # newest warm-start sample handled (wire tick)
+        # a warm-start tick waiting for τ: (wire k, sample_time, sim_time, deadline_ns, τ_ijc)
+        self.warm_pending: tuple[int, float, float, int, float] | None = None
         self.segments: dict[int, Segment] = {}
         self.expected_segments = -1
         self.controller: JointController | None = None
@@ -107,6 +121,8 @@ class JointNode(RoleNode):
             stall_misses=0,
             bad_torques=0,
             warmup_misses=0,
+            warm_start_samples=0,
+            warm_start_misses=0,
         )
         self.consecutive_misses = 0
         self.on_time_in_a_row = 0
@@ -131,6 +147,9 @@ class JointNode(RoleNode):
         self.first_sample_ns = None
         self.warm = self.runtime.clock == "lockstep"
         self.fault = None
+        self.base = 0 if self.runtime.clock == "lockstep" else None
+        self.last_warm_k = None
+        self.warm_pending = None
 
     def on_activate(self, body: dict[str, Any]) -> None:
         if len(self.segments) != self.expected_segments:
@@ -168,7 +187,10 @@ class JointNode(RoleNode):
             return
         if self.state != State.ACTIVE or self.controller is None or self.rec is None:
             return
-        if isinstance(msg, Sample):
+        start = warm_start_tick(key, msg, self.keys)
+        if start is not None:
+            self._start_at(start)
+        elif isinstance(msg, Sample):
             self._on_sample(msg, recv_ns)
         elif isinstance(msg, Torque):
             self._on_torque(msg, recv_ns)
@@ -186,8 +208,19 @@ class JointNode(RoleNode):
         elif msg.lost_type == MessageType.TORQUE and self.pending is not None and self.pending[0] == h.k:
             self._fallback()
 
+    def _start_at(self, start: int) -> None:
+        """The plant named the trajectory's start tick (its STATUS): wire tick `start` is row 0."""
+        if self.base is not None:
+            return
+        self.base = start
+        if self.last_warm_k is not None and self.last_warm_k >= start:
+            self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=self.last_warm_k)
+
     def _on_sample(self, msg: Sample, recv_ns: int) -> None:
-        k = msg.header.k
+        if self.base is None or msg.header.k < self.base:
+            self._warm_sample(msg, recv_ns)
+            return
+        k = msg.header.k - self.base
         if not 0 <= k < self.n_ticks or self.controller is None or self.rec is None:
             self.counters["stray"] += 1
             return
@@ -214,13 +247,21 @@ class JointNode(RoleNode):
         sim_time = h.sim_time + self.runtime.latency("state")
         self.state_pub.put(
             encode_joint_state(
-                self.joint, k, h.sample_time, sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u
+                self.joint, h.k, h.sample_time, sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u
             )
         )
         self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.deadlines.torque_wait * 1e9))
 
     def _on_torque(self, msg: Torque, recv_ns: int) -> None:
-        k = msg.header.k
+        wp = self.warm_pending
+        if wp is not None and msg.header.k == wp[0]:  # a warm-start tick's τ
+            self.warm_pending = None
+            tau = msg.tau[self.joint]
+            self._send_command(wp[0], wp[1], msg.header.sim_time, tau if math.isfinite(tau) else wp[4], 0)
+            return
+        if self.base is None or msg.header.k < self.base:
+            return  # a warm-start tick's τ after its deadline
+        k = msg.header.k - self.base
         if self.pending is None or self.pending[0] != k:
             self.counters["late_torques"] += 1
             if self.rec is not None and 0 <= k < self.n_ticks:
@@ -276,8 +317,11 @@ class JointNode(RoleNode):
             FLAG_FALLBACK,
         )
 
-    def _command(self, k: int, sample_time: float, sim_time: float, tau: float, flags: int) -> None:
-        assert self.controller is not None and self.rec is not None
+    def _send_command(
+        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int
+    ) -> tuple[float, bool, int]:
+        """COMMAND τ (clamped to the limit) for wire tick wire_k: (τ sent, saturated, send ns)."""
+        assert self.controller is not None
         tau_applied, saturated = self.controller.torque_command(tau)
         if saturated:
             flags |= FLAG_SATURATED
@@ -285,7 +329,7 @@ class JointNode(RoleNode):
         self.command_pub.put(
             encode_command(
                 self.joint,
-                k,
+                wire_k,
                 sample_time,
                 sim_time + self.runtime.latency("command"),
                 now,
@@ -293,18 +337,57 @@ class JointNode(RoleNode):
                 flags,
             )
         )
+        return tau_applied, saturated, now
+
+    def _command(self, k: int, sample_time: float, sim_time: float, tau: float, flags: int) -> None:
+        """COMMAND for row k (wire tick k + base), recorded."""
+        assert self.rec is not None and self.base is not None
+        tau_applied, saturated, now = self._send_command(k + self.base, sample_time, sim_time, tau, flags)
         rec = self.rec
         rec["tau"][k] = tau_applied
         rec["fallback"][k] = 1.0 if flags & FLAG_FALLBACK else 0.0
         rec["saturated"][k] = 1.0 if saturated else 0.0
         rec["command_sent_ns"][k] = now
 
+    def _warm_sample(self, msg: Sample, recv_ns: int) -> None:
+        """A warm-start sample (module docstring): the loop on a position hold at q(0), with the
+        sample's wire tick; nothing recorded."""
+        assert self.controller is not None
+        h = msg.header
+        if self.warm_pending is not None:  # the previous warm tick's τ never came
+            self._warm_fallback()
+        self.counters["warm_start_samples"] += 1
+        self.last_warm_k = h.k
+        j = self.joint
+        st = self.controller.hold(msg.q_meas[j], None if math.isnan(msg.v_meas[j]) else msg.v_meas[j])
+        if not self.scheme.uses_dynamics_server:
+            self._send_command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0)
+            return
+        self.state_pub.put(
+            encode_joint_state(j, h.k, h.sample_time, h.sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u)
+        )
+        deadline = recv_ns + round(self.deadlines.torque_wait * 1e9)
+        self.warm_pending = (h.k, h.sample_time, h.sim_time, deadline, st.tau_ijc)
+
+    def _warm_fallback(self) -> None:
+        assert self.warm_pending is not None
+        k, sample_time, sim_time, _, tau_ijc = self.warm_pending
+        self.warm_pending = None
+        self.counters["warm_start_misses"] += 1
+        self._send_command(k, sample_time, sim_time + self.deadlines.torque_wait, tau_ijc, FLAG_FALLBACK)
+
     def next_timeout(self) -> float:
-        if self.pending is not None and self.runtime.clock == "realtime":
+        if self.runtime.clock != "realtime":
+            return 0.05
+        if self.pending is not None:
             return (self.pending[3] - time.monotonic_ns()) / 1e9
+        if self.warm_pending is not None:
+            return (self.warm_pending[3] - time.monotonic_ns()) / 1e9
         return 0.05
 
     def on_timeout(self) -> None:
         now = time.monotonic_ns()
+        if self.warm_pending is not None and self.runtime.clock == "realtime" and now >= self.warm_pending[3]:
+            self._warm_fallback()
         if self.pending is not None and self.runtime.clock == "realtime" and now >= self.pending[3]:
             self._fallback(host_stalled=now - self.pending[3] > self.sim.period * 1e9)

@@ -26,6 +26,19 @@ The plant owns time. Two clocks, one code path into Plant.advance():
             Waking late for a sample is a host overrun, counted apart; deadlines run from the
             sample actually published.
 
+Warm start (realtime only). Activated, the plant first runs the loop at its period with the arm
+held at q(0) (no physics: as if braked): it publishes held samples, ticks 0, 1, 2, … on the wire,
+and watches the six commands of each. Once WARM_ON_TIME ticks in a row had all six applied within
+apply_deadline (or after WARM_MAX_S), it names the start tick s (WARM_LEAD_S ahead) in STATUS
+"warm_start" {"start_tick", "seconds", "ended_by": "on_time" | "limit", "on_time_in_a_row"}; the
+joints and the dynamics server take s from there (bus.node.RoleNode.start_tick). Wire tick s is
+the trajectory's tick 0: the wire tick runs on through the warm start (CAN's 16-bit tick unwrap
+and replay checks rely on that) and each node files wire tick K under row K − s of its records.
+Warm-up ticks are neither recorded, nor scored, nor counted as misses (their commands only in
+`warm_start_commands`), and the amplifier watchdog is not armed yet. A safe stop during the warm
+start is complete at once: the arm is held already (every brake engaged, complete_tick 0).
+Lockstep has no warm start (s = 0): bit for bit the reference.
+
 Unusable commands. A LOST of a COMMAND (lockstep: the fault layer's stand-in for a dropped one)
 or a COMMAND whose τ is NaN or ±inf is not taken: the amplifier keeps holding its last torque
 (no new event). Either counts as joint j's input of tick k (the lockstep tick can advance) and
@@ -160,6 +173,7 @@ COUNTERS = (
     "safe_stops",
     "safe_stops_ignored",
     "commands_ignored_in_stop",
+    "warm_start_commands",
 )
 
 #: Lockstep, running on its own (a safe stop): periods per on_timeout, and
@@ -177,6 +191,15 @@ SAG_WINDOW = 0.01
 #: at about g/(J ω_s): on T2 joint 4 sagged 0.44 rad until the 2 s time-out without this).
 SLOW_WINDOW = 0.05
 SLOW_FRACTION = 0.9
+#: Realtime warm start: the trajectory's tick 0 waits for this many ticks in a row whose six
+#: commands were all applied on time (the whole loop warm: first calls, page faults, links) ...
+WARM_ON_TIME = 50
+#: ... or for this long (s), whichever comes first ...
+WARM_MAX_S = 2.0
+#: ... and then comes this much later (s, at least WARM_LEAD_TICKS ticks): the start tick goes
+#: out in the plant's STATUS (control plane), and every node must have it before that sample.
+WARM_LEAD_S = 0.05
+WARM_LEAD_TICKS = 10
 #: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
 MAX_COMMAND_LATENCY = 1.0
 FREE_RUN_BREATHER = 20e-6
@@ -223,6 +246,16 @@ class PlantNode(RoleNode):
         self.watchdog: dict[str, int] = {}  # "joint number" → tick its watchdog tripped
         self.sample_out = False  # sample self.k has been published
         self.last_publish_ns = 0
+        # the warm start (realtime): wire tick = row + base
+        self.base = 0  # wire tick of the trajectory's tick 0 (row 0)
+        self.warming = False
+        self.warm_k = 0  # wire tick of the warm start's held sample
+        self.warm_sample_out = False
+        self.warm_publish_ns = 0
+        self.warm_on_time = np.zeros(6, dtype=bool)  # joint j's command of warm_k applied on time
+        self.warm_in_a_row = 0
+        self.warm_start_tick: int | None = None
+        self.warm_status: dict[str, Any] | None = None
         self.wait_started = time.monotonic()
         self._free_due = 0.0
         # the safe stop
@@ -257,6 +290,7 @@ class PlantNode(RoleNode):
         else:
             self.t0_ns = time.monotonic_ns() + 20_000_000  # first sample 20 ms from now
             self.period_ns = round(self.sim.period * 1e9)
+            self.warming = True  # the warm start first (module docstring)
 
     def on_deactivate(self, body: dict[str, Any]) -> None:
         label = getattr(self, "run_label", "unconfigured")
@@ -288,6 +322,8 @@ class PlantNode(RoleNode):
         }
         if self.stop_status is not None:
             extra["safe_stop"] = self.stop_status
+        if self.warm_status is not None:
+            extra["warm_start"] = self.warm_status
         return extra
 
     # -- the tick ------------------------------------------------------------------------------
@@ -310,7 +346,7 @@ class PlantNode(RoleNode):
             rec["braked"][k] = self.plant.braked
             if s.v_meas is not None:
                 rec["v_meas"][k] = s.v_meas
-        sample_time = k * self.sim.period
+        sample_time = (k + self.base) * self.sim.period  # of the wire tick
         sim_time = sample_time + self.runtime.latency("sample")
         v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
         now = time.monotonic_ns()
@@ -326,7 +362,9 @@ class PlantNode(RoleNode):
             self.rec["publish_ns"][k] = now
             self.got[:] = False  # lockstep: every joint's input of tick k, braked axes' too
             self.tick_unusable[:] = False
-        self.sample_pub.put(encode_sample(k, sample_time, sim_time, now, s.counts, s.q_meas, v_meas))
+        self.sample_pub.put(
+            encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
+        )
         if self.stopping:
             self._stop_check()
 
@@ -360,6 +398,9 @@ class PlantNode(RoleNode):
             self.counters["commands_ignored_in_stop"] += 1
             return
         if self.done:
+            return
+        if self.warming or msg.header.k < self.base:
+            self._warm_command(key, msg, recv_ns)
             return
         j, kc, corrupt = self._addressee(key, msg)
         if j >= 6 or kc <= self.newest_cmd_tick[j] or kc > self.k:
@@ -420,7 +461,8 @@ class PlantNode(RoleNode):
         its sample_time if that is a tick the joint still owes (so the lockstep tick it answers
         is not left waiting)."""
         h = msg.header
-        j, k, corrupt = h.joint, h.k, False
+        j, k, corrupt = h.joint, h.k, False  # k: the wire tick until the end
+        base = self.base
         try:
             j_key = int(key.rsplit("/", 1)[1]) - 1
         except ValueError:
@@ -433,14 +475,14 @@ class PlantNode(RoleNode):
             corrupt = True
             if math.isfinite(h.sample_time) and 0.0 <= h.sample_time < 2.0**32 * period:
                 k_rec = round(h.sample_time / period)
-                due = self.newest_cmd_tick[j] < k_rec <= self.k  # a tick this joint still owes
+                due = self.newest_cmd_tick[j] + base < k_rec <= self.k + base  # a tick it still owes
                 if abs(k_rec * period - h.sample_time) <= tol and due:
                     k = k_rec  # k was the damaged field (an exponent flip of sample_time is not)
         if isinstance(msg, Command) and not (
             -tol <= h.sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
         ):
             corrupt = True
-        return j, k, corrupt
+        return j, k - base, corrupt
 
     def _hold(self, j: int, kc: int) -> None:
         """Joint j's input of tick kc is unusable (LOST or non-finite): the amplifier holds."""
@@ -507,6 +549,9 @@ class PlantNode(RoleNode):
                 **{**self.status_extra(), "safe_stop": {"reason": reason, "note": "not active"}}
             )
             return
+        if self.warming:
+            self._stop_in_warm_start(reason, recv_ns, body.get("detected_ns"))
+            return
         self.counters["safe_stops"] += 1
         self.stopping = True
         self.stop_reason = reason
@@ -535,6 +580,27 @@ class PlantNode(RoleNode):
         if self.runtime.clock == "lockstep" and self.sample_out:
             self._stop_check()  # at sample k0: no physics since, the brakes act from substep 0
         self._free_due = 0.0
+
+    def _stop_in_warm_start(self, reason: str, recv_ns: int, detected: Any) -> None:
+        """A safe stop before the trajectory began: the arm is held at q(0) already; every brake
+        engages and the stop is complete at once (complete_tick 0)."""
+        self.counters["safe_stops"] += 1
+        self.warming = False
+        self.stopping = self.done = True
+        self.stop_reason, self.stop_k0, self.stop_substep = reason, 0, 0
+        self.stop_ids = {"stop_received_ns": recv_ns}
+        if isinstance(detected, int | float) and math.isfinite(detected):
+            self.stop_ids["detected_ns"] = int(detected)
+            self.stop_ids["detect_to_plant_ns"] = recv_ns - int(detected)
+        for j in range(6):
+            self.plant.engage_brake(j)
+            self._stop_braked(j, 0, "warm_start")
+        self._update_stop_status(complete_tick=0)
+        self.stop_status = {
+            **(self.stop_status or {}),
+            "note": "during the warm start: the arm was held at q(0)",
+        }
+        self.publish_status(**self.status_extra())
 
     def _stop_row(self, k: int) -> int | None:
         row = k - self.stop_k0
@@ -644,7 +710,10 @@ class PlantNode(RoleNode):
             if self._free_running():
                 return max(0.0, self._free_due - time.monotonic())
             return max(1e-6, self.wait_started + self.runtime.lockstep_timeout - time.monotonic())
-        due = self.t0_ns + (self.k + 1 if self.sample_out else self.k) * self.period_ns
+        if self.warming:
+            due = self.t0_ns + (self.warm_k + 1 if self.warm_sample_out else self.warm_k) * self.period_ns
+        else:
+            due = self.t0_ns + (self.k + 1 if self.sample_out else self.k) * self.period_ns
         return (due - time.monotonic_ns()) / 1e9
 
     def on_timeout(self) -> None:
@@ -669,6 +738,8 @@ class PlantNode(RoleNode):
             )
             return
         now = time.monotonic_ns()
+        if self.warming and not self._warm_tick(now):
+            return
         if self.sample_out:  # sample k is out: integrate period k first
             if self.stopping:
                 self._stop_period()
@@ -688,3 +759,56 @@ class PlantNode(RoleNode):
             if overrun:
                 self.rec["overrun"][self.k] = 1.0
         self._publish_sample()
+
+    # -- the warm start (realtime) -------------------------------------------------------------
+
+    def _warm_tick(self, now: int) -> bool:
+        """A tick of the warm start: close the held sample out (were its six commands on time?),
+        name the start tick once warm, publish the next held sample. True when the warm start
+        has just ended: the caller publishes the trajectory's sample 0 (wire tick s) now."""
+        period = self.sim.period
+        if self.warm_sample_out:
+            self.warm_in_a_row = self.warm_in_a_row + 1 if self.warm_on_time.all() else 0
+            self.warm_k += 1
+            self.warm_sample_out = False
+            if self.warm_start_tick is None:
+                warm = self.warm_in_a_row >= WARM_ON_TIME
+                if warm or self.warm_k * period >= WARM_MAX_S - 1e-9:
+                    lead = max(WARM_LEAD_TICKS, math.ceil(WARM_LEAD_S / period - 1e-9))
+                    s = self.warm_start_tick = self.warm_k + lead
+                    self.warm_status = {
+                        "start_tick": s,
+                        "seconds": round(s * period, 6),
+                        "ended_by": "on_time" if warm else "limit",
+                        "on_time_in_a_row": self.warm_in_a_row,
+                    }
+                    self.publish_status(**self.status_extra())
+            if self.warm_start_tick is not None and self.warm_k >= self.warm_start_tick:
+                self.warming = False
+                self.base = self.warm_k
+                self.t0_ns += self.base * self.period_ns  # row k is due at t0 + k·T from here on
+                return True
+        s = self.plant.sample()  # held: no physics runs, the arm stays at q(0)
+        v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
+        sample_time = self.warm_k * period
+        self.warm_on_time[:] = False
+        self.warm_sample_out, self.warm_publish_ns = True, now
+        self.sample_pub.put(
+            encode_sample(self.warm_k, sample_time, sample_time, now, s.counts, s.q_meas, v_meas)
+        )
+        return False
+
+    def _warm_command(self, key: str, msg: Command | Lost, recv_ns: int) -> None:
+        """A command of a warm-start tick: on time if it is for the held sample out now, usable,
+        and in within apply_deadline of it; not taken (the arm is held)."""
+        self.counters["warm_start_commands"] += 1
+        if not isinstance(msg, Command) or not self.warming or not self.warm_sample_out:
+            return
+        h = msg.header
+        try:
+            j = int(key.rsplit("/", 1)[1]) - 1
+        except ValueError:
+            return
+        on_time = recv_ns - self.warm_publish_ns <= self.deadlines.apply_deadline * 1e9
+        if 0 <= j < 6 and h.joint == j and h.k == self.warm_k and math.isfinite(msg.tau) and on_time:
+            self.warm_on_time[j] = True

@@ -15,6 +15,7 @@ from joint_controllers import node as joint_node
 from joint_controllers.node import WARM_MAX_S, WARM_ON_TIME, JointNode
 
 SIM = SimConfig(period=0.01)
+KEYS = m.KeySpace()
 N_TICKS = 400
 
 
@@ -35,7 +36,21 @@ def joint(monkeypatch):
         node.handle("s", m.encode_segment(seg, 0, 1, 0), 0)
         node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "activate"}, 0), 0)
         assert node.state == "active"
-        yield node, clock
+        yield node, clock, transport
+
+
+@pytest.fixture
+def started(joint):
+    """The joint after a warm start that named wire tick 0 (tests of the row's own warm-up)."""
+    node, clock, _ = joint
+    start_at(node, 0)
+    return node, clock
+
+
+def start_at(node, tick):
+    """The plant's STATUS naming the warm start's start tick."""
+    body = {"node": "plant", "state": "active", "warm_start": {"start_tick": tick}}
+    node.handle(KEYS.status("plant"), m.encode_json(m.MessageType.STATUS, body, 0), 0)
 
 
 def sample(node, clock, k):
@@ -59,8 +74,8 @@ def tick(node, clock, k, on_time: bool):
         clock.ns += 10_000_000 - round(node.deadlines.torque_wait * 1e9) - 1000
 
 
-def test_a_cold_start_misses_many_in_a_row_without_a_stop_then_the_row_counts(joint):
-    node, clock = joint
+def test_a_cold_start_misses_many_in_a_row_without_a_stop_then_the_row_counts(started):
+    node, clock = started
     for k in range(20):  # cold: 20 misses in a row, 4 × the stop's N = 5
         tick(node, clock, k, on_time=False)
     assert node.counters["deadline_misses"] == node.counters["warmup_misses"] == 20
@@ -77,8 +92,8 @@ def test_a_cold_start_misses_many_in_a_row_without_a_stop_then_the_row_counts(jo
     assert node.fault["tick"] == k0 + 4 and node.fault["consecutive"] == 5
 
 
-def test_a_joint_never_on_time_is_warm_after_two_seconds_and_then_stops(joint):
-    node, clock = joint
+def test_a_joint_never_on_time_is_warm_after_two_seconds_and_then_stops(started):
+    node, clock = started
     ticks_cold = round(WARM_MAX_S / SIM.period)  # 200 ticks of 10 ms
     for k in range(ticks_cold):
         tick(node, clock, k, on_time=False)
@@ -93,3 +108,36 @@ def test_lockstep_is_warm_from_the_first_tick(monkeypatch):
     with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup-ls")) as transport:
         node = JointNode(0, transport, SIM, RuntimeConfig(clock="lockstep"))
         assert node.warm
+
+
+def test_warm_start_samples_run_a_position_hold_unrecorded_until_the_start_tick(joint):
+    """Before the plant names the start tick s, samples are warm-start ticks: state and command
+    go out with the sample's wire tick (τ, or the fallback at the deadline), nothing is recorded;
+    from wire tick s on, wire tick K is row K − s."""
+    node, clock, transport = joint
+    commands, states = [], []
+    transport.subscribe(KEYS.command(0), lambda key, payload: commands.append(m.decode(payload)))
+    transport.subscribe(KEYS.joint_state(0), lambda key, payload: states.append(m.decode(payload)))
+    for k in range(30):
+        tick(node, clock, k, on_time=k % 3 != 0)  # every third τ misses its deadline
+    assert [c.header.k for c in commands] == list(range(30)) == [s.header.k for s in states]
+    assert node.counters["warm_start_samples"] == 30 and node.counters["warm_start_misses"] == 10
+    assert node.counters["deadline_misses"] == 0 and node.counters["samples"] == 0
+    assert np.isnan(node.rec["q"]).all()  # nothing recorded
+    start_at(node, 40)
+    for k in range(30, 45):
+        tick(node, clock, k, on_time=True)
+    assert node.base == 40 and node.fault is None
+    assert node.counters["warm_start_samples"] == 40 and node.counters["samples"] == 5
+    assert np.isfinite(node.rec["q"][:5]).all() and np.isnan(node.rec["q"][5:]).all()
+    assert [c.header.k for c in commands][-5:] == list(range(40, 45))  # wire ticks on the wire
+    assert node.rec["tau"][:5].tolist() == [0.1] * 5
+
+
+def test_a_start_tick_named_after_its_sample_was_handled_is_a_fault(joint):
+    node, clock, _ = joint
+    for k in range(12):
+        tick(node, clock, k, on_time=True)
+    start_at(node, 10)  # sample 10 went by as a warm-start tick: too late to start on it
+    assert node.fault is not None and node.fault["kind"] == "warm_start_late"
+    assert node.fault["start_tick"] == 10 and node.fault["handled_tick"] == 11

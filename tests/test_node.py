@@ -101,8 +101,10 @@ def test_serve_heartbeats_and_stops_on_shutdown(bus):
     seen = statuses(bus)
     thread = threading.Thread(target=node.serve)
     thread.start()
-    time.sleep(0.1)
+    end = time.monotonic() + 10  # 3 heartbeats take 30 ms; a loaded host may take longer
+    while time.monotonic() < end and len([s for s in seen if "ack" not in s]) < 3:
+        time.sleep(0.01)
+    assert len([s for s in seen if "ack" not in s]) >= 3  # heartbeats while serving
     bus.publisher(KeySpace().control).put(encode_json(MessageType.CONTROL, {"command": "shutdown"}, 0))
     thread.join(timeout=5)
     assert not thread.is_alive() and node.state == State.FINALIZED
-    assert len([s for s in seen if "ack" not in s]) >= 3  # heartbeats while serving

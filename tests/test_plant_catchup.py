@@ -32,22 +32,26 @@ def plant(monkeypatch):
         node.on_activate({})
         node.state = State.ACTIVE
         clock.ns = node.t0_ns
+        while node.warming:  # the warm start first (tests/test_plant_warm_start.py); its last
+            on_time_tick(node, clock, samples)  # call publishes and answers row 0
+        assert node.k == 0 and node.sample_out
         yield node, clock, samples
 
 
 def answer(node, clock, sample: Sample, joints=range(6)):
     k = sample.header.k
     for j in joints:
-        payload = encode_command(j, k, k * SIM.period, k * SIM.period, clock.ns, 0.0, 0)
+        payload = encode_command(j, k, k * SIM.period, k * SIM.period, clock.ns, 0.0, 0)  # wire tick k
         node.handle(KEYS.command(j), payload, clock.ns)
 
 
 def on_time_tick(node, clock, samples, joints=range(6)):
     """The sample on time, the joints' commands 0.5 ms later, then the clock on to the next."""
     node.on_timeout()
-    clock.ns += PERIOD_NS // 4
+    due = clock.ns
+    clock.ns = due + PERIOD_NS // 4
     answer(node, clock, samples[-1], joints)
-    clock.ns += PERIOD_NS - PERIOD_NS // 4
+    clock.ns = due + PERIOD_NS
 
 
 def test_catch_up_samples_after_a_host_stall_do_not_trip_the_amplifier_watchdog(plant):
@@ -59,7 +63,7 @@ def test_catch_up_samples_after_a_host_stall_do_not_trip_the_amplifier_watchdog(
         node.on_timeout()
     assert node.counters["overruns"] >= 30
     answer(node, clock, samples[-1])  # the joints, woken too, answer the newest sample
-    clock.ns = node.t0_ns + node.k * PERIOD_NS
+    clock.ns = node.t0_ns + node.k * PERIOD_NS  # (t0 of row 0, after the warm start)
     for _ in range(20):
         on_time_tick(node, clock, samples)
     assert node.counters["watchdog_trips"] == 0 and not node.plant.braked.any()
@@ -73,7 +77,7 @@ def test_on_time_samples_without_a_command_still_trip_the_watchdog(plant):
         on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
     assert node.plant.braked.tolist() == [False, False, True, False, False, False]
     assert node.counters["watchdog_trips"] == 1 and node.counters["overruns"] == 0
-    assert int(node.watchdog["3"]) == 20 + M  # its newest command was of tick 19
+    assert int(node.watchdog["3"]) == 21 + M  # its newest command was of row 20
 
 
 def test_a_stall_does_not_hide_a_silent_axis_for_long(plant):
@@ -83,7 +87,7 @@ def test_a_stall_does_not_hide_a_silent_axis_for_long(plant):
     clock.ns += 30 * PERIOD_NS
     for _ in range(31):
         node.on_timeout()
-    clock.ns = node.t0_ns + node.k * PERIOD_NS
+    clock.ns = node.t0_ns + node.k * PERIOD_NS  # (t0 of row 0, after the warm start)
     for _ in range(M + 2):  # after the stall joint 3 stays silent: its on-time samples count
         on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
     assert node.plant.braked.tolist() == [False, False, True, False, False, False]

@@ -44,6 +44,7 @@ def test_the_supervisor_asks_again_for_a_file_not_in_after_the_ack_and_gets_it(t
     monkeypatch.setattr(supervisor_node, "TELEMETRY_REASK_S", 0.3)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-telemetry-reask")) as transport:
         sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
+        sup.heartbeat_timeout = 60.0  # this joint3 is a stand-in that sends no heartbeats
         status = transport.publisher("ddarm/status/joint3", reliable=True)
         telemetry = transport.publisher("ddarm/telemetry/joint3", reliable=True)
         rec = Recorder(4, {"q": ()})
