@@ -1,0 +1,259 @@
+"""Benchmark: the shortest period at which realtime CT3 on T1 completes, zenoh on every link.
+
+For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine:
+
+ 1. the floor: a CT tick with no code of ours — eight Python processes on raw loopback UDP
+    sockets (plant → 6 joints → dynamics, which waits for all six → 6 joints → plant), paced at
+    the period for --floor-seconds; sample → all six commands back, p50 / p99 (µs), the share of
+    rounds not back within 0.9 T, and the eight processes' CPU as a share of the two cores;
+ 2. `--runs` (default 10) runs of `ddarm run --clock realtime --period T --trajectory T1
+    --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
+    the warm start), all links on zenoh as between hosts: how many complete (outcome
+    "completed"), and over the runs: sample → applied p50 / p99 (µs, the plant's clock), deadline
+    misses per tick (joint fallbacks + commands late at the plant), the warm start's length, and
+    the tick-path processes' CPU (plant, dynamics, six joints, active phase) as a share of the two
+    cores. The ratio ours / floor of p50 sits beside it.
+
+A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
+(--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
+run directories are kept under --out. Figures are of this machine on this day only (the date
+is printed): compare them with the floor of the same run, not with another day's.
+
+Usage: .venv/bin/python bench/shortest_period.py [--periods 10ms,7ms,5ms,4ms,3ms,2ms]
+           [--runs 10] [--floor-seconds 5] [--out runs/bench-period] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import select
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
+import numpy as np  # noqa: E402
+
+from bus.config import RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from deploy.cli import parse_duration  # noqa: E402
+from deploy.launch import LaunchFailed, run_distributed  # noqa: E402
+
+FRAME = struct.Struct("<Qq")  # tick, tag
+STOP = 2**63
+
+
+# -- the floor: raw UDP, no code of ours --------------------------------------------------------
+
+
+def _socket(port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    return s
+
+
+def _floor_joint(base: int, j: int) -> None:
+    s = _socket(base + j)
+    while True:
+        k, tag = FRAME.unpack(s.recv(64))
+        if k == STOP:
+            os._exit(0)
+        # tag 0: the sample → a state to the dynamics; tag 1: its τ → a command to the plant
+        s.sendto(FRAME.pack(k, j), ("127.0.0.1", base + (7 if tag == 0 else 0)))
+
+
+def _floor_dynamics(base: int) -> None:
+    s = _socket(base + 7)
+    got: dict[int, int] = {}
+    while True:
+        k, _ = FRAME.unpack(s.recv(64))
+        if k == STOP:
+            os._exit(0)
+        got[k] = got.get(k, 0) + 1
+        if got[k] == 6:
+            del got[k]
+            for j in range(1, 7):
+                s.sendto(FRAME.pack(k, 1), ("127.0.0.1", base + j))
+
+
+def _cpu_of(pids: list[int]) -> float:
+    """CPU so far (user + system, s) of processes `pids`, from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def floor(period: float, seconds: float) -> dict[str, float]:
+    """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share."""
+    base = 30000 + os.getpid() % 20000
+    kids = []
+    for role in [("joint", j) for j in range(1, 7)] + [("dynamics", 0)]:
+        pid = os.fork()
+        if pid == 0:
+            try:
+                _floor_joint(base, role[1]) if role[0] == "joint" else _floor_dynamics(base)
+            finally:
+                os._exit(1)
+        kids.append(pid)
+    s = _socket(base)
+    s.setblocking(False)
+    try:
+        time.sleep(0.3)
+        n = int(seconds / period)
+        period_ns = round(period * 1e9)
+        latencies, late = [], 0
+        cpu0, wall0 = _cpu_of(kids) + time.process_time(), time.perf_counter()
+        due = time.perf_counter_ns()
+        for k in range(n):
+            due += period_ns
+            wait = due - time.perf_counter_ns()
+            if wait > 0:
+                time.sleep(wait / 1e9)
+            t0 = time.perf_counter_ns()
+            for j in range(1, 7):
+                s.sendto(FRAME.pack(k, 0), ("127.0.0.1", base + j))
+            got, deadline = 0, t0 + round(0.9 * period_ns)
+            while got < 6:
+                left = (deadline - time.perf_counter_ns()) / 1e9
+                if left <= 0 or not select.select([s], [], [], left)[0]:
+                    break
+                while True:
+                    try:
+                        kk, _ = FRAME.unpack(s.recv(64))
+                    except BlockingIOError:
+                        break
+                    got += kk == k
+            if got < 6:
+                late += 1
+            else:
+                latencies.append((time.perf_counter_ns() - t0) / 1e3)
+        wall = time.perf_counter() - wall0
+        cpu = _cpu_of(kids) + time.process_time() - cpu0
+    finally:
+        for p in range(1, 8):
+            s.sendto(FRAME.pack(STOP, 0), ("127.0.0.1", base + p))
+        s.close()
+        for pid in kids:
+            os.waitpid(pid, 0)
+    lat = np.asarray(latencies) if latencies else np.full(1, np.nan)
+    return {
+        "p50_us": round(float(np.percentile(lat, 50)), 1),
+        "p99_us": round(float(np.percentile(lat, 99)), 1),
+        "late_share": round(late / max(n, 1), 4),
+        "cpu_share": round(cpu / wall / 2, 3),
+    }
+
+
+# -- ours ---------------------------------------------------------------------------------------
+
+
+def ours(period: float, runs: int, out: Path) -> dict:
+    """`runs` realtime CT3 runs on T1 at `period`, default options (module docstring, 2)."""
+    sim = SimConfig(period=period)
+    runtime = RuntimeConfig(clock="realtime")
+    completed, outcomes = 0, []
+    to_applied, misses, ticks, warm_s, cpu, wall = [], 0, 0, [], 0.0, 0.0
+    for i in range(runs):
+        try:
+            _, summary = run_distributed(
+                "T1", [Scheme.parse("CT3")], sim, runtime, out_base=out, quiet=True, figures=False, prefork=True
+            )
+        except LaunchFailed as e:
+            outcomes.append(f"failed: {e}")
+            print(f"    run {i + 1}/{runs}: failed: {e}", file=sys.stderr, flush=True)
+            continue
+        outcome = summary["outcome"]
+        completed += outcome == "completed"
+        reason = summary.get("safe_stop", {}).get("reason", "")
+        outcomes.append(outcome if not reason else f"{outcome}: {reason}")
+        hop = summary["latency_us"].get("sample_to_applied", {})
+        if hop.get("n"):
+            to_applied.append((hop["p50"], hop["p99"], hop["n"]))
+        misses += int(summary["deadline_misses"])
+        ticks += int(summary["ticks"])
+        if summary.get("warm_start"):
+            warm_s.append(float(summary["warm_start"]["seconds"]))
+        cpu += sum(summary.get("cpu_s", {}).values())
+        wall += float(summary.get("active_wall_s") or 0.0)
+        print(
+            f"    run {i + 1}/{runs}: {outcomes[-1]}, {summary['ticks']} ticks, "
+            f"{summary['deadline_misses']} misses, warm start {summary.get('warm_start', {}).get('seconds')} s",
+            file=sys.stderr,
+            flush=True,
+        )
+    weights = np.array([n for _, _, n in to_applied], dtype=float)
+    p50 = float(np.average([p for p, _, _ in to_applied], weights=weights)) if to_applied else float("nan")
+    p99 = float(np.average([p for _, p, _ in to_applied], weights=weights)) if to_applied else float("nan")
+    return {
+        "completed": completed,
+        "runs": runs,
+        "outcomes": outcomes,
+        "sample_to_applied_p50_us": round(p50, 1),  # mean over runs of each run's p50, by samples
+        "sample_to_applied_p99_us": round(p99, 1),
+        "misses_per_tick": round(misses / ticks, 4) if ticks else float("nan"),
+        "warm_start_s": round(float(np.mean(warm_s)), 3) if warm_s else float("nan"),
+        "cpu_share": round(cpu / wall / 2, 3) if wall else float("nan"),
+    }
+
+
+def format_table(results: list[dict]) -> str:
+    lines = [
+        "| T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) | p50 ours / floor "
+        "| misses per tick | floor late share | warm start (s) | CPU of 2 cores: ours / floor |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in results:
+        o, f = r["ours"], r["floor"]
+        ratio = o["sample_to_applied_p50_us"] / f["p50_us"] if f["p50_us"] else float("nan")
+        lines.append(
+            f"| {r['period_ms']:g} | {o['completed']}/{o['runs']} | {o['sample_to_applied_p50_us']:.0f} / "
+            f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} | {ratio:.1f}× "
+            f"| {o['misses_per_tick']:.3f} | {f['late_share']:.3f} | {o['warm_start_s']:.2f} "
+            f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--periods", default="10ms,7ms,5ms,4ms,3ms,2ms", help="comma-separated (default %(default)s)")
+    p.add_argument("--runs", type=int, default=10, help="realtime runs per period (default 10)")
+    p.add_argument("--floor-seconds", type=float, default=5.0, help="the floor's length per period, s")
+    p.add_argument("--out", default="runs/bench-period", help="run directories (default %(default)s)")
+    p.add_argument("--json", help="also write the results to this file")
+    args = p.parse_args(argv)
+    periods = [parse_duration(x) for x in args.periods.split(",")]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"shortest period, realtime CT3 on T1, zenoh on every link; {when}; {os.cpu_count()} cores", flush=True)
+    results = []
+    for period in periods:
+        print(f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True)
+        fl = floor(period, args.floor_seconds)
+        print(f"  T = {period * 1e3:g} ms: {args.runs} runs …", file=sys.stderr, flush=True)
+        results.append({"period_ms": period * 1e3, "floor": fl, "ours": ours(period, args.runs, out)})
+    print(format_table(results))
+    sustained = [r["period_ms"] for r in results if r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]]
+    print(
+        f"\nshortest period sustained (≥ 9 of 10 complete): {min(sustained):g} ms"
+        if sustained
+        else "\nno period tried is sustained (≥ 9 of 10 complete)"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"date": when, "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
