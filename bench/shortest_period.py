@@ -38,9 +38,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
 import numpy as np  # noqa: E402
 
+import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
 from bus.config import RuntimeConfig, Scheme, SimConfig  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, run_distributed  # noqa: E402
@@ -166,7 +166,14 @@ def ours(period: float, runs: int, out: Path) -> dict:
     for i in range(runs):
         try:
             _, summary = run_distributed(
-                "T1", [Scheme.parse("CT3")], sim, runtime, out_base=out, quiet=True, figures=False, prefork=True
+                "T1",
+                [Scheme.parse("CT3")],
+                sim,
+                runtime,
+                out_base=out,
+                quiet=True,
+                figures=False,
+                prefork=True,
             )
         except LaunchFailed as e:
             outcomes.append(f"failed: {e}")
@@ -185,9 +192,11 @@ def ours(period: float, runs: int, out: Path) -> dict:
             warm_s.append(float(summary["warm_start"]["seconds"]))
         cpu += sum(summary.get("cpu_s", {}).values())
         wall += float(summary.get("active_wall_s") or 0.0)
+        warm = summary.get("warm_start", {})
         print(
             f"    run {i + 1}/{runs}: {outcomes[-1]}, {summary['ticks']} ticks, "
-            f"{summary['deadline_misses']} misses, warm start {summary.get('warm_start', {}).get('seconds')} s",
+            f"{summary['deadline_misses']} misses, warm start {warm.get('seconds')} s "
+            f"({warm.get('ended_by')})",
             file=sys.stderr,
             flush=True,
         )
@@ -226,7 +235,9 @@ def format_table(results: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--periods", default="10ms,7ms,5ms,4ms,3ms,2ms", help="comma-separated (default %(default)s)")
+    p.add_argument(
+        "--periods", default="10ms,7ms,5ms,4ms,3ms,2ms", help="comma-separated (default %(default)s)"
+    )
     p.add_argument("--runs", type=int, default=10, help="realtime runs per period (default 10)")
     p.add_argument("--floor-seconds", type=float, default=5.0, help="the floor's length per period, s")
     p.add_argument("--out", default="runs/bench-period", help="run directories (default %(default)s)")
@@ -235,11 +246,16 @@ def main(argv: list[str] | None = None) -> int:
     periods = [parse_duration(x) for x in args.periods.split(",")]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    print(f"shortest period, realtime CT3 on T1, zenoh on every link; {when}; {os.cpu_count()} cores", flush=True)
+    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    print(
+        f"shortest period, realtime CT3 on T1, zenoh on every link; {when}; {os.cpu_count()} cores",
+        flush=True,
+    )
     results = []
     for period in periods:
-        print(f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True)
+        print(
+            f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
+        )
         fl = floor(period, args.floor_seconds)
         print(f"  T = {period * 1e3:g} ms: {args.runs} runs …", file=sys.stderr, flush=True)
         results.append({"period_ms": period * 1e3, "floor": fl, "ours": ours(period, args.runs, out)})

@@ -25,6 +25,7 @@ in-process reference bit for bit.
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
 | CONTROL | control | supervisor → all | UTF-8 JSON object: {"command": ..., ...} |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: node, state, seq, ... |
+| STATUS | start | plant → joints, dynamics | JSON: node, warm_start {start_tick, ...}; once (realtime) |
 | LOST | the lost message's key | fault layer → its receiver (lockstep) | lost type u8 (bus.faults) |
 | TELEMETRY | telemetry/{node} | plant, dynamics, joints → supervisor | u32 n, n bytes JSON meta, a file |
 
@@ -399,6 +400,12 @@ class KeySpace:
     def estop(self) -> str:
         """Operator e-stop (`ddarm estop`, Ctrl-C): any message here → the supervisor's safe stop."""
         return f"{self.prefix}/estop"
+
+    @property
+    def start(self) -> str:
+        """The realtime warm start's end: the plant names the trajectory's start tick here, once
+        (plant_sim.node); the joints and the dynamics server take their row 0 from it."""
+        return f"{self.prefix}/start"
 
     def status(self, node: str) -> str:
         return f"{self.prefix}/status/{node}"

@@ -37,6 +37,7 @@ PUBLISHERS: dict[str, tuple[str, ...]] = {
     "control": ("supervisor",),
     "fieldbus/segment/*": ("supervisor",),
     "status/*": ROLE_IDENTITIES,
+    "start": ("plant",),
     "telemetry/*": ("plant", "dynamics", "joint"),
 }
 

@@ -69,7 +69,7 @@ class DynamicsNode(RoleNode):
         self.model = InverseDynamics(sim.mismatch, sim.mismatch_seed)
         self.torque_pub = transport.publisher(self.keys.torque)
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
-        self.listen(self.keys.status("plant"))  # the warm start's start tick (realtime)
+        self.listen(self.keys.start)  # the warm start's start tick (realtime)
         self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
         self.slots: dict[int, _Slot] = {}
         self.rec: Recorder | None = None

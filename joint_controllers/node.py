@@ -13,7 +13,7 @@ is not there by then the joint applies its declared fallback, the IJC torque J u
 command FLAG_FALLBACK and counts a deadline miss; a τ(k) arriving later is counted late and
 dropped. Every torque is clamped to the joint's limit before it leaves.
 
-The warm start (realtime, plant_sim.node): until the plant names the start tick s in its STATUS,
+The warm start (realtime, plant_sim.node): until the plant names the start tick s (on `start`),
 and for wire ticks below s, a sample is a warm-start tick: the arm is held at q(0) and the joint
 runs the same loop on a position hold there (JointController.hold: the filter steps, q_d = q(0),
 v_d = a_d = 0), sends its state and command with the sample's wire tick, falls back at the
@@ -100,7 +100,7 @@ class JointNode(RoleNode):
         self.listen(self.keys.sample)
         self.listen(self.keys.torque)
         self.listen(self.keys.segment(joint))
-        self.listen(self.keys.status("plant"))  # the warm start's start tick (realtime)
+        self.listen(self.keys.start)  # the warm start's start tick (realtime)
         self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
         self.last_warm_k: int | None = None  # newest warm-start sample handled (wire tick)
         # a warm-start tick waiting for τ: (wire k, sample_time, sim_time, deadline_ns, τ_ijc)

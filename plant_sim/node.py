@@ -30,8 +30,9 @@ Warm start (realtime only). Activated, the plant first runs the loop at its peri
 held at q(0) (no physics: as if braked): it publishes held samples, ticks 0, 1, 2, … on the wire,
 and watches the six commands of each. Once WARM_ON_TIME ticks in a row had all six applied within
 apply_deadline (or after WARM_MAX_S), it names the start tick s (WARM_LEAD_S ahead) in STATUS
-"warm_start" {"start_tick", "seconds", "ended_by": "on_time" | "limit", "on_time_in_a_row"}; the
-joints and the dynamics server take s from there (bus.node.RoleNode.start_tick). Wire tick s is
+"warm_start" {"start_tick", "seconds", "ended_by": "on_time" | "limit", "on_time_in_a_row"} and,
+once, on the key `start`, where the joints and the dynamics server take s from
+(bus.node.warm_start_tick; the heartbeats are not theirs to read). Wire tick s is
 the trajectory's tick 0: the wire tick runs on through the warm start (CAN's 16-bit tick unwrap
 and replay checks rely on that) and each node files wire tick K under row K − s of its records.
 Warm-up ticks are neither recorded, nor scored, nor counted as misses (their commands only in
@@ -121,6 +122,7 @@ from bus.messages import (
     Lost,
     Message,
     MessageType,
+    encode_json,
     encode_sample,
     hop_latency_ns,
 )
@@ -225,6 +227,7 @@ class PlantNode(RoleNode):
         self.sag_ticks = max(1, round(SAG_WINDOW / sim.period))
         self.slow_ticks = max(1, round(SLOW_WINDOW / sim.period))
         self.sample_pub = transport.publisher(self.keys.sample)
+        self.start_pub = transport.publisher(self.keys.start, reliable=True)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.k = 0
         self.n_ticks = 0
@@ -782,7 +785,9 @@ class PlantNode(RoleNode):
                         "ended_by": "on_time" if warm else "limit",
                         "on_time_in_a_row": self.warm_in_a_row,
                     }
-                    self.publish_status(**self.status_extra())
+                    body = {"node": self.name, "warm_start": self.warm_status}
+                    self.start_pub.put(encode_json(MessageType.STATUS, body, now))
+                    self.publish_status(**self.status_extra())  # and the supervisor's record
             if self.warm_start_tick is not None and self.warm_k >= self.warm_start_tick:
                 self.warming = False
                 self.base = self.warm_k

@@ -48,9 +48,9 @@ def started(joint):
 
 
 def start_at(node, tick):
-    """The plant's STATUS naming the warm start's start tick."""
+    """The plant's message naming the warm start's start tick (on `start`)."""
     body = {"node": "plant", "state": "active", "warm_start": {"start_tick": tick}}
-    node.handle(KEYS.status("plant"), m.encode_json(m.MessageType.STATUS, body, 0), 0)
+    node.handle(KEYS.start, m.encode_json(m.MessageType.STATUS, body, 0), 0)
 
 
 def sample(node, clock, k):

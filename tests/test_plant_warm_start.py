@@ -13,7 +13,7 @@ import pytest
 from bus.config import RuntimeConfig, SimConfig
 from bus.inproc import InProcTransport
 from bus.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
-from bus.node import State
+from bus.node import State, warm_start_tick
 from bus.transport import TransportConfig
 from plant_sim import node as plant_node
 from plant_sim.node import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, PlantNode
@@ -31,6 +31,8 @@ def plant(monkeypatch):
     with InProcTransport(TransportConfig(backend="inproc", hub="test-plant-warm-start")) as transport:
         samples: list[Sample] = []
         statuses: list[dict] = []
+        starts: list = []
+        transport.subscribe(KEYS.start, lambda key, payload: starts.append((key, payload)))
         transport.subscribe(KEYS.sample, lambda key, payload: samples.append(decode(payload)))
         transport.subscribe(KEYS.status("plant"), lambda key, payload: statuses.append(decode(payload).body))
         node = PlantNode(transport, SIM, RuntimeConfig(clock="realtime"))
@@ -38,6 +40,7 @@ def plant(monkeypatch):
         node.on_activate({})
         node.state = State.ACTIVE
         clock.ns = node.t0_ns
+        node.starts = starts
         yield node, clock, samples, statuses
 
 
@@ -71,6 +74,7 @@ def test_the_warm_start_ends_on_warm_on_time_ticks_in_a_row_and_names_the_start_
     start = 31 + WARM_ON_TIME + LEAD
     assert warm["start_tick"] == start and warm["seconds"] == pytest.approx(start * SIM.period)
     assert any(s.get("warm_start", {}).get("start_tick") == start for s in statuses)  # said at once
+    assert [warm_start_tick(key, decode(payload), KEYS) for key, payload in node.starts] == [start]  # once
     while node.warming:  # the lead: held ticks still (its last call publishes row 0, wire s)
         tick(node, clock, samples, tau=5.0)
     # every held sample read q(0) (no physics ran, although the commands asked 5 N·m)
