@@ -1,4 +1,5 @@
-"""Benchmark: the shortest period at which realtime CT3 on T1 completes, zenoh on every link.
+"""Benchmark: the shortest period at which realtime CT3 on T1 completes, zenoh (or --link mq) on
+every link.
 
 For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine:
 
@@ -20,7 +21,7 @@ run directories are kept under --out. Figures are of this machine on this day on
 is printed): compare them with the floor of the same run, not with another day's.
 
 Usage: .venv/bin/python bench/shortest_period.py [--periods 10ms,7ms,5ms,4ms,3ms,2ms]
-           [--runs 10] [--floor-seconds 5] [--out runs/bench-period] [--json FILE]
+           [--runs 10] [--floor-seconds 5] [--out runs/bench-period] [--json FILE] [--link mq]
 """
 
 from __future__ import annotations
@@ -157,10 +158,11 @@ def floor(period: float, seconds: float) -> dict[str, float]:
 # -- ours ---------------------------------------------------------------------------------------
 
 
-def ours(period: float, runs: int, out: Path) -> dict:
-    """`runs` realtime CT3 runs on T1 at `period`, default options (module docstring, 2)."""
+def ours(period: float, runs: int, out: Path, link: str = "zenoh") -> dict:
+    """`runs` realtime CT3 runs on T1 at `period`, default options but both links on `link`
+    (module docstring, 2)."""
     sim = SimConfig(period=period)
-    runtime = RuntimeConfig(clock="realtime")
+    runtime = RuntimeConfig(clock="realtime", links={"fieldbus": link, "wiring": link})
     completed, outcomes = 0, []
     to_applied, misses, ticks, warm_s, cpu, wall = [], 0, 0, [], 0.0, 0.0
     for i in range(runs):
@@ -242,13 +244,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--floor-seconds", type=float, default=5.0, help="the floor's length per period, s")
     p.add_argument("--out", default="runs/bench-period", help="run directories (default %(default)s)")
     p.add_argument("--json", help="also write the results to this file")
+    p.add_argument("--link", default="zenoh", help="what both links ride: zenoh (default) or mq (same host)")
     args = p.parse_args(argv)
     periods = [parse_duration(x) for x in args.periods.split(",")]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
-        f"shortest period, realtime CT3 on T1, zenoh on every link; {when}; {os.cpu_count()} cores",
+        f"shortest period, realtime CT3 on T1, {args.link} on every link; {when}; {os.cpu_count()} cores",
         flush=True,
     )
     results = []
@@ -258,7 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         fl = floor(period, args.floor_seconds)
         print(f"  T = {period * 1e3:g} ms: {args.runs} runs …", file=sys.stderr, flush=True)
-        results.append({"period_ms": period * 1e3, "floor": fl, "ours": ours(period, args.runs, out)})
+        results.append(
+            {"period_ms": period * 1e3, "floor": fl, "ours": ours(period, args.runs, out, args.link)}
+        )
     print(format_table(results))
     sustained = [r["period_ms"] for r in results if r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]]
     print(

@@ -341,8 +341,9 @@ class Quantizer:
         """The quantizer of a run's links (RuntimeConfig.links); None when none rides CAN."""
 
         def codec(name: str) -> FrameCodec | None:
-            spec = links.get(name, "zenoh")
-            return None if spec == "zenoh" else FrameCodec(spec.startswith("canfd:"), period)
+            spec = links.get(name, "auto")
+            can = spec.startswith(("can:", "canfd:"))
+            return FrameCodec(spec.startswith("canfd:"), period) if can else None
 
         fieldbus, wiring = codec("fieldbus"), codec("wiring")
         return None if fieldbus is None and wiring is None else cls(fieldbus, wiring)

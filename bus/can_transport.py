@@ -118,8 +118,13 @@ class CanLink:
 
 
 def check_link_spec(spec: str) -> None:
-    """ValueError unless `spec` is "zenoh" or a CAN link."""
-    if spec != "zenoh":
+    """ValueError unless `spec` is "auto", "zenoh", "mq" (the launcher names its queues),
+    mq:NAMESPACE or a CAN link."""
+    if spec.startswith("mq:"):
+        from bus.mq_transport import parse_link
+
+        parse_link(spec)
+    elif spec not in ("zenoh", "mq", "auto"):
         CanLink.parse(spec)
 
 
@@ -327,6 +332,11 @@ class LinkRouter(Transport):
     def can_stats(self) -> dict[str, Any]:
         return {name: t.stats() for name, t in self.links.items() if isinstance(t, CanTransport)}
 
+    def mq_stats(self) -> dict[str, Any]:
+        from bus.mq_transport import MqTransport
+
+        return {name: t.stats() for name, t in self.links.items() if isinstance(t, MqTransport)}
+
     def _close(self) -> None:
         for t in self.links.values():
             t.close()
@@ -344,19 +354,25 @@ class _Subscriptions(Subscription):
 
 
 def open_bus(
-    config: TransportConfig, links: dict[str, str] | None = None, period: float = 0.002
+    config: TransportConfig, links: dict[str, str] | None = None, period: float = 0.002, node: str = ""
 ) -> Transport:
     """The transport a role uses: `config`'s own backend, with every link in `links` that is not
-    "zenoh" bound to its CAN link instead. Closing it closes them all."""
+    "zenoh" bound to its CAN link or its same-host message queues (mq:NAMESPACE; `node` names
+    the inbox this process reads) instead. Closing it closes them all."""
+    from bus.mq_transport import MqTransport
     from bus.transport import open_transport
 
     control = open_transport(config)
-    can_links = {name: spec for name, spec in (links or {}).items() if spec != "zenoh"}
-    if not can_links:
+    # "auto" the launcher resolves; a role started by hand with it rides zenoh
+    own_links = {name: spec for name, spec in (links or {}).items() if spec not in ("zenoh", "auto")}
+    if not own_links:
         return control
     opened: dict[str, Transport] = {}
     try:
-        for name, spec in can_links.items():
+        for name, spec in own_links.items():
+            if spec.startswith("mq"):
+                opened[name] = MqTransport(dataclasses.replace(config, mq_link=spec, mq_node=node), name)
+                continue
             opened[name] = CanTransport(
                 dataclasses.replace(config, backend="can", can_link=spec, can_period=period)
             )

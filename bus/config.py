@@ -256,7 +256,10 @@ class RuntimeConfig:
     sim_latency: simulated latency added on a hop in lockstep, s, by hop name (sample, state,
       torque, command). Used to show that a tick of extra delay changes the result.
     links: what each link rides, by name: "fieldbus" (supervisor, dynamics server, joints) and
-      "wiring" (joints ↔ plant), each "zenoh" or a CAN link such as "can:socketcan:vcan0",
+      "wiring" (joints ↔ plant), each "auto" (the default: the launcher picks "mq" in realtime
+      when every node is on one host, else "zenoh"), "zenoh", "mq" (same-host POSIX message
+      queues, bus.mq_transport; the launcher names them "mq:NAMESPACE"), or a CAN link such as
+      "can:socketcan:vcan0",
       "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.can_transport). CAN frames
       carry no time, so a CAN link refuses sim_latency; classic CAN wiring carries no
       tachometer and CAN carries 16 bit/rev encoders only (check_links).
@@ -292,7 +295,7 @@ class RuntimeConfig:
     lockstep_timeout: float = 10.0
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
-    links: dict[str, str] = field(default_factory=lambda: {"fieldbus": "zenoh", "wiring": "zenoh"})
+    links: dict[str, str] = field(default_factory=lambda: {"fieldbus": "auto", "wiring": "auto"})
     faults: dict[str, dict[str, Any]] = field(default_factory=dict)
     fault_seed: int = 0
     dynamics_slow: float = 0.0
@@ -318,16 +321,18 @@ class RuntimeConfig:
         unknown_links = set(self.links) - {"fieldbus", "wiring"}
         if unknown_links:
             raise ConfigError(f"links: unknown links {sorted(unknown_links)}; links are fieldbus, wiring")
-        object.__setattr__(self, "links", {"fieldbus": "zenoh", "wiring": "zenoh", **self.links})
+        object.__setattr__(self, "links", {"fieldbus": "auto", "wiring": "auto", **self.links})
         for name, spec in self.links.items():
-            if spec == "zenoh":
+            if spec in ("zenoh", "auto", "mq"):
                 continue
-            from bus.can_transport import CanLink
+            from bus.can_transport import check_link_spec
 
             try:
-                CanLink.parse(spec)
+                check_link_spec(spec)
             except ValueError as e:
-                raise ConfigError(f"links.{name}: {e} (or zenoh)") from None
+                raise ConfigError(f"links.{name}: {e} (or auto, zenoh, mq)") from None
+            if spec.startswith("mq:"):
+                continue
             if any(self.sim_latency.values()):
                 raise ConfigError(
                     f"links.{name} rides CAN, whose frames carry no time: sim_latency needs zenoh links"
@@ -390,10 +395,10 @@ class RuntimeConfig:
 
     def check_links(self, sim: SimConfig) -> None:
         """ConfigError if the sim config needs what a CAN link cannot carry."""
-        wiring = self.links.get("wiring", "zenoh")
-        if self.links.get("fieldbus", "zenoh") == "zenoh" and wiring == "zenoh":
+        wiring = self.links.get("wiring", "auto")
+        if not wiring.startswith(("can:", "canfd:")):  # zenoh and mq carry float64 as they are
             return
-        if wiring != "zenoh" and sim.encoder_bits != 16:
+        if sim.encoder_bits != 16:
             raise ConfigError(
                 f"CAN wiring carries 16 bit/rev encoder counts; encoder_bits is {sim.encoder_bits}"
             )

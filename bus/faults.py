@@ -401,6 +401,10 @@ class FaultyTransport(Transport):
         stats = getattr(self.inner, "can_stats", None)
         return stats() if stats is not None else {}
 
+    def mq_stats(self) -> dict[str, Any]:
+        stats = getattr(self.inner, "mq_stats", None)
+        return stats() if stats is not None else {}
+
     def fault_stats(self) -> dict[str, dict[str, int]]:
         return {link: inj.counters.as_dict() for link, inj in self.injectors.items()}
 

@@ -252,6 +252,10 @@ class Node:
         if can_stats is not None:  # a LinkRouter with CAN links: their frame counters
             for link, stats in can_stats().items():
                 meta.update({f"can_{link}_{k}": v for k, v in stats.items() if isinstance(v, int)})
+        mq_stats = getattr(self.transport, "mq_stats", None)
+        if mq_stats is not None:  # a LinkRouter with same-host links: sends dropped on a full inbox
+            for link, stats in mq_stats().items():
+                meta[f"mq_{link}_drops"] = int(sum(stats["drops"].values()))
         return meta
 
     def resend_telemetry(self, body: dict[str, Any]) -> None:

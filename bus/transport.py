@@ -107,6 +107,8 @@ class TransportConfig:
     access_control: apply bus.security's policy to what this peer receives (needs TLS).
     can_link, can_period: can backend only: the link spec (bus.can_transport.CanLink) and the
       tick period T, s (frames carry the tick; sample time is k·T).
+    mq_link, mq_node: a same-host link over POSIX message queues (bus.mq_transport): its spec
+      "mq:NAMESPACE" and the node this transport belongs to (whose inbox it reads).
     config_file: a zenoh JSON5 configuration to start from; the fields above are written over it
         (connect and listen only when non-empty).
     """
@@ -127,6 +129,8 @@ class TransportConfig:
     access_control: bool = False
     can_link: str = ""
     can_period: float = 0.002
+    mq_link: str = ""
+    mq_node: str = ""
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

@@ -495,8 +495,15 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         help="|q_d − q| beyond this (rad) → safe stop (default 0.5)",
     )
-    links.add_argument("--fieldbus", metavar="LINK", help="e.g. can:socketcan:vcan0 (default zenoh)")
-    links.add_argument("--wiring", metavar="LINK", help="e.g. can:udp_multicast:239.74.163.2:43114")
+    links.add_argument(
+        "--fieldbus",
+        metavar="LINK",
+        help="auto (default: mq in realtime when every node is on this host, else zenoh), zenoh, "
+        "mq (same-host POSIX message queues), or a CAN link, e.g. can:socketcan:vcan0",
+    )
+    links.add_argument(
+        "--wiring", metavar="LINK", help="as --fieldbus; e.g. can:udp_multicast:239.74.163.2:43114"
+    )
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")

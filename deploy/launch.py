@@ -129,6 +129,35 @@ def role_argv(name: str, config_path: str | Path, run_dir: str | Path, bus: list
     return base + ["--config", str(config_path), *where, *bus]
 
 
+def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -> RuntimeConfig:
+    """Resolve the links: "auto" is "mq" in realtime when every node is on one host, else
+    "zenoh"; "mq" gets this run's own queues (mq:NAMESPACE, from the launcher's pid and the run
+    directory: two runs never cross), and the queues a killed run left are removed first
+    (bus.mq_transport.clean_stale). LaunchFailed for mq when the nodes are not all on one host."""
+    import os
+
+    hosts = {topology.placement[n] for n in NODE_NAMES}
+    auto = "mq" if runtime.clock == "realtime" and len(hosts) == 1 else "zenoh"
+    runtime = dataclasses.replace(
+        runtime, links={name: (auto if spec == "auto" else spec) for name, spec in runtime.links.items()}
+    )
+    mq = [name for name, spec in runtime.links.items() if spec == "mq" or spec.startswith("mq:")]
+    if not mq:
+        return runtime
+    if len(hosts) > 1:
+        raise LaunchFailed(
+            f"links {', '.join(mq)} are mq (same-host queues), but the run spans hosts {sorted(hosts)}"
+        )
+    from bus.mq_transport import clean_stale
+
+    removed = clean_stale()
+    if removed:
+        print(f"ddarm: removed {len(removed)} message queues of runs no longer alive", file=sys.stderr)
+    namespace = f"{os.getpid()}-{run_dir.name}"[:64].replace(".", "_")
+    links = {name: (f"mq:{namespace}" if spec == "mq" else spec) for name, spec in runtime.links.items()}
+    return dataclasses.replace(runtime, links=links)
+
+
 def run_distributed(
     trajectory: str,
     schemes: list[Scheme],
@@ -164,6 +193,7 @@ def run_distributed(
     names = "-".join(s.name for s in schemes) if len(schemes) < 9 else "all"
     run_dir = new_run_dir(out_base, f"run-{runtime.clock}-{Path(trajectory).stem}-{names}").resolve()
     (run_dir / "logs").mkdir()
+    runtime = same_host_links(runtime, topology, run_dir)
     config_path = run_dir / "config.json"
     config_path.write_text(
         json.dumps(
@@ -377,7 +407,7 @@ class CanMonitor:
     CanutilsLogWriter: "(time) link ID#DATA", the format cantools' decoder reads)."""
 
     def __init__(self, links: dict[str, str], folder: Path):
-        self.links = {name: spec for name, spec in links.items() if spec != "zenoh"}
+        self.links = {name: spec for name, spec in links.items() if spec.startswith(("can:", "canfd:"))}
         self.folder = folder
         self.logs: dict[str, tuple[Path, bool]] = {}
         self._open: list[tuple[Any, Any, Any]] = []

@@ -102,7 +102,7 @@ def main(
     runtime.check_links(sim)
     from bus.faults import with_faults
 
-    bus = open_bus(transport_config, runtime.links, sim.period)
+    bus = open_bus(transport_config, runtime.links, sim.period, node=node_name)
     faulty = with_faults(bus, runtime.faults, runtime.fault_seed, node_name, runtime.clock, sim.period)
     with faulty as transport:
         if role == "supervisor":

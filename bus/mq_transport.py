@@ -1,0 +1,293 @@
+"""A same-host link over POSIX message queues (posix-ipc): one inbox per receiving node.
+
+Link spec ``mq:NAMESPACE`` (``ddarm run --fieldbus mq --wiring mq``: the launcher adds a
+namespace of its own run, so two runs on one host never cross). The queues of a link are
+``/ddarm.NAMESPACE.LINK.NODE``, one per node that receives anything on it. Who receives what is
+the key table's (`RECEIVERS`, from bus.messages' table): a publisher sends each message to the
+inbox of every node that reads its key, a node's subscriptions (wildcards too) filter what comes
+into its own inbox.
+
+One queue message = the key (UTF-8), a NUL, the payload. A receive thread per transport blocks in
+mq_timedreceive and runs the matching subscriptions' callbacks itself (no hand-off: the
+transport's callback thread, as zenoh's and CAN's). Sends never block on tick data: a full inbox
+is a counted drop (`drops`, by receiver; a blocking send into a full queue deadlocked the CT chain
+at 1 ms: the dynamics and the joints each waiting on the other's inbox); reliable publishers
+(lockstep, the trajectory's segments) wait up to RELIABLE_WAIT_S for room, then count a drop. A
+queue holds INBOX_DEPTH messages where the host allows it (`fs.mqueue.msg_max`, 10 by default,
+bounds it; root may raise it), else msg_max.
+
+Queues outlive their processes until unlinked, also after a ``kill -9``. Each node unlinks its
+inbox when it closes; and every transport records its namespace and its process in
+REGISTRY_DIR, so `clean_stale()` (the launcher calls it before every run) unlinks the queues of
+namespaces whose processes are all gone.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import threading
+from pathlib import Path
+from typing import Any
+
+from bus.transport import (
+    BusError,
+    Callback,
+    Publisher,
+    Subscription,
+    Transport,
+    TransportConfig,
+    TransportUnavailable,
+)
+
+log = logging.getLogger(__name__)
+
+JOINTS = tuple(f"joint{j}" for j in range(1, 7))
+INBOX_DEPTH = 64
+MESSAGE_SIZE = 1024  # bytes; the largest tick message (a SAMPLE) is ~200 with its key
+RELIABLE_WAIT_S = 1.0
+RECEIVE_TIMEOUT_S = 0.05  # the receive thread's poll of its stop flag
+REGISTRY_DIR = Path(os.environ.get("DDARM_MQ_REGISTRY", "/tmp/ddarm-mq"))
+NAMESPACE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def receivers(key: str) -> tuple[str, ...]:
+    """The nodes that read `key` (bus.messages' key table; prefix and link chunks first)."""
+    chunks = key.split("/")[1:]
+    match chunks:
+        case ["wiring", "sample"] | ["fieldbus", "torque"]:
+            return JOINTS
+        case ["wiring", "command", _]:
+            return ("plant",)
+        case ["fieldbus", "state", _]:
+            return ("dynamics",)
+        case ["fieldbus", "segment", j] if j in "123456" and len(j) == 1:
+            return (f"joint{j}",)
+        case ["fieldbus" | "wiring", *_]:
+            return ()
+    raise ValueError(f"{key!r} is not a key of a link")
+
+
+#: the nodes with an inbox on each link
+INBOXES = {"fieldbus": ("dynamics", *JOINTS), "wiring": ("plant", *JOINTS)}
+
+
+def parse_link(spec: str) -> str:
+    """The namespace of ``mq:NAMESPACE``; ValueError otherwise."""
+    kind, _, namespace = spec.partition(":")
+    if kind != "mq" or not NAMESPACE.fullmatch(namespace):
+        raise ValueError(f"{spec!r}: expected mq:NAMESPACE (letters, digits, _ or -; up to 64)")
+    return namespace
+
+
+def queue_name(namespace: str, link: str, node: str) -> str:
+    return f"/ddarm.{namespace}.{link}.{node}"
+
+
+def msg_max() -> int:
+    """fs.mqueue.msg_max: the deepest queue this host lets a process create (10 by default)."""
+    try:
+        return int(Path("/proc/sys/fs/mqueue/msg_max").read_text())
+    except (OSError, ValueError):
+        return 10
+
+
+def _open(name: str) -> Any:
+    """The queue `name`, created if need be, INBOX_DEPTH deep, or msg_max where the host allows
+    no deeper (raise it: `sysctl fs.mqueue.msg_max=64`)."""
+    import posix_ipc
+
+    error: Exception | None = None
+    for depth in dict.fromkeys((INBOX_DEPTH, min(INBOX_DEPTH, msg_max()))):
+        try:
+            return posix_ipc.MessageQueue(
+                name, posix_ipc.O_CREAT, mode=0o600, max_messages=depth, max_message_size=MESSAGE_SIZE
+            )
+        except ValueError as e:  # deeper than this host allows
+            error = e
+        except (posix_ipc.Error, OSError) as e:
+            error = e
+            break
+    raise TransportUnavailable(f"mq: cannot open queue {name}: {error}") from error
+
+
+class MqPublisher(Publisher):
+    def __init__(self, transport: MqTransport, key: str, reliable: bool) -> None:
+        super().__init__(key)
+        self.transport = transport
+        self.targets = [transport.queue_to(node) for node in receivers(key)]
+        self.names = receivers(key)
+        self.prefix = key.encode() + b"\0"
+        self.timeout = RELIABLE_WAIT_S if reliable else 0.0
+
+    def put(self, payload: bytes) -> None:
+        import posix_ipc
+
+        if self._closed:
+            raise BusError(f"{self!r} is closed")
+        message = self.prefix + payload
+        for node, queue in zip(self.names, self.targets, strict=True):
+            try:
+                queue.send(message, timeout=self.timeout)
+            except posix_ipc.BusyError:
+                self.transport.count_drop(node)
+            except ValueError as e:  # too long for the queue's message size
+                raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
+
+
+class MqSubscription(Subscription):
+    def __init__(self, transport: MqTransport, key_expr: str, callback: Callback) -> None:
+        super().__init__(key_expr)
+        self.chunks = tuple(key_expr.split("/"))
+        self.callback = callback
+        self.transport = transport
+
+    def _close(self) -> None:
+        self.transport._remove(self)
+
+
+class MqTransport(Transport):
+    """One same-host link (config.mq_link = "mq:NAMESPACE", config.mq_node = this node)."""
+
+    def __init__(self, config: TransportConfig, link: str) -> None:
+        super().__init__(config)
+        self.namespace = parse_link(config.mq_link)
+        self.link = link
+        self.node = config.mq_node
+        self.drops: dict[str, int] = {}
+        self._queues: dict[str, Any] = {}
+        self._subs: list[MqSubscription] = []
+        self._subs_lock = threading.Lock()
+        self._stop = threading.Event()
+        _register(self.namespace, link)
+        self._inbox = (
+            _open(queue_name(self.namespace, link, self.node)) if self.node in INBOXES[link] else None
+        )
+        self._rx: threading.Thread | None = None
+        if self._inbox is not None:
+            self._rx = threading.Thread(target=self._receive, name=f"mq-rx {link}", daemon=True)
+            self._rx.start()
+
+    def queue_to(self, node: str) -> Any:
+        queue = self._queues.get(node)
+        if queue is None:
+            queue = self._queues[node] = _open(queue_name(self.namespace, self.link, node))
+        return queue
+
+    def count_drop(self, node: str) -> None:
+        self.drops[node] = self.drops.get(node, 0) + 1
+
+    def _publisher(self, key: str, reliable: bool) -> Publisher:
+        return MqPublisher(self, key, reliable)
+
+    def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
+        sub = MqSubscription(self, key_expr, callback)
+        with self._subs_lock:
+            self._subs.append(sub)
+        return sub
+
+    def _remove(self, sub: MqSubscription) -> None:
+        with self._subs_lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    def _receive(self) -> None:
+        import posix_ipc
+
+        from bus.can_transport import key_matches
+
+        assert self._inbox is not None
+        while not self._stop.is_set():
+            try:
+                message, _ = self._inbox.receive(RECEIVE_TIMEOUT_S)
+            except posix_ipc.BusyError:
+                continue
+            except posix_ipc.ExistentialError:
+                return  # unlinked and closed under us: the transport is closing
+            key_bytes, sep, payload = message.partition(b"\0")
+            if not sep:
+                continue
+            key = key_bytes.decode(errors="replace")
+            chunks = tuple(key.split("/"))
+            with self._subs_lock:
+                subs = [s for s in self._subs if key_matches(s.chunks, chunks)]
+            for sub in subs:
+                try:
+                    sub.callback(key, payload)
+                except Exception:
+                    log.exception("subscription %r callback failed", sub)
+
+    def stats(self) -> dict[str, Any]:
+        return {"link": f"mq:{self.namespace}", "drops": dict(self.drops)}
+
+    def _close(self) -> None:
+        self._stop.set()
+        if self._rx is not None:
+            self._rx.join(timeout=1.0)
+        for queue in self._queues.values():
+            queue.close()
+        if self._inbox is not None:
+            try:
+                self._inbox.unlink()
+            except Exception:
+                log.debug("mq: unlink of %s failed", self._inbox.name, exc_info=True)
+            self._inbox.close()
+        _registry_entry(self.namespace, self.link).unlink(missing_ok=True)
+
+
+# -- stale queues --------------------------------------------------------------------------------
+
+
+def _registry_entry(namespace: str, link: str) -> Path:
+    return REGISTRY_DIR / f"{namespace}.{os.getpid()}.{link}"
+
+
+def _register(namespace: str, link: str) -> None:
+    """Note that this process uses `namespace` (clean_stale keeps a namespace while one lives)."""
+    try:
+        REGISTRY_DIR.mkdir(parents=True, exist_ok=True)
+        _registry_entry(namespace, link).write_text(json.dumps({"pid": os.getpid()}))
+    except OSError as e:
+        log.warning("mq: cannot register namespace %s in %s: %s", namespace, REGISTRY_DIR, e)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale() -> list[str]:
+    """Unlink the queues of every registered namespace none of whose processes is alive; return
+    the queue names removed. The launcher runs it before each run."""
+    import posix_ipc
+
+    if not REGISTRY_DIR.is_dir():
+        return []
+    owners: dict[str, list[tuple[Path, int]]] = {}
+    for entry in REGISTRY_DIR.iterdir():
+        namespace, _, rest = entry.name.partition(".")
+        pid = rest.partition(".")[0]
+        if NAMESPACE.fullmatch(namespace) and pid.isdigit():
+            owners.setdefault(namespace, []).append((entry, int(pid)))
+    removed = []
+    for namespace, entries in owners.items():
+        if any(_alive(pid) for _, pid in entries):
+            continue
+        for link, nodes in INBOXES.items():
+            for node in nodes:
+                name = queue_name(namespace, link, node)
+                try:
+                    posix_ipc.unlink_message_queue(name)
+                    removed.append(name)
+                except posix_ipc.ExistentialError:
+                    pass
+        for entry, _ in entries:
+            entry.unlink(missing_ok=True)
+    return removed

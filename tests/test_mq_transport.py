@@ -1,0 +1,134 @@
+"""The same-host link over POSIX message queues (bus.mq_transport): routing by the key table,
+wildcard subscriptions, a full inbox counted as a drop (never a blocked send), namespaces that
+never cross, and the queues of a dead run removed before the next."""
+
+import os
+import subprocess
+import sys
+import time
+
+import posix_ipc
+import pytest
+
+from bus import mq_transport
+from bus.messages import KeySpace
+from bus.mq_transport import MqTransport, clean_stale, queue_name, receivers
+from bus.transport import TransportConfig
+
+KEYS = KeySpace()
+
+
+@pytest.fixture(autouse=True)
+def registry(tmp_path, monkeypatch):
+    monkeypatch.setattr(mq_transport, "REGISTRY_DIR", tmp_path / "registry")
+
+
+def link(namespace, node, name="fieldbus"):
+    return MqTransport(TransportConfig(mq_link=f"mq:{namespace}", mq_node=node), name)
+
+
+def wait_for(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not predicate():
+        time.sleep(0.005)
+    return predicate()
+
+
+def test_receivers_follow_the_key_table():
+    assert receivers(KEYS.sample) == tuple(f"joint{j}" for j in range(1, 7))
+    assert receivers(KEYS.torque) == receivers(KEYS.sample)
+    assert receivers(KEYS.command(2)) == ("plant",) and receivers(KEYS.joint_state(5)) == ("dynamics",)
+    assert receivers(KEYS.segment(3)) == ("joint4",)
+    with pytest.raises(ValueError):
+        receivers(KEYS.control)
+
+
+def test_a_message_reaches_every_reader_of_its_key_and_wildcards_match(tmp_path):
+    ns = f"t{os.getpid()}a"
+    dyn, j1, j2 = link(ns, "dynamics"), link(ns, "joint1"), link(ns, "joint2")
+    got = {"dynamics": [], "joint1": [], "joint2": []}
+    try:
+        dyn.subscribe(KEYS.joint_state_all, lambda k, p: got["dynamics"].append((k, p)))
+        j1.subscribe(KEYS.torque, lambda k, p: got["joint1"].append((k, p)))
+        j2.subscribe(KEYS.torque, lambda k, p: got["joint2"].append((k, p)))
+        j1.publisher(KEYS.joint_state(0)).put(b"state of joint 1")
+        j2.publisher(KEYS.joint_state(1)).put(b"state of joint 2")
+        dyn.publisher(KEYS.torque).put(b"tau")
+        assert wait_for(lambda: len(got["dynamics"]) == 2 and got["joint1"] and got["joint2"])
+        assert sorted(got["dynamics"]) == [
+            (KEYS.joint_state(0), b"state of joint 1"),
+            (KEYS.joint_state(1), b"state of joint 2"),
+        ]
+        assert got["joint1"] == got["joint2"] == [(KEYS.torque, b"tau")]
+    finally:
+        for t in (dyn, j1, j2):
+            t.close()
+    with pytest.raises(posix_ipc.ExistentialError):  # each node unlinked its inbox
+        posix_ipc.MessageQueue(queue_name(ns, "fieldbus", "dynamics"))
+
+
+def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
+    ns = f"t{os.getpid()}b"
+    sender = link(ns, "joint1")
+    inbox = posix_ipc.MessageQueue(
+        queue_name(ns, "fieldbus", "dynamics"),
+        posix_ipc.O_CREAT,
+        max_messages=4,
+        max_message_size=mq_transport.MESSAGE_SIZE,
+    )
+    try:
+        pub = sender.publisher(KEYS.joint_state(0), reliable=False)
+        started = time.monotonic()
+        for _ in range(10):  # nobody reads the dynamics' inbox (4 deep here)
+            pub.put(b"x")
+        assert time.monotonic() - started < 0.5
+        assert inbox.current_messages == 4 and sender.drops == {"dynamics": 6}
+        assert sender.stats()["drops"] == {"dynamics": 6}
+    finally:
+        sender.close()
+        inbox.unlink()
+        inbox.close()
+
+
+def test_two_namespaces_never_cross():
+    a, b = link(f"t{os.getpid()}c", "dynamics"), link(f"t{os.getpid()}d", "dynamics")
+    got_a, got_b = [], []
+    try:
+        a.subscribe(KEYS.joint_state_all, lambda k, p: got_a.append(p))
+        b.subscribe(KEYS.joint_state_all, lambda k, p: got_b.append(p))
+        sender = link(f"t{os.getpid()}c", "joint3")
+        sender.publisher(KEYS.joint_state(2)).put(b"for run c")
+        assert wait_for(lambda: got_a == [b"for run c"])
+        time.sleep(0.1)
+        assert got_b == []
+        sender.close()
+    finally:
+        a.close()
+        b.close()
+
+
+def test_the_queues_of_a_killed_process_are_removed_before_the_next_run(tmp_path):
+    """A process with an inbox is killed (-9): its queue survives it, until clean_stale()."""
+    ns = f"t{os.getpid()}e"
+    code = (
+        "import sys, time; from pathlib import Path; from bus import mq_transport as mq; "
+        f"mq.REGISTRY_DIR = Path({str(mq_transport.REGISTRY_DIR)!r}); "
+        "from bus.transport import TransportConfig; "
+        f"t = mq.MqTransport(TransportConfig(mq_link='mq:{ns}', mq_node='plant'), 'wiring'); "
+        "print('up', flush=True); time.sleep(60)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "up"
+        assert clean_stale() == []  # alive: kept
+        proc.kill()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    name = queue_name(ns, "wiring", "plant")
+    posix_ipc.MessageQueue(name).close()  # it survived the kill -9
+    assert name in clean_stale()
+    with pytest.raises(posix_ipc.ExistentialError):
+        posix_ipc.MessageQueue(name)
