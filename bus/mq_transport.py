@@ -254,13 +254,18 @@ def _register(namespace: str, link: str) -> None:
 
 
 def _alive(pid: int) -> bool:
+    """pid is a running process (a zombie, killed but not reaped yet, is not)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def clean_stale() -> list[str]:
