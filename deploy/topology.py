@@ -21,7 +21,7 @@
     supervisor = "console"
     joints = "console"                   # or joint1 = "...", ..., joint6 = "..."
 
-    [links]                              # optional: what each link rides (default zenoh)
+    [links]                              # optional: what each link rides (default auto)
     fieldbus = "can:socketcan:can0"
     wiring = "zenoh"
 
