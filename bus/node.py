@@ -373,8 +373,8 @@ class RoleNode(Node):
 def warm_start_tick(key: str, msg: Message, keys: KeySpace) -> int | None:
     """The trajectory's start tick s if `msg` is the plant's message on `keys.start` naming it
     (the realtime warm start, plant_sim.node: wire tick s is row 0 of every record), else None."""
-    if key != keys.start or not isinstance(msg, Json) or msg.header.type != MessageType.STATUS:
-        return None
+    if not isinstance(msg, Json) or key != keys.start or msg.header.type != MessageType.STATUS:
+        return None  # (the type first: this runs on every tick message of a joint)
     warm = msg.body.get("warm_start")
     tick = warm.get("start_tick") if isinstance(warm, dict) else None
     return tick if isinstance(tick, int) and not isinstance(tick, bool) and tick >= 0 else None
