@@ -41,15 +41,16 @@ from dataclasses import dataclass
 from typing import Any
 
 from bus.can_frames import FrameAssembler, FrameCodec
-from bus.inproc import key_matches
 from bus.transport import (
     BusError,
     Callback,
     Publisher,
+    Subscribers,
     Subscription,
     Transport,
     TransportConfig,
     TransportUnavailable,
+    key_matches,
 )
 
 log = logging.getLogger(__name__)
@@ -140,17 +141,6 @@ class CanPublisher(Publisher):
         self.transport.send(payload, paced=self.paced)
 
 
-class CanSubscription(Subscription):
-    def __init__(self, transport: CanTransport, key_expr: str, callback: Callback) -> None:
-        super().__init__(key_expr)
-        self.chunks = tuple(key_expr.split("/"))
-        self.callback = callback
-        self.transport = transport
-
-    def _close(self) -> None:
-        self.transport._remove(self)
-
-
 class CanTransport(Transport):
     """One CAN link (config.can_link) as a Transport; see the module docstring."""
 
@@ -162,11 +152,10 @@ class CanTransport(Transport):
         self.counters = self.assembler.counters
         self.frames_sent = 0
         self.pace_s = config.can_period / 4  # segment frames: at most 4 per period
-        self._subs: list[CanSubscription] = []
-        self._subs_lock = threading.Lock()
         self._ignored: frozenset[int] = frozenset(self.codec.key_by_id)
         self._send_lock = threading.Lock()
         self._bus = self.link.open_bus()
+        self._subs = Subscribers(on_change=self._update_ignored)
         self._apply_acceptance_filters()
         self._stop = threading.Event()
         self._rx = threading.Thread(target=self._receive, name=f"can-rx {self.link}", daemon=True)
@@ -176,25 +165,16 @@ class CanTransport(Transport):
         return CanPublisher(self, key)
 
     def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
-        sub = CanSubscription(self, key_expr, callback)
-        with self._subs_lock:
-            self._subs.append(sub)
-            self._update_ignored()
-        return sub
-
-    def _remove(self, sub: CanSubscription) -> None:
-        with self._subs_lock:
-            if sub in self._subs:
-                self._subs.remove(sub)
-            self._update_ignored()
+        return self._subs.add(key_expr, callback)
 
     def _update_ignored(self) -> None:
         """Ids of the DBC that no subscription here wants: skipped before any decoding (a bus
         node sees every frame; decoding them all would cost each process the whole bus)."""
+        patterns = self._subs.patterns()
         self._ignored = frozenset(
             frame_id
             for frame_id, key in self.codec.key_by_id.items()
-            if not any(key_matches(s.chunks, tuple(key.split("/"))) for s in self._subs)
+            if not any(key_matches(p, tuple(key.split("/"))) for p in patterns)
         )
         self._apply_acceptance_filters()
 
@@ -254,17 +234,7 @@ class CanTransport(Transport):
                 self.counters.unknown_id += 1
                 continue
             for key, payload in self.assembler.feed(msg.arbitration_id, bytes(msg.data)):
-                self._dispatch(key, payload)
-
-    def _dispatch(self, key: str, payload: bytes) -> None:
-        chunks = tuple(key.split("/"))
-        with self._subs_lock:
-            subs = [s for s in self._subs if key_matches(s.chunks, chunks)]
-        for sub in subs:
-            try:
-                sub.callback(key, payload)
-            except Exception:
-                log.exception("subscription %r callback failed", sub)
+                self._subs.dispatch(key, payload)
 
     def _recover(self) -> None:
         """Bus-off: close and reopen the python-can bus (as a controller's restart does)."""

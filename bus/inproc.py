@@ -18,33 +18,17 @@ from __future__ import annotations
 import logging
 import threading
 
-from bus.transport import BusError, Callback, Publisher, Subscription, Transport, TransportConfig
+from bus.transport import (
+    BusError,
+    Callback,
+    Publisher,
+    Subscription,
+    Transport,
+    TransportConfig,
+    key_matches,
+)
 
 log = logging.getLogger(__name__)
-
-
-def key_matches(pattern: tuple[str, ...], key: tuple[str, ...]) -> bool:
-    """Whether the concrete `key` (chunks) is in the key expression `pattern` (chunks)."""
-    # Iterative glob matching with backtracking to the last `**` (the classic wildcard algorithm).
-    p = k = 0
-    star_p = star_k = -1
-    while k < len(key):
-        if p < len(pattern) and pattern[p] == "**":
-            star_p, star_k = p, k
-            p += 1
-        elif p < len(pattern) and (
-            pattern[p] == key[k] or (pattern[p] == "*" and not key[k].startswith("@"))
-        ):
-            p += 1
-            k += 1
-        elif star_p >= 0 and not key[star_k].startswith("@"):
-            star_k += 1  # let the last `**` swallow one more chunk
-            p, k = star_p + 1, star_k
-        else:
-            return False
-    while p < len(pattern) and pattern[p] == "**":
-        p += 1
-    return p == len(pattern)
 
 
 class _Hub:

@@ -36,6 +36,7 @@ from bus.transport import (
     BusError,
     Callback,
     Publisher,
+    Subscribers,
     Subscription,
     Transport,
     TransportConfig,
@@ -137,17 +138,6 @@ class MqPublisher(Publisher):
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
 
 
-class MqSubscription(Subscription):
-    def __init__(self, transport: MqTransport, key_expr: str, callback: Callback) -> None:
-        super().__init__(key_expr)
-        self.chunks = tuple(key_expr.split("/"))
-        self.callback = callback
-        self.transport = transport
-
-    def _close(self) -> None:
-        self.transport._remove(self)
-
-
 class MqTransport(Transport):
     """One same-host link (config.mq_link = "mq:NAMESPACE", config.mq_node = this node)."""
 
@@ -158,8 +148,7 @@ class MqTransport(Transport):
         self.node = config.mq_node
         self.drops: dict[str, int] = {}
         self._queues: dict[str, Any] = {}
-        self._subs: list[MqSubscription] = []
-        self._subs_lock = threading.Lock()
+        self._subs = Subscribers()
         self._stop = threading.Event()
         _register(self.namespace, link)
         self._inbox = (
@@ -183,20 +172,10 @@ class MqTransport(Transport):
         return MqPublisher(self, key, reliable)
 
     def _subscribe(self, key_expr: str, callback: Callback) -> Subscription:
-        sub = MqSubscription(self, key_expr, callback)
-        with self._subs_lock:
-            self._subs.append(sub)
-        return sub
-
-    def _remove(self, sub: MqSubscription) -> None:
-        with self._subs_lock:
-            if sub in self._subs:
-                self._subs.remove(sub)
+        return self._subs.add(key_expr, callback)
 
     def _receive(self) -> None:
         import posix_ipc
-
-        from bus.can_transport import key_matches
 
         assert self._inbox is not None
         while not self._stop.is_set():
@@ -209,15 +188,7 @@ class MqTransport(Transport):
             key_bytes, sep, payload = message.partition(b"\0")
             if not sep:
                 continue
-            key = key_bytes.decode(errors="replace")
-            chunks = tuple(key.split("/"))
-            with self._subs_lock:
-                subs = [s for s in self._subs if key_matches(s.chunks, chunks)]
-            for sub in subs:
-                try:
-                    sub.callback(key, payload)
-                except Exception:
-                    log.exception("subscription %r callback failed", sub)
+            self._subs.dispatch(key_bytes.decode(errors="replace"), payload)
 
     def stats(self) -> dict[str, Any]:
         return {"link": f"mq:{self.namespace}", "drops": dict(self.drops)}

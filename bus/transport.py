@@ -252,6 +252,85 @@ class Subscription(_Closeable, ABC):
         return f"<{type(self).__name__} {self.key_expr!r}{' closed' if self._closed else ''}>"
 
 
+def key_matches(pattern: tuple[str, ...], key: tuple[str, ...]) -> bool:
+    """Whether the concrete `key` (chunks) is in the key expression `pattern` (chunks)."""
+    # Iterative glob matching with backtracking to the last `**` (the classic wildcard algorithm).
+    p = k = 0
+    star_p = star_k = -1
+    while k < len(key):
+        if p < len(pattern) and pattern[p] == "**":
+            star_p, star_k = p, k
+            p += 1
+        elif p < len(pattern) and (
+            pattern[p] == key[k] or (pattern[p] == "*" and not key[k].startswith("@"))
+        ):
+            p += 1
+            k += 1
+        elif star_p >= 0 and not key[star_k].startswith("@"):
+            star_k += 1  # let the last `**` swallow one more chunk
+            p, k = star_p + 1, star_k
+        else:
+            return False
+    while p < len(pattern) and pattern[p] == "**":
+        p += 1
+    return p == len(pattern)
+
+
+class ListedSubscription(Subscription):
+    """A subscription of a transport that dispatches its messages itself (CAN, mq): its key
+    expression's chunks and callback, kept in a `Subscribers`; closing it removes it there."""
+
+    def __init__(self, subscribers: Subscribers, key_expr: str, callback: Callback) -> None:
+        super().__init__(key_expr)
+        self.chunks = tuple(key_expr.split("/"))
+        self.callback = callback
+        self._subscribers = subscribers
+
+    def _close(self) -> None:
+        self._subscribers.remove(self)
+
+
+class Subscribers:
+    """The subscriptions of such a transport, safe across threads: add, remove, and dispatch
+    a message to every one its key matches (a callback's exception is logged, delivery goes on).
+    `on_change()` runs after each add or remove (e.g. CAN's acceptance filters)."""
+
+    def __init__(self, on_change: Callable[[], None] | None = None) -> None:
+        self._subs: list[ListedSubscription] = []
+        self._lock = threading.Lock()
+        self._on_change = on_change
+
+    def add(self, key_expr: str, callback: Callback) -> ListedSubscription:
+        sub = ListedSubscription(self, key_expr, callback)
+        with self._lock:
+            self._subs.append(sub)
+        if self._on_change is not None:
+            self._on_change()
+        return sub
+
+    def remove(self, sub: ListedSubscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+        if self._on_change is not None:
+            self._on_change()
+
+    def patterns(self) -> list[tuple[str, ...]]:
+        """The key expressions (as chunks) subscribed now."""
+        with self._lock:
+            return [s.chunks for s in self._subs]
+
+    def dispatch(self, key: str, payload: bytes) -> None:
+        chunks = tuple(key.split("/"))
+        with self._lock:
+            subs = [s for s in self._subs if key_matches(s.chunks, chunks)]
+        for sub in subs:
+            try:
+                sub.callback(key, payload)
+            except Exception:
+                log.exception("subscription %r callback failed", sub)
+
+
 class Transport(ABC):
     """A session on the bus. Template (as python-can's BusABC): the public methods check keys,
     track what was created and guard close(); a backend implements `_publisher`, `_subscribe` and
