@@ -72,6 +72,12 @@ from bus.config import KalmanConfig
 UNQUANTIZED_ENCODER_STD = 1e-7
 
 
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """S⁻¹ for the filter's update: 1/s for a 1×1 S (the encoder alone; bit-identical to
+    numpy.linalg.inv there, at a tenth of its cost), numpy.linalg.inv otherwise."""
+    return np.reciprocal(S) if S.shape == (1, 1) else np.linalg.inv(S)
+
+
 def quantization_std(encoder_bits: int) -> float:
     """Standard deviation of an encoder's rounding error, Δ/√12 with Δ = 2π/2^bits (rad)."""
     if encoder_bits <= 0:
@@ -143,6 +149,7 @@ class VelocityEstimator:
         else:
             kf.H = self._H_q.copy()
             kf.R = self._R_q.copy()
+        kf.inv = _inverse  # filterpy's hook for S⁻¹
         self._kf = kf
         self._z1 = np.zeros((1, 1))
         self._z2 = np.zeros((2, 1))
