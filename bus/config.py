@@ -277,7 +277,7 @@ class RuntimeConfig:
       nine schemes on T1, RCT1 on joint 2, reaches 0.505 rad).
     heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
-      10 ms and 150 ms in realtime; 100 ms and 2 s in lockstep, whose hosts may be slow — an
+      50 ms and 150 ms in realtime; 100 ms and 2 s in lockstep, whose hosts may be slow — an
       emulated VM chokes on 800 heartbeats a second: see `beat_period`, `watchdog_timeout`).
       150 ms, not the 40 ms a 50 ms detection bound needs: on the 2-core VM this was built on,
       healthy nodes' heartbeats arrive up to 60–150 ms apart in realtime runs (measured,
@@ -384,7 +384,7 @@ class RuntimeConfig:
         """Every node's heartbeat (STATUS) period, s (heartbeat_period or its default)."""
         if self.heartbeat_period is not None:
             return self.heartbeat_period
-        return 0.01 if self.clock == "realtime" else 0.1
+        return 0.05 if self.clock == "realtime" else 0.1
 
     @property
     def watchdog_timeout(self) -> float:
