@@ -44,6 +44,7 @@ from bus.can_frames import FrameAssembler, FrameCodec
 from bus.transport import (
     BusError,
     Callback,
+    InboxClaim,
     Publisher,
     Subscribers,
     Subscription,
@@ -305,10 +306,16 @@ class LinkRouter(Transport):
     def mq_stats(self) -> dict[str, Any]:
         from bus.mq_transport import MqTransport
 
-        return {name: t.stats() for name, t in self.links.items() if isinstance(t, MqTransport)}
+        return {name: t.stats(name) for name, t in self.links.items() if isinstance(t, MqTransport)}
+
+    def claim_receive(self) -> InboxClaim | None:
+        """The inbox of the node's one same-host transport, if it has one and nothing else on
+        its links needs a thread of its own (CAN links keep their receive threads anyway)."""
+        claims = [c for t in dict.fromkeys(self.links.values()) if (c := t.claim_receive()) is not None]
+        return claims[0] if len(claims) == 1 else None
 
     def _close(self) -> None:
-        for t in self.links.values():
+        for t in dict.fromkeys(self.links.values()):  # links of one namespace share a transport
             t.close()
         self.control.close()
 
@@ -340,14 +347,20 @@ def open_bus(
     opened: dict[str, Transport] = {}
     try:
         for name, spec in own_links.items():
-            if spec.startswith("mq"):
-                opened[name] = MqTransport(dataclasses.replace(config, mq_link=spec, mq_node=node), name)
+            if spec.startswith("mq"):  # one transport (one inbox) for the links of a namespace
+                same = [n for n, sp in own_links.items() if sp == spec]
+                if same[0] != name:
+                    opened[name] = opened[same[0]]
+                    continue
+                opened[name] = MqTransport(
+                    dataclasses.replace(config, mq_link=spec, mq_node=node), tuple(same)
+                )
                 continue
             opened[name] = CanTransport(
                 dataclasses.replace(config, backend="can", can_link=spec, can_period=period)
             )
     except BaseException:
-        for t in opened.values():
+        for t in dict.fromkeys(opened.values()):
             t.close()
         control.close()
         raise

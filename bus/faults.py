@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bus import messages as m
-from bus.transport import Callback, ProtocolError, Publisher, Subscription, Transport
+from bus.transport import Callback, InboxClaim, ProtocolError, Publisher, Subscription, Transport
 
 LINK_FAULTS = ("delay", "jitter", "jitter_dist", "drop", "burst", "dup", "reorder", "corrupt")
 JITTER_DISTRIBUTIONS = ("uniform", "exponential")
@@ -404,6 +404,9 @@ class FaultyTransport(Transport):
     def mq_stats(self) -> dict[str, Any]:
         stats = getattr(self.inner, "mq_stats", None)
         return stats() if stats is not None else {}
+
+    def claim_receive(self) -> InboxClaim | None:
+        return self.inner.claim_receive()  # its callbacks are the faulty ones: faults still act
 
     def fault_stats(self) -> dict[str, dict[str, int]]:
         return {link: inj.counters.as_dict() for link, inj in self.injectors.items()}

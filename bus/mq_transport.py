@@ -1,20 +1,24 @@
 """A same-host link over POSIX message queues (posix-ipc): one inbox per receiving node.
 
 Link spec ``mq:NAMESPACE`` (``ddarm run --fieldbus mq --wiring mq``: the launcher adds a
-namespace of its own run, so two runs on one host never cross). The queues of a link are
-``/ddarm.NAMESPACE.LINK.NODE``, one per node that receives anything on it. Who receives what is
-the key table's (`RECEIVERS`, from bus.messages' table): a publisher sends each message to the
-inbox of every node that reads its key, a node's subscriptions (wildcards too) filter what comes
-into its own inbox.
+namespace of its own run, so two runs on one host never cross). A node has one inbox per
+namespace, ``/ddarm.NAMESPACE.NODE``, whatever links of that namespace it reads (the fieldbus and
+the wiring on the same namespace are one MqTransport: bus.can_transport.open_bus). Who receives
+what is the key table's (`receivers`, from bus.messages' table): a publisher sends each message
+to the inbox of every node that reads its key, a node's subscriptions (wildcards too) filter what
+comes into its own inbox.
 
-One queue message = the key (UTF-8), a NUL, the payload. A receive thread per transport blocks in
-mq_timedreceive and runs the matching subscriptions' callbacks itself (no hand-off: the
-transport's callback thread, as zenoh's and CAN's). Sends never block on tick data: a full inbox
-is a counted drop (`drops`, by receiver; a blocking send into a full queue deadlocked the CT chain
-at 1 ms: the dynamics and the joints each waiting on the other's inbox); reliable publishers
-(lockstep, the trajectory's segments) wait up to RELIABLE_WAIT_S for room, then count a drop. A
-queue holds INBOX_DEPTH messages where the host allows it (`fs.mqueue.msg_max`, 10 by default,
-bounds it; root may raise it), else msg_max.
+One queue message = the key (UTF-8), a NUL, the payload; an empty key is a wake-up (`wake`).
+Who waits on the inbox: a receive thread per transport blocks in mq_timedreceive and runs the
+matching subscriptions' callbacks itself (no hand-off), until a node's serve loop claims the
+inbox (`claim_receive`): then the receive thread ends and the serve loop waits on the inbox
+itself, with its next deadline as the timeout, so a tick message costs one wake-up of one
+thread. Sends never block on tick data: a full inbox is a counted drop (`drops`, by link and
+receiver; a blocking send into a full queue deadlocked the CT chain at 1 ms: the dynamics and
+the joints each waiting on the other's inbox); reliable publishers (lockstep, the trajectory's
+segments) wait up to RELIABLE_WAIT_S for room, then count a drop. A queue holds INBOX_DEPTH
+messages where the host allows it (`fs.mqueue.msg_max`, 10 by default, bounds it; root may raise
+it), else msg_max.
 
 Queues outlive their processes until unlinked, also after a ``kill -9``. Each node unlinks its
 inbox when it closes; and every transport records its namespace and its process in
@@ -35,6 +39,7 @@ from typing import Any
 from bus.transport import (
     BusError,
     Callback,
+    InboxClaim,
     Publisher,
     Subscribers,
     Subscription,
@@ -73,6 +78,8 @@ def receivers(key: str) -> tuple[str, ...]:
 
 #: the nodes with an inbox on each link
 INBOXES = {"fieldbus": ("dynamics", *JOINTS), "wiring": ("plant", *JOINTS)}
+#: every node that may have an inbox
+INBOX_NODES = tuple(dict.fromkeys(n for nodes in INBOXES.values() for n in nodes))
 
 
 def parse_link(spec: str) -> str:
@@ -83,8 +90,9 @@ def parse_link(spec: str) -> str:
     return namespace
 
 
-def queue_name(namespace: str, link: str, node: str) -> str:
-    return f"/ddarm.{namespace}.{link}.{node}"
+def queue_name(namespace: str, node: str) -> str:
+    """The inbox of `node` in `namespace`."""
+    return f"/ddarm.{namespace}.{node}"
 
 
 def msg_max() -> int:
@@ -120,6 +128,7 @@ class MqPublisher(Publisher):
         self.transport = transport
         self.targets = [transport.queue_to(node) for node in receivers(key)]
         self.names = receivers(key)
+        self.link = key.split("/")[1]
         self.prefix = key.encode() + b"\0"
         self.timeout = RELIABLE_WAIT_S if reliable else 0.0
 
@@ -133,40 +142,41 @@ class MqPublisher(Publisher):
             try:
                 queue.send(message, timeout=self.timeout)
             except posix_ipc.BusyError:
-                self.transport.count_drop(node)
+                self.transport.count_drop(self.link, node)
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
 
 
 class MqTransport(Transport):
-    """One same-host link (config.mq_link = "mq:NAMESPACE", config.mq_node = this node)."""
+    """The same-host links of one namespace (config.mq_link = "mq:NAMESPACE") for one node
+    (config.mq_node): `links`, e.g. ("fieldbus", "wiring")."""
 
-    def __init__(self, config: TransportConfig, link: str) -> None:
+    def __init__(self, config: TransportConfig, links: str | tuple[str, ...]) -> None:
         super().__init__(config)
         self.namespace = parse_link(config.mq_link)
-        self.link = link
+        self.links = (links,) if isinstance(links, str) else tuple(links)
         self.node = config.mq_node
-        self.drops: dict[str, int] = {}
+        self.drops: dict[str, dict[str, int]] = {link: {} for link in self.links}
         self._queues: dict[str, Any] = {}
         self._subs = Subscribers()
         self._stop = threading.Event()
-        _register(self.namespace, link)
-        self._inbox = (
-            _open(queue_name(self.namespace, link, self.node)) if self.node in INBOXES[link] else None
-        )
+        _register(self.namespace, self.links)
+        has_inbox = any(self.node in INBOXES[link] for link in self.links)
+        self._inbox = _open(queue_name(self.namespace, self.node)) if has_inbox else None
         self._rx: threading.Thread | None = None
         if self._inbox is not None:
-            self._rx = threading.Thread(target=self._receive, name=f"mq-rx {link}", daemon=True)
+            self._rx = threading.Thread(target=self._receive, name="mq-rx", daemon=True)
             self._rx.start()
 
     def queue_to(self, node: str) -> Any:
         queue = self._queues.get(node)
         if queue is None:
-            queue = self._queues[node] = _open(queue_name(self.namespace, self.link, node))
+            queue = self._queues[node] = _open(queue_name(self.namespace, node))
         return queue
 
-    def count_drop(self, node: str) -> None:
-        self.drops[node] = self.drops.get(node, 0) + 1
+    def count_drop(self, link: str, node: str) -> None:
+        drops = self.drops.setdefault(link, {})
+        drops[node] = drops.get(node, 0) + 1
 
     def _publisher(self, key: str, reliable: bool) -> Publisher:
         return MqPublisher(self, key, reliable)
@@ -175,23 +185,62 @@ class MqTransport(Transport):
         return self._subs.add(key_expr, callback)
 
     def _receive(self) -> None:
+        while not self._stop.is_set():
+            if self.receive_one(RECEIVE_TIMEOUT_S) is None:
+                return
+
+    def receive_one(self, timeout: float) -> bool | None:
+        """Wait up to `timeout` s (0: do not wait) for one message in this node's inbox and run
+        the subscriptions it matches, in the calling thread. True if a message came (a wake-up
+        counts), False if none did, None once the inbox is gone (the transport closed)."""
         import posix_ipc
 
         assert self._inbox is not None
-        while not self._stop.is_set():
-            try:
-                message, _ = self._inbox.receive(RECEIVE_TIMEOUT_S)
-            except posix_ipc.BusyError:
-                continue
-            except posix_ipc.ExistentialError:
-                return  # unlinked and closed under us: the transport is closing
-            key_bytes, sep, payload = message.partition(b"\0")
-            if not sep:
-                continue
+        try:
+            message, _ = self._inbox.receive(timeout)
+        except posix_ipc.BusyError:
+            return False
+        except (posix_ipc.ExistentialError, posix_ipc.PermissionsError):
+            return None  # unlinked and closed under us: the transport is closing
+        key_bytes, sep, payload = message.partition(b"\0")
+        if sep and key_bytes:
             self._subs.dispatch(key_bytes.decode(errors="replace"), payload)
+        return True
 
-    def stats(self) -> dict[str, Any]:
-        return {"link": f"mq:{self.namespace}", "drops": dict(self.drops)}
+    def wake(self) -> None:
+        """Make a wait in receive_one return now (a control-plane handler moved the node's
+        deadline earlier). Never blocks: a full inbox wakes the waiter anyway."""
+        import posix_ipc
+
+        if self._inbox is not None:
+            try:
+                self._inbox.send(b"\0", timeout=0)
+            except (posix_ipc.BusyError, posix_ipc.ExistentialError):
+                pass
+
+    def claim_receive(self) -> InboxClaim | None:
+        """Hand this node's inbox to the caller's loop: the receive thread ends (within
+        RECEIVE_TIMEOUT_S) and the caller calls receive_one itself, and wake from other threads.
+        None when this node has no inbox here."""
+        if self._inbox is None:
+            return None
+        self._stop.set()
+        if self._rx is not None:
+            self._rx.join(timeout=2 * RECEIVE_TIMEOUT_S + 1.0)
+            self._rx = None
+        return self.receive_one, self.wake
+
+    def stats(self, link: str | None = None) -> dict[str, Any]:
+        """{"link": "mq:NAMESPACE", "drops": {receiver: sends dropped on a full inbox}} of `link`
+        (default: of all this transport's links together)."""
+        if link is not None:
+            drops = dict(self.drops.get(link, {}))
+        else:
+            drops = {}
+            for per_link in self.drops.values():
+                for node, n in per_link.items():
+                    drops[node] = drops.get(node, 0) + n
+        return {"link": f"mq:{self.namespace}", "drops": drops}
 
     def _close(self) -> None:
         self._stop.set()
@@ -205,21 +254,21 @@ class MqTransport(Transport):
             except Exception:
                 log.debug("mq: unlink of %s failed", self._inbox.name, exc_info=True)
             self._inbox.close()
-        _registry_entry(self.namespace, self.link).unlink(missing_ok=True)
+        _registry_entry(self.namespace, self.links).unlink(missing_ok=True)
 
 
 # -- stale queues --------------------------------------------------------------------------------
 
 
-def _registry_entry(namespace: str, link: str) -> Path:
-    return REGISTRY_DIR / f"{namespace}.{os.getpid()}.{link}"
+def _registry_entry(namespace: str, links: tuple[str, ...]) -> Path:
+    return REGISTRY_DIR / f"{namespace}.{os.getpid()}.{'+'.join(links)}"
 
 
-def _register(namespace: str, link: str) -> None:
+def _register(namespace: str, links: tuple[str, ...]) -> None:
     """Note that this process uses `namespace` (clean_stale keeps a namespace while one lives)."""
     try:
         REGISTRY_DIR.mkdir(parents=True, exist_ok=True)
-        _registry_entry(namespace, link).write_text(json.dumps({"pid": os.getpid()}))
+        _registry_entry(namespace, links).write_text(json.dumps({"pid": os.getpid()}))
     except OSError as e:
         log.warning("mq: cannot register namespace %s in %s: %s", namespace, REGISTRY_DIR, e)
 
@@ -256,14 +305,13 @@ def clean_stale() -> list[str]:
     for namespace, entries in owners.items():
         if any(_alive(pid) for _, pid in entries):
             continue
-        for link, nodes in INBOXES.items():
-            for node in nodes:
-                name = queue_name(namespace, link, node)
-                try:
-                    posix_ipc.unlink_message_queue(name)
-                    removed.append(name)
-                except posix_ipc.ExistentialError:
-                    pass
+        for node in INBOX_NODES:
+            name = queue_name(namespace, node)
+            try:
+                posix_ipc.unlink_message_queue(name)
+                removed.append(name)
+            except posix_ipc.ExistentialError:
+                pass
         for entry, _ in entries:
             entry.unlink(missing_ok=True)
     return removed

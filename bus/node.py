@@ -24,6 +24,7 @@ import queue
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from enum import StrEnum
 from typing import Any
 
@@ -32,6 +33,9 @@ import numpy as np
 from bus.config import RuntimeConfig, SimConfig
 from bus.messages import Json, KeySpace, Message, MessageType, decode, encode_json, encode_telemetry
 from bus.transport import ProtocolError, ProtocolVersionError, Transport
+
+#: serve() on a claimed inbox wakes at least this often (s), to notice a shutdown
+INBOX_POLL_S = 0.05
 
 
 class State(StrEnum):
@@ -87,6 +91,8 @@ class Node:
         self._lock = threading.RLock()
         self._wakeup = threading.Condition(self._lock)
         self._wake_at = math.inf
+        self._wake_inbox: Callable[[], None] | None = None  # serve()'s claimed inbox, if any
+        self._serve_thread = -1
         self._cpu0, self._wall0 = time.process_time(), time.monotonic()
         self.listen(self.keys.control)
 
@@ -117,8 +123,10 @@ class Node:
                 return
             before = self._wake_at
             self.handle(key, payload, recv_ns)
-            if self.next_deadline() < before:  # the loop sleeps too long now: wake it
-                self._wakeup.notify()
+            if self.next_deadline() < before or self.state == State.FINALIZED:
+                self._wakeup.notify()  # the loop sleeps too long now: wake it
+                if self._wake_inbox is not None and threading.get_ident() != self._serve_thread:
+                    self._wake_inbox()
 
     def publish_status(self, **extra: Any) -> None:
         """STATUS now: node, state, seq, pid, counters, plus `extra`."""
@@ -148,9 +156,24 @@ class Node:
 
     def serve(self) -> None:
         """Run until FINALIZED: handlers run as messages arrive; this thread runs on_timeout
-        at the times `next_timeout()` asks for (spinning the last `spin_below` seconds)."""
+        at the times `next_timeout()` asks for (spinning the last `spin_below` seconds).
+
+        A node whose tick messages come into one same-host inbox (Transport.claim_receive)
+        waits on that inbox itself, with the time to its next deadline as the timeout, and runs
+        their handlers in this thread: one wake-up of one thread per message, and none at a
+        deadline that a message has moved away. The control plane's handlers still run in the
+        transport's threads (under the lock) and wake this wait when they move the deadline
+        earlier."""
         self._heartbeat.start()
         self.publish_status()
+        claim = self.transport.claim_receive() if not self.use_inbox else None
+        if claim is not None:
+            try:
+                self._serve_inbox(*claim)
+            finally:
+                self._stop.set()
+                self._heartbeat.join(timeout=1.0)
+            return
         try:
             with self._lock:
                 while self.state != State.FINALIZED:
@@ -175,6 +198,32 @@ class Node:
         finally:
             self._stop.set()
             self._heartbeat.join(timeout=1.0)
+
+    def _serve_inbox(self, receive_one: Callable[[float], bool | None], wake: Callable[[], None]) -> None:
+        """serve() on a claimed inbox: wait in receive_one until the next deadline (at most
+        INBOX_POLL_S), polling without a wait for the last `spin_below` seconds."""
+        self._serve_thread = threading.get_ident()
+        self._wake_inbox = wake
+        try:
+            while True:
+                with self._lock:
+                    if self.state == State.FINALIZED:
+                        return
+                    deadline = self.next_deadline()
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        self.on_timeout()
+                        continue
+                    self._wake_at = deadline
+                wait = 0.0 if remaining <= self.spin_below else min(remaining - self.spin_below, INBOX_POLL_S)
+                came = receive_one(wait)  # its handlers take the lock themselves
+                with self._lock:
+                    self._wake_at = math.inf
+                if came is None:  # the transport closed under us
+                    return
+        finally:
+            self._wake_inbox = None
+            self._serve_thread = -1
 
     def next_deadline(self) -> float:
         """Absolute CLOCK_MONOTONIC time (s) of the next on_timeout."""

@@ -46,6 +46,8 @@ from typing import Any, Self, TypeVar
 log = logging.getLogger(__name__)
 
 Callback = Callable[[str, bytes], None]
+#: (receive_one, wake) of a transport that lets a node's own loop wait for it: Transport.claim_receive
+InboxClaim = tuple[Callable[[float], bool | None], Callable[[], None]]
 """``callback(key, payload)``: the concrete key of the sample and its payload."""
 
 _C = TypeVar("_C", bound="_Closeable")
@@ -394,6 +396,14 @@ class Transport(ABC):
 
     def peer_count(self) -> int | None:
         """How many peers this transport has a direct link to now; None if it cannot tell."""
+        return None
+
+    def claim_receive(self) -> InboxClaim | None:
+        """(receive_one, wake) when this transport lets the caller's own loop wait for its tick
+        messages (bus.mq_transport: a node's single same-host inbox): receive_one(timeout) waits
+        up to timeout s for one message and runs its callbacks in the calling thread (True: one
+        came, False: none, None: closed); wake() makes a waiting receive_one return, from any
+        thread. None (the default): callbacks run in the transport's own threads."""
         return None
 
     @abstractmethod

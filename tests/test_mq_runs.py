@@ -127,7 +127,7 @@ def test_a_run_killed_mid_run_leaves_nothing_past_the_next_start(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.communicate(timeout=60)
-    name = mq_transport.queue_name(namespace, "wiring", "plant")
+    name = mq_transport.queue_name(namespace, "plant")
     end = time.monotonic() + 10
     while ddarm_processes_with(str(run_dir)) and time.monotonic() < end:
         time.sleep(0.1)

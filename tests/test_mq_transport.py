@@ -64,14 +64,14 @@ def test_a_message_reaches_every_reader_of_its_key_and_wildcards_match(tmp_path)
         for t in (dyn, j1, j2):
             t.close()
     with pytest.raises(posix_ipc.ExistentialError):  # each node unlinked its inbox
-        posix_ipc.MessageQueue(queue_name(ns, "fieldbus", "dynamics"))
+        posix_ipc.MessageQueue(queue_name(ns, "dynamics"))
 
 
 def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
     ns = f"t{os.getpid()}b"
     sender = link(ns, "joint1")
     inbox = posix_ipc.MessageQueue(
-        queue_name(ns, "fieldbus", "dynamics"),
+        queue_name(ns, "dynamics"),
         posix_ipc.O_CREAT,
         max_messages=4,
         max_message_size=mq_transport.MESSAGE_SIZE,
@@ -82,7 +82,7 @@ def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
         for _ in range(10):  # nobody reads the dynamics' inbox (4 deep here)
             pub.put(b"x")
         assert time.monotonic() - started < 0.5
-        assert inbox.current_messages == 4 and sender.drops == {"dynamics": 6}
+        assert inbox.current_messages == 4 and sender.drops == {"fieldbus": {"dynamics": 6}}
         assert sender.stats()["drops"] == {"dynamics": 6}
     finally:
         sender.close()
@@ -127,7 +127,7 @@ def test_the_queues_of_a_killed_process_are_removed_before_the_next_run(tmp_path
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-    name = queue_name(ns, "wiring", "plant")
+    name = queue_name(ns, "plant")
     posix_ipc.MessageQueue(name).close()  # it survived the kill -9
     assert name in clean_stale()
     with pytest.raises(posix_ipc.ExistentialError):
