@@ -27,6 +27,9 @@ links warming) can miss many torques in a row although nothing is wrong. So the 
 once the joint is warm: WARM_ON_TIME torques in a row on time, or WARM_MAX_S after its first
 sample, whichever comes first. Misses before that are deadline misses as always (fallback,
 counted) and also `warmup_misses`; they do not add to the row. Lockstep is warm from tick 0.
+Nor do the misses of a host stall add to it (`stall_misses`): the joint woke a period past its
+deadline, or the plant published the tick's sample (or the next) overdue, catching up after its
+own host stalled (every process of the host frozen for tens of ms, then a burst of samples).
 """
 
 from __future__ import annotations
@@ -112,6 +115,8 @@ class JointNode(RoleNode):
         self.pending: tuple[int, float, float, int] | None = (
             None  # k, sample_time, sample sim_time, deadline_ns
         )
+        self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
+        self.plant_t0_ns: int | None = None  # the plant's schedule: wire tick K due at t0 + K·T
         self.counters.update(
             deadline_misses=0,
             late_torques=0,
@@ -150,6 +155,8 @@ class JointNode(RoleNode):
         self.base = 0 if self.runtime.clock == "lockstep" else None
         self.last_warm_k = None
         self.warm_pending = None
+        self.pending_overdue = False
+        self.plant_t0_ns = None
 
     def on_activate(self, body: dict[str, Any]) -> None:
         if len(self.segments) != self.expected_segments:
@@ -216,7 +223,21 @@ class JointNode(RoleNode):
         if self.last_warm_k is not None and self.last_warm_k >= start:
             self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=self.last_warm_k)
 
+    def _overdue(self, msg: Sample) -> bool:
+        """Realtime: the plant published this sample late, catching up after a stall of its own
+        host (sent more than overrun_threshold · T after its due time t0 + K·T, t0 being the
+        earliest send − K·T seen). The ticks around such a stall miss their torques for a reason
+        that is the host's, not the links' or the dynamics server's: their misses are counted
+        apart (stall_misses), as the plant's amplifier watchdog does not count such ticks."""
+        if self.runtime.clock != "realtime":
+            return False
+        t0 = msg.header.send_ns - round(msg.header.sample_time * 1e9)
+        if self.plant_t0_ns is None or t0 < self.plant_t0_ns:
+            self.plant_t0_ns = t0
+        return t0 - self.plant_t0_ns > self.runtime.overrun_threshold * self.sim.period * 1e9
+
     def _on_sample(self, msg: Sample, recv_ns: int) -> None:
+        overdue = self._overdue(msg)
         if self.base is None or msg.header.k < self.base:
             self._warm_sample(msg, recv_ns)
             return
@@ -225,7 +246,8 @@ class JointNode(RoleNode):
             self.counters["stray"] += 1
             return
         if self.pending is not None:  # the previous tick never got its torque: fall back now
-            self._fallback()
+            self._fallback(host_stalled=self.pending_overdue or overdue)
+        self.pending_overdue = overdue
         self.counters["samples"] += 1
         if self.first_sample_ns is None:
             self.first_sample_ns = recv_ns
@@ -290,10 +312,10 @@ class JointNode(RoleNode):
 
     def _fallback(self, host_stalled: bool = False) -> None:
         """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. N misses
-        in a row (max_consecutive_misses) ask for a safe stop; a miss because this host itself
-        stalled (host_stalled: the joint woke a period or more past its deadline) is counted
-        apart and does not add to the row; nor does a miss before the joint is warm (module
-        docstring)."""
+        in a row (max_consecutive_misses) ask for a safe stop; a miss because a host stalled
+        (host_stalled: the joint woke a period or more past its deadline, or the sample of the
+        tick, or the next, came out overdue: `_overdue`) is counted apart and does not add to
+        the row; nor does a miss before the joint is warm (module docstring)."""
         assert self.pending is not None and self.rec is not None
         k, sample_time, sample_sim_time, _ = self.pending
         self.pending = None
@@ -390,4 +412,5 @@ class JointNode(RoleNode):
         if self.warm_pending is not None and self.runtime.clock == "realtime" and now >= self.warm_pending[3]:
             self._warm_fallback()
         if self.pending is not None and self.runtime.clock == "realtime" and now >= self.pending[3]:
-            self._fallback(host_stalled=now - self.pending[3] > self.sim.period * 1e9)
+            stalled = now - self.pending[3] > self.sim.period * 1e9  # this host stalled us
+            self._fallback(host_stalled=stalled or self.pending_overdue)

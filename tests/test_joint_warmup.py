@@ -104,6 +104,29 @@ def test_a_joint_never_on_time_is_warm_after_two_seconds_and_then_stops(started)
     assert node.counters["warmup_misses"] >= ticks_cold - 1
 
 
+def test_misses_on_samples_the_plant_published_overdue_do_not_add_to_the_row(started):
+    """A stall of the host freezes every process for 30 periods; the plant then publishes the
+    overdue samples back to back and no τ makes its deadline: those misses are the host's
+    (stall_misses), not a reason to stop. Misses on samples out on time still stop the arm."""
+    node, clock = started
+    for k in range(WARM_ON_TIME):
+        tick(node, clock, k, on_time=True)
+    assert node.warm
+    k = WARM_ON_TIME
+    clock.ns += 30 * 10_000_000  # the host stalls for 30 periods
+    for k in range(WARM_ON_TIME, WARM_ON_TIME + 30):  # the catch-up: 30 samples 0.1 ms apart
+        sample(node, clock, k)
+        clock.ns += 100_000
+    assert node.fault is None
+    assert node.counters["deadline_misses"] == node.counters["stall_misses"] == 29
+    k0 = WARM_ON_TIME + 30  # back on schedule (t0 + k·T) with the next sample
+    clock.ns = node.plant_t0_ns + k0 * 10_000_000
+    for k in range(k0, k0 + 5):
+        tick(node, clock, k, on_time=False)
+    assert node.fault is not None and node.fault["kind"] == "deadline_misses"
+    assert node.fault["tick"] == k0 + 4 and node.counters["stall_misses"] == 30
+
+
 def test_lockstep_is_warm_from_the_first_tick(monkeypatch):
     with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup-ls")) as transport:
         node = JointNode(0, transport, SIM, RuntimeConfig(clock="lockstep"))
