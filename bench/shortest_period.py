@@ -158,9 +158,9 @@ def floor(period: float, seconds: float) -> dict[str, float]:
 # -- ours ---------------------------------------------------------------------------------------
 
 
-def ours(period: float, runs: int, out: Path, link: str = "zenoh") -> dict:
-    """`runs` realtime CT3 runs on T1 at `period`, default options but both links on `link`
-    (module docstring, 2)."""
+def ours(period: float, runs: int, out: Path, link: str = "zenoh", trajectory: str = "T1") -> dict:
+    """`runs` realtime CT3 runs on `trajectory` at `period`, default options but both links on
+    `link` (module docstring, 2)."""
     sim = SimConfig(period=period)
     runtime = RuntimeConfig(clock="realtime", links={"fieldbus": link, "wiring": link})
     completed, outcomes = 0, []
@@ -168,7 +168,7 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh") -> dict:
     for i in range(runs):
         try:
             _, summary = run_distributed(
-                "T1",
+                trajectory,
                 [Scheme.parse("CT3")],
                 sim,
                 runtime,
@@ -219,15 +219,17 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh") -> dict:
 
 def format_table(results: list[dict]) -> str:
     lines = [
-        "| T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) | p50 ours / floor "
-        "| misses per tick | floor late share | warm start (s) | CPU of 2 cores: ours / floor |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
+        "| p50 ours / floor | misses per tick | floor late share | warm start (s) "
+        "| CPU of 2 cores: ours / floor |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         o, f = r["ours"], r["floor"]
         ratio = o["sample_to_applied_p50_us"] / f["p50_us"] if f["p50_us"] else float("nan")
         lines.append(
-            f"| {r['period_ms']:g} | {o['completed']}/{o['runs']} | {o['sample_to_applied_p50_us']:.0f} / "
+            f"| {r.get('trajectory', 'T1')} | {r['period_ms']:g} | {o['completed']}/{o['runs']} "
+            f"| {o['sample_to_applied_p50_us']:.0f} / "
             f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} | {ratio:.1f}× "
             f"| {o['misses_per_tick']:.3f} | {f['late_share']:.3f} | {o['warm_start_s']:.2f} "
             f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % |"
@@ -245,13 +247,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="runs/bench-period", help="run directories (default %(default)s)")
     p.add_argument("--json", help="also write the results to this file")
     p.add_argument("--link", default="zenoh", help="what both links ride: zenoh (default) or mq (same host)")
+    p.add_argument(
+        "--trajectories", default="T1", help="comma-separated, each run at every period (default %(default)s)"
+    )
     args = p.parse_args(argv)
     periods = [parse_duration(x) for x in args.periods.split(",")]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
-        f"shortest period, realtime CT3 on T1, {args.link} on every link; {when}; {os.cpu_count()} cores",
+        f"shortest period, realtime CT3 on {args.trajectories}, {args.link} on every link; {when}; "
+        f"{os.cpu_count()} cores",
         flush=True,
     )
     results = []
@@ -260,17 +266,22 @@ def main(argv: list[str] | None = None) -> int:
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
         fl = floor(period, args.floor_seconds)
-        print(f"  T = {period * 1e3:g} ms: {args.runs} runs …", file=sys.stderr, flush=True)
-        results.append(
-            {"period_ms": period * 1e3, "floor": fl, "ours": ours(period, args.runs, out, args.link)}
-        )
+        for trajectory in args.trajectories.split(","):
+            print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
+            ran = ours(period, args.runs, out, args.link, trajectory)
+            results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
     print(format_table(results))
-    sustained = [r["period_ms"] for r in results if r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]]
-    print(
-        f"\nshortest period sustained (≥ 9 of 10 complete): {min(sustained):g} ms"
-        if sustained
-        else "\nno period tried is sustained (≥ 9 of 10 complete)"
-    )
+    for trajectory in args.trajectories.split(","):
+        sustained = [
+            r["period_ms"]
+            for r in results
+            if r["trajectory"] == trajectory and r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]
+        ]
+        print(
+            f"\n{trajectory}: shortest period sustained (≥ 9 of 10 complete): {min(sustained):g} ms"
+            if sustained
+            else f"\n{trajectory}: no period tried is sustained (≥ 9 of 10 complete)"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"date": when, "results": results}, indent=2))
     return 0
