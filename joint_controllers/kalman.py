@@ -72,6 +72,10 @@ from bus.config import KalmanConfig
 UNQUANTIZED_ENCODER_STD = 1e-7
 
 
+#: the relative change of the gain K between two samples below which it has converged
+STEADY_RTOL = 1e-12
+
+
 def _inverse(S: np.ndarray) -> np.ndarray:
     """S⁻¹ for the filter's update: 1/s for a 1×1 S (the encoder alone; bit-identical to
     numpy.linalg.inv there, at a tenth of its cost), numpy.linalg.inv otherwise."""
@@ -167,6 +171,13 @@ class VelocityEstimator:
         """Restart at rest at angle q0 (rad): x = [q0, 0, 0], P = small. Safe in the loop."""
         self._kf.x = np.array([[float(q0)], [0.0], [0.0]])
         self._kf.P = self._P0.copy()
+        self._steady = False  # the gain K still changes from sample to sample
+        self._K_prev: np.ndarray | None = None
+
+    @property
+    def steady(self) -> bool:
+        """The gain has converged (encoder only): updates take filterpy's steady-state path."""
+        return self._steady
 
     @property
     def state(self) -> tuple[float, float, float]:
@@ -180,11 +191,24 @@ class VelocityEstimator:
 
         A non-finite measurement is skipped (predict only) so a bad reading cannot poison
         the state. Safe in the loop.
+
+        The model is time-invariant, so without a velocity sensor the gain K converges (in ~100
+        samples at 2 ms): once it changes by less than STEADY_RTOL (relative) from one sample
+        to the next, the filter keeps K and P and takes filterpy's steady-state predict and
+        update (x⁻ = F x, x = x⁻ + K (z − H x⁻): a third of the full update's cost). A skipped
+        measurement (P grows) returns it to the full update until K has converged again.
         """
         kf = self._kf
+        if self._steady and math.isfinite(q_meas):
+            kf.predict_steadystate()
+            self._z1[0, 0] = q_meas
+            kf.update_steadystate(self._z1)
+            x = kf.x
+            return float(x[0, 0]), float(x[1, 0])
         kf.predict()
         if not math.isfinite(q_meas):
             kf.update(None)
+            self._steady, self._K_prev = False, None
         elif self.velocity_sensor and v_meas is not None and math.isfinite(v_meas):
             self._z2[0, 0] = q_meas
             self._z2[1, 0] = v_meas
@@ -192,5 +216,13 @@ class VelocityEstimator:
         else:
             self._z1[0, 0] = q_meas
             kf.update(self._z1, R=self._R_q, H=self._H_q)
+            if not self.velocity_sensor:
+                self._check_steady(kf.K)
         x = kf.x
         return float(x[0, 0]), float(x[1, 0])
+
+    def _check_steady(self, K: np.ndarray) -> None:
+        prev = self._K_prev
+        if prev is not None and np.max(np.abs(K - prev)) <= STEADY_RTOL * np.max(np.abs(K)):
+            self._steady = True
+        self._K_prev = K.copy()

@@ -114,6 +114,29 @@ def test_kf_ramp_converges_16bit(v_true):
     assert np.abs(err).max() < 1e-2
 
 
+def test_kf_steady_state_path_matches_the_full_update_and_a_skipped_sample_leaves_it():
+    """Once the gain has converged the estimator takes filterpy's steady-state predict/update:
+    the same estimates as the full filter (to 1e-12 relative of the gain, i.e. ≪ 1e-9 rad/s),
+    until a non-finite reading (P grows) sends it back to the full update."""
+    rng = np.random.default_rng(3)
+    q = quantize(0.3 + np.cumsum(rng.normal(0.0, 1e-3, 2000)))
+    kalman = KalmanConfig()
+    fast = VelocityEstimator(T, kalman, 16, False, 0.0, q[0])
+    full = VelocityEstimator(T, kalman, 16, False, 0.0, q[0])
+    full._check_steady = lambda K: None  # the reference: the full update on every sample
+    steady_from = None
+    for k, qk in enumerate(q):
+        if k == 1000:
+            qk = math.nan
+        a, b = fast.update(qk), full.update(qk)
+        assert abs(a[0] - b[0]) < 1e-12 and abs(a[1] - b[1]) < 1e-9, k
+        if fast.steady and steady_from is None:
+            steady_from = k
+        if k == 1000:
+            assert not fast.steady  # skipped: back to the full update
+    assert steady_from is not None and steady_from < 500 and fast.steady
+
+
 def test_kf_ramp_converges_unquantized():
     t = np.arange(int(0.5 / T) + 1) * T
     q = 0.3 + 1.0 * t
