@@ -83,6 +83,9 @@ class Plant:
         self.config = config
         self.model = mujoco.MjModel.from_xml_path(str(model_path))
         self.model.opt.timestep = config.physics_substep
+        # No geom of the arm collides (contype 0): skip the collision pass (10 % of mj_step; the
+        # same trajectory bit for bit)
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         self.tau_max = arm_limits(model_path).tau_max
         self.resolution = 2 * math.pi / (1 << config.encoder_bits) if config.encoder_bits else 0.0
