@@ -11,9 +11,10 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
     --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
     the warm start), all links on zenoh as between hosts: how many complete (outcome
     "completed"), and over the runs: sample → applied p50 / p99 (µs, the plant's clock), deadline
-    misses per tick (joint fallbacks + commands late at the plant), the warm start's length, and
-    the tick-path processes' CPU (plant, dynamics, six joints, active phase) as a share of the two
-    cores. The ratio ours / floor of p50 sits beside it.
+    misses per tick (joint fallbacks + commands late at the plant), the late share (ticks with at
+    least one fallback or late command), the warm start's length, and
+    the nine processes' CPU (plant, dynamics, six joints over their active phase, the supervisor
+    while the arm is active) as a share of the two cores. The ratio ours / floor of p50 sits beside it.
 
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
@@ -164,7 +165,7 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh", trajectory: s
     sim = SimConfig(period=period)
     runtime = RuntimeConfig(clock="realtime", links={"fieldbus": link, "wiring": link})
     completed, outcomes = 0, []
-    to_applied, misses, ticks, warm_s, cpu, wall = [], 0, 0, [], 0.0, 0.0
+    to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
     for i in range(runs):
         try:
             _, summary = run_distributed(
@@ -190,6 +191,7 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh", trajectory: s
             to_applied.append((hop["p50"], hop["p99"], hop["n"]))
         misses += int(summary["deadline_misses"])
         ticks += int(summary["ticks"])
+        late_ticks += float(summary.get("late_share", 0.0)) * int(summary["ticks"])
         if summary.get("warm_start"):
             warm_s.append(float(summary["warm_start"]["seconds"]))
         cpu += sum(summary.get("cpu_s", {}).values())
@@ -212,6 +214,7 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh", trajectory: s
         "sample_to_applied_p50_us": round(p50, 1),  # mean over runs of each run's p50, by samples
         "sample_to_applied_p99_us": round(p99, 1),
         "misses_per_tick": round(misses / ticks, 4) if ticks else float("nan"),
+        "late_share": round(late_ticks / ticks, 4) if ticks else float("nan"),
         "warm_start_s": round(float(np.mean(warm_s)), 3) if warm_s else float("nan"),
         "cpu_share": round(cpu / wall / 2, 3) if wall else float("nan"),
     }
@@ -220,7 +223,7 @@ def ours(period: float, runs: int, out: Path, link: str = "zenoh", trajectory: s
 def format_table(results: list[dict]) -> str:
     lines = [
         "| trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
-        "| p50 ours / floor | misses per tick | floor late share | warm start (s) "
+        "| p50 ours / floor | misses per tick | late share: ours / floor | warm start (s) "
         "| CPU of 2 cores: ours / floor |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
@@ -231,7 +234,8 @@ def format_table(results: list[dict]) -> str:
             f"| {r.get('trajectory', 'T1')} | {r['period_ms']:g} | {o['completed']}/{o['runs']} "
             f"| {o['sample_to_applied_p50_us']:.0f} / "
             f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} | {ratio:.1f}× "
-            f"| {o['misses_per_tick']:.3f} | {f['late_share']:.3f} | {o['warm_start_s']:.2f} "
+            f"| {o['misses_per_tick']:.3f} | {o['late_share']:.3f} / {f['late_share']:.3f} "
+            f"| {o['warm_start_s']:.2f} "
             f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % |"
         )
     return "\n".join(lines)

@@ -219,6 +219,7 @@ def run_supervisor(
                 until_tick=None if stop_record is None else stop_record["plant"].get("started_tick"),
             )
             stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
+            stats["cpu_s"]["supervisor"] = round(node.active_cpu_s, 4)  # the ninth process
             warm = node.status.get("plant", {}).get("warm_start")
             if warm:  # realtime: how long the loop ran, arm held, before the trajectory's t = 0
                 stats["warm_start"] = warm

@@ -94,6 +94,7 @@ class SupervisorNode(RoleNode):
         super().__init__("supervisor", transport, sim, runtime, keys)
         self.telemetry_dir = Path(telemetry_dir)  # the nodes' files arrive over the bus (TELEMETRY)
         self.telemetry_received: dict[tuple[str, str], set[str]] = {}  # (node, label) → files
+        self.active_cpu_s = 0.0  # CPU s of this process while the last scheme's arm was active
         self.telemetry_expected: dict[str, list[str]] = {}  # node → files its deactivate ack lists
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
@@ -447,15 +448,18 @@ class SupervisorNode(RoleNode):
         self.pending_process_faults = [
             dict(f) for f in self.runtime.process_faults if f.get("scheme", scheme.name) == scheme.name
         ]
+        cpu0 = time.process_time()
         try:
             self.send("activate", run_index=run_index, nodes=["plant"])
             self.pump(self.all_acked("activate", run_index), 30.0, f"{scheme.name}: activate the plant")
             self.pump(plant_done, budget, f"{scheme.name}: the plant to finish {n_ticks} ticks")
         except SafetyStop as stop:
             self.watching = False
+            self.active_cpu_s = time.process_time() - cpu0
             self.stop_record = self.safe_stop(stop, run_index, label)
             raise
         self.watching = False
+        self.active_cpu_s = time.process_time() - cpu0  # this process, while the arm was active
         self.send("deactivate", run_index=run_index)
         self.collect_telemetry(NODES, run_index, label, 30.0, f"{scheme.name}: deactivate and telemetry")
         return label

@@ -231,6 +231,12 @@ def assemble(
             "total": fallbacks + plant_late,
         },
         "deadline_miss_rate": round((fallbacks + plant_late) / (6 * n), 6),
+        # ticks with at least one joint's fallback or one command late at the plant
+        "late_share": round(
+            float(((np.nan_to_num(stack("fallback")) + np.nan_to_num(plant["late"])) > 0).any(axis=1).sum())
+            / max(1, n),
+            6,
+        ),
         "overruns": int(np.nansum(plant["overrun"])),
         "message_counts": {
             h: int(((v >= 0) | (v == LATENCY_NOT_MEASURED)).sum())
