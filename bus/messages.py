@@ -416,3 +416,28 @@ class KeySpace:
     @property
     def telemetry_all(self) -> str:
         return f"{self.prefix}/telemetry/*"
+
+
+#: The one table of keys: each key (below the prefix) and the identities that may publish it.
+#: The access-control rules of a secured run are generated from it (bus.security), and the
+#: same-host link's routing reads the tick keys' receivers from bus.mq_transport.receivers.
+def key_publishers() -> dict[str, tuple[str, ...]]:
+    """{key below the prefix: identities that may put it} (identities: bus.security.IDENTITIES).
+
+    Joint j (1-based) publishes only its own state, command, status and telemetry; the
+    supervisor the lifecycle, the trajectory's segments and its own status (no command rights);
+    the operator (`ddarm estop`, the launcher's Ctrl-C) only the e-stop."""
+    joints = [f"joint{j}" for j in range(1, 7)]
+    table: dict[str, tuple[str, ...]] = {
+        "wiring/sample": ("plant",),
+        "fieldbus/torque": ("dynamics",),
+        **{f"fieldbus/state/{j}": (f"joint{j}",) for j in range(1, 7)},
+        **{f"wiring/command/{j}": (f"joint{j}",) for j in range(1, 7)},
+        **{f"fieldbus/segment/{j}": ("supervisor",) for j in range(1, 7)},
+        "control": ("supervisor",),
+        "start": ("plant",),
+        "estop": ("operator",),
+        **{f"status/{n}": (n,) for n in ("supervisor", "plant", "dynamics", *joints)},
+        **{f"telemetry/{n}": (n,) for n in ("plant", "dynamics", *joints)},
+    }
+    return table

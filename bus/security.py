@@ -1,25 +1,21 @@
 """Who may publish what: the access-control policy of a secured run, and its TLS files.
 
 With mutual TLS every peer proves its identity by a certificate from the run's CA; its common
-name (CN) is its role: plant, dynamics, supervisor, joint (one certificate for the six joint
-boards). Every peer applies the same policy to what it receives (zenoh `access_control`,
-ingress, default deny): a put is let in only from the roles below (egress is left to the
-receiver: zenoh judges an egress by the receiving peer's identity). Declarations (subscribers,
-liveliness) are allowed between known roles so that allowed puts can flow at all. A peer whose
-certificate does not chain to the CA cannot connect; a peer with a valid certificate but
-another CN (or the wrong role) gets its puts dropped silently by zenoh at the receiver.
+name (CN) is its identity: supervisor, plant, dynamics, joint1 … joint6 (one per board), and
+operator (the e-stop: `ddarm estop`, the launcher's Ctrl-C and SIGTERM). Every peer applies the
+same policy to what it receives (zenoh `access_control`, ingress, default deny): a put on a key
+is let in only from the identities the key table gives it (bus.messages.key_publishers, the
+one table of keys; egress is left to the receiver: zenoh judges an egress by the receiving
+peer's identity). Declarations (subscribers, liveliness) are allowed between known identities
+so that allowed puts can flow at all. A peer whose certificate does not chain to the CA cannot
+connect; a peer with a valid certificate but another CN gets its puts dropped silently by zenoh
+at the receiver. On top of the rules, the supervisor drops (and counts) a STATUS or TELEMETRY
+whose body names another node than its key.
 
-| key (prefix ddarm/) | may be put by |
-| --- | --- |
-| wiring/sample | plant |
-| fieldbus/state/* | joint |
-| fieldbus/torque | dynamics (only the dynamics server may send torques to the joints) |
-| wiring/command/* | joint, supervisor (joints command the plant; the supervisor its safe stop) |
-| control, fieldbus/segment/* | supervisor |
-| status/* | every role |
-| telemetry/* | plant, dynamics, joint (their telemetry files, to the supervisor) |
+Only zenoh carries an identity: a secured run's links are all zenoh (deploy.launch refuses a
+same-host or CAN link under access control).
 
-Certificates: `deploy/certs.sh DIR IP...` (openssl) writes DIR/ca.pem and DIR/{role}.{pem,key}.
+Certificates: `deploy/certs.sh DIR IP...` (openssl) writes DIR/ca.pem and DIR/{identity}.{pem,key}.
 """
 
 from __future__ import annotations
@@ -27,24 +23,25 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-ROLE_IDENTITIES = ("plant", "dynamics", "supervisor", "joint")
+from bus.messages import key_publishers
 
-PUBLISHERS: dict[str, tuple[str, ...]] = {
-    "wiring/sample": ("plant",),
-    "fieldbus/state/*": ("joint",),
-    "fieldbus/torque": ("dynamics",),
-    "wiring/command/*": ("joint", "supervisor"),
-    "control": ("supervisor",),
-    "fieldbus/segment/*": ("supervisor",),
-    "status/*": ROLE_IDENTITIES,
-    "start": ("plant",),
-    "telemetry/*": ("plant", "dynamics", "joint"),
-}
+IDENTITIES = (
+    "supervisor",
+    "plant",
+    "dynamics",
+    *(f"joint{j}" for j in range(1, 7)),
+    "operator",
+)
+
+#: {key below the prefix: identities that may put it}: bus.messages' key table
+PUBLISHERS: dict[str, tuple[str, ...]] = key_publishers()
 
 
 def identity_of(node: str) -> str:
-    """The certificate name of a node: joint1..joint6 share 'joint'."""
-    return "joint" if node.startswith("joint") else node
+    """The certificate name of a node: its own name (joint1 … joint6 each have one)."""
+    if node not in IDENTITIES:
+        raise ValueError(f"{node!r} has no identity (one of {', '.join(IDENTITIES)})")
+    return node
 
 
 def access_control(prefix: str = "ddarm") -> dict[str, Any]:
@@ -74,8 +71,8 @@ def access_control(prefix: str = "ddarm") -> dict[str, Any]:
             "key_exprs": [f"{prefix}/**"],
         },
     ]
-    subjects = [{"id": role, "cert_common_names": [role]} for role in ROLE_IDENTITIES]
-    policies: list[dict[str, Any]] = [{"rules": ["declarations", "send"], "subjects": list(ROLE_IDENTITIES)}]
+    subjects = [{"id": name, "cert_common_names": [name]} for name in IDENTITIES]
+    policies: list[dict[str, Any]] = [{"rules": ["declarations", "send"], "subjects": list(IDENTITIES)}]
     for i, (key, roles) in enumerate(PUBLISHERS.items()):
         rule_id = f"put-{i}"
         rules.append(

@@ -356,18 +356,33 @@ def cmd_faults(args: argparse.Namespace) -> int:
 def cmd_estop(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from deploy.launch import send_estop
+    from bus.transport import TransportConfig
+    from deploy.launch import EstopFailed, describe_estop, send_estop
 
     pids = Path(args.run_dir) / "pids.json"
     if not pids.exists():
         print(f"ddarm estop: {pids} not found: is {args.run_dir} a running run's directory?", file=sys.stderr)
         return 2
-    hub = json.loads(pids.read_text()).get("hub")
+    try:
+        record = json.loads(pids.read_text())
+    except (OSError, ValueError) as e:
+        print(f"ddarm estop: {pids}: unreadable ({e})", file=sys.stderr)
+        return 2
+    hub = record.get("hub")
     if not hub:
         print(f"ddarm estop: {pids} names no supervisor endpoint", file=sys.stderr)
         return 2
-    send_estop(hub, args.reason)
-    print(f"ddarm estop: sent to the supervisor at {hub}")
+    tls_dir = args.tls_dir or record.get("tls_dir")
+    transport = TransportConfig(tls_dir=tls_dir, access_control=bool(record.get("access_control")))
+    try:
+        ack = send_estop(hub, args.reason, transport)
+    except EstopFailed as e:
+        print(f"ddarm estop: {e}", file=sys.stderr)
+        return 1
+    except FileNotFoundError as e:  # the operator certificate is missing
+        print(f"ddarm estop: {e}", file=sys.stderr)
+        return 2
+    print(f"ddarm estop: {describe_estop(ack)}")
     return 0
 
 
@@ -589,10 +604,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="operator e-stop: stop the arm of a running run safely",
         description="Tell the supervisor of a running `ddarm run` or `ddarm deploy up` to stop the arm "
         "safely (the plant damps every axis, then engages the holding brakes) and end the run, "
-        "exactly as a lost heartbeat would. The run directory's pids.json says where its supervisor is.",
+        "exactly as a lost heartbeat would. The run directory's pids.json says where its supervisor is "
+        "and, for a secured run, which TLS files it uses: the e-stop goes with the `operator` "
+        "certificate there (deploy/certs.sh makes it), the only identity that may send it. Exits 0 once "
+        "the supervisor has acknowledged (and says whether the safe stop began, at which tick), 1 "
+        "with one line if there is no route to it in 1 s or no answer in 1 s more, 2 on a bad run "
+        "directory or missing certificate.",
     )
     p.add_argument("--run-dir", required=True, help="the run directory of the running run")
     p.add_argument("--reason", default="ddarm estop", help="recorded in summary.json")
+    p.add_argument("--tls-dir", default=None, help="the certificates' folder, if not the run's own")
     p.set_defaults(func=cmd_estop)
 
     p = sub.add_parser(

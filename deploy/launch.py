@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -129,6 +130,22 @@ def role_argv(name: str, config_path: str | Path, run_dir: str | Path, bus: list
     return base + ["--config", str(config_path), *where, *bus]
 
 
+def secured_links(runtime: RuntimeConfig, transport: TransportConfig) -> RuntimeConfig:
+    """Under access control every link is zenoh: only zenoh's TLS carries who sent a message
+    (a same-host queue or a CAN frame has no identity). "auto" becomes zenoh; another link
+    asked for is refused (LaunchFailed, one line)."""
+    if not transport.access_control:
+        return runtime
+    other = {name: spec for name, spec in runtime.links.items() if spec not in ("auto", "zenoh")}
+    if other:
+        asked = ", ".join(f"--{name} {spec}" for name, spec in other.items())
+        raise LaunchFailed(
+            f"--access-control needs every link on zenoh (only zenoh's TLS carries the sender's "
+            f"identity; same-host queues and CAN frames carry none): drop {asked}"
+        )
+    return dataclasses.replace(runtime, links=dict.fromkeys(runtime.links, "zenoh"))
+
+
 def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -> RuntimeConfig:
     """Resolve the links: "auto" is "mq" in realtime when every node is on one host, else
     "zenoh"; "mq" gets this run's own queues (mq:NAMESPACE, from the launcher's pid and the run
@@ -190,6 +207,7 @@ def run_distributed(
             f"ddarm run starts separate processes; transport {transport.backend!r} "
             "cannot connect them (use zenoh)"
         )
+    runtime = secured_links(runtime, transport)
     names = "-".join(s.name for s in schemes) if len(schemes) < 9 else "all"
     run_dir = new_run_dir(out_base, f"run-{runtime.clock}-{Path(trajectory).stem}-{names}").resolve()
     (run_dir / "logs").mkdir()
@@ -290,7 +308,9 @@ def run_distributed(
             text = json.dumps(
                 {
                     "run_dir": str(run_dir),
-                    "hub": hub,
+                    "hub": hub,  # how to reach the run (`ddarm estop`), and with which TLS files
+                    "tls_dir": str(Path(transport.tls_dir).resolve()) if transport.tls_dir else None,
+                    "access_control": transport.access_control,
                     "processes": {
                         n: {
                             "pid": p.pid,
@@ -333,6 +353,15 @@ def run_distributed(
         # stops the arm safely and ends the run): give it that long before failing the run here.
         grace = runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
         interrupted = False
+        terminated = False
+
+        def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
+            nonlocal terminated
+            terminated = True
+            raise KeyboardInterrupt
+
+        if threading.current_thread() is threading.main_thread():
+            leaving.callback(signal.signal, signal.SIGTERM, signal.signal(signal.SIGTERM, on_sigterm))
         while True:
             try:
                 time.sleep(0.02)
@@ -340,8 +369,13 @@ def run_distributed(
                 if interrupted:
                     raise
                 interrupted = True  # Ctrl-C: the same safe stop as `ddarm estop`, then stop all
-                print("ddarm: Ctrl-C: e-stop (safe stop), then stopping every process", file=sys.stderr)
-                send_estop(hub, "Ctrl-C", transport)
+                why = "SIGTERM" if terminated else "Ctrl-C"
+                print(f"ddarm: {why}: e-stop (safe stop), then stopping every process", file=sys.stderr)
+                try:
+                    ack = send_estop(hub, why, transport)
+                    print(f"ddarm: e-stop {describe_estop(ack)}", file=sys.stderr, flush=True)
+                except EstopFailed as e:
+                    print(f"ddarm: e-stop not acknowledged: {e}", file=sys.stderr, flush=True)
                 grace_end = time.monotonic() + runtime.watchdog_timeout + sim.safety.stop_timeout + 10.0
                 while group.procs["supervisor"].poll() is None and time.monotonic() < grace_end:
                     time.sleep(0.02)
@@ -464,31 +498,90 @@ def can_bus_load(
     return out
 
 
-def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) -> None:
-    """Publish an operator e-stop to the run whose supervisor listens on `hub`: the supervisor
-    stops the arm safely (plant damping, then brakes) and ends the run. Best effort."""
-    import dataclasses
+class EstopFailed(Exception):
+    """The e-stop was not acknowledged: no route to the supervisor, or no answer."""
 
-    from bus.messages import KeySpace, MessageType, encode_json
-    from bus.transport import open_transport
+
+ESTOP_CONNECT_S = 1.0  # to reach the supervisor
+ESTOP_ANSWER_S = 1.0  # for its acknowledgement, once reached
+
+
+def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) -> dict[str, Any]:
+    """Publish an operator e-stop to the run whose supervisor listens on `hub` and wait for its
+    acknowledgement (the supervisor's STATUS "estop_ack": whether the safe stop began, at which
+    tick of the plant). A secured run (transport.tls_dir) is reached with the `operator`
+    identity, the only one that may publish the e-stop. Returns the acknowledgement plus
+    "seconds" (request → answer); raises EstopFailed with one line otherwise (no route in
+    ESTOP_CONNECT_S, no answer in ESTOP_ANSWER_S)."""
+    import dataclasses
+    import queue
+    import uuid
+
+    from bus.messages import Json, KeySpace, MessageType, decode, encode_json
+    from bus.transport import ProtocolError, open_transport
 
     base = transport or TransportConfig()
-    config = dataclasses.replace(base, backend="zenoh", connect=(hub,), listen=(), access_control=False)
+    config = dataclasses.replace(
+        base,
+        backend="zenoh",
+        connect=(hub,),
+        listen=(),
+        tls_identity="operator" if base.tls_dir else "",
+        access_control=bool(base.tls_dir and base.access_control),
+    )
+    keys = KeySpace()
+    request = uuid.uuid4().hex
+    answers: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+
+    def on_status(key: str, payload: bytes) -> None:
+        try:
+            msg = decode(payload)
+        except ProtocolError:
+            return
+        if isinstance(msg, Json) and isinstance(msg.body.get("estop_ack"), dict):
+            if msg.body["estop_ack"].get("id") == request:
+                answers.put(msg.body["estop_ack"])
+
     try:
-        with open_transport(config) as bus:
-            pub = bus.publisher(KeySpace().estop, reliable=True)
-            end = time.monotonic() + 2.0
-            while bus.peer_count() == 0 and time.monotonic() < end:
-                time.sleep(0.01)
-            for _ in range(3):  # cheap insurance against a put racing the link's set-up
-                pub.put(
-                    encode_json(
-                        MessageType.CONTROL, {"command": "estop", "reason": reason}, time.monotonic_ns()
-                    )
-                )
-                time.sleep(0.02)
+        bus = open_transport(config)
     except Exception as e:
-        print(f"ddarm: could not send the e-stop to {hub}: {e}", file=sys.stderr)
+        raise EstopFailed(f"cannot open a session to {hub}: {e}") from None
+    with bus:
+        bus.subscribe(keys.status("supervisor"), on_status)
+        pub = bus.publisher(keys.estop, reliable=True)
+        end = time.monotonic() + ESTOP_CONNECT_S
+        while not bus.peer_count() and time.monotonic() < end:
+            time.sleep(0.01)
+        if not bus.peer_count():
+            raise EstopFailed(f"no route to the supervisor at {hub} in {ESTOP_CONNECT_S:g} s")
+        sent = time.monotonic()
+        end = sent + ESTOP_ANSWER_S
+        while time.monotonic() < end:  # again every 100 ms: a put may race the link's set-up
+            pub.put(
+                encode_json(
+                    MessageType.CONTROL,
+                    {"command": "estop", "reason": reason, "id": request},
+                    time.monotonic_ns(),
+                )
+            )
+            try:
+                ack = answers.get(timeout=min(0.1, max(0.0, end - time.monotonic())))
+            except queue.Empty:
+                continue
+            return {**ack, "seconds": round(time.monotonic() - sent, 3)}
+    who = " (was it sent with the operator certificate?)" if base.tls_dir else ""
+    raise EstopFailed(f"the supervisor at {hub} did not answer the e-stop in {ESTOP_ANSWER_S:g} s{who}")
+
+
+def describe_estop(ack: dict[str, Any]) -> str:
+    """One line on what an acknowledged e-stop does."""
+    if ack.get("action") == "safe_stop":
+        what = f"safe stop began at the plant's tick {ack.get('tick')}"
+    elif ack.get("stopping_already"):
+        what = "a safe stop was already under way"
+    else:
+        what = "the arm was not active: it stays at rest and no scheme starts"
+    return f"acknowledged by the supervisor in {ack.get('seconds')} s: {what}"
 
 
 def _recorded(state_file: Path, what: str = "processes") -> dict[str, dict[str, Any]]:

@@ -77,6 +77,8 @@ LOSTs included) and every axis not braked gets the stop damping τ = clip(−J �
     watchdog already braked by its amplifier watchdog before the stop.
 
 braked_tick[j] is the tick of the sample, or of the period, in which axis j's brake engaged.
+A safe stop in ERROR (the plant's own loop failed): every brake engages at once, the stop is
+complete at the tick it reached ("note": "in ERROR: …"), as fail-safe brakes would hold a real arm.
 The plant runs on its own: lockstep, a few periods per on_timeout with no wait for commands
 (and a 20 µs breather between batches, so handlers can run); realtime, on the wall clock as
 before; it keeps publishing samples, past n_ticks if need be. When all six axes are braked and
@@ -546,6 +548,23 @@ class PlantNode(RoleNode):
         reason = str(body.get("reason", ""))
         if self.stopping and not self.done:
             self.counters["safe_stops_ignored"] += 1
+            return
+        if self.state == State.ERROR:  # no loop to damp the axes with: the fail-safe brakes
+            self.counters["safe_stops"] += 1
+            self.stopping = self.done = True
+            for j in range(6):
+                self.plant.engage_brake(j)
+            note = "in ERROR: every brake engaged at once"
+            self.stop_status = {
+                "reason": reason,
+                "note": note,
+                "started_tick": self.k,
+                "braked_tick": [self.k] * 6,
+                "complete_tick": self.k,
+                "duration_s": 0.0,
+                "q_end": [float(x) for x in self.plant.data.qpos],
+            }
+            self.publish_status(**{**self.status_extra(), "safe_stop": self.stop_status})
             return
         if self.state != State.ACTIVE or self.done or self.rec is None:
             self.publish_status(

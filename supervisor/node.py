@@ -173,9 +173,11 @@ class SupervisorNode(RoleNode):
             if key == self.keys.estop:
                 try:
                     estop = decode(payload)
-                    why = str(estop.body.get("reason", "")) if isinstance(estop, Json) else ""
+                    body = estop.body if isinstance(estop, Json) else {}
                 except ProtocolError:
-                    why = ""
+                    body = {}
+                why = str(body.get("reason", ""))
+                self._acknowledge_estop(body.get("id"), recv_ns)
                 self._trouble("estop", "operator", f"operator e-stop{': ' + why if why else ''}")
                 continue
             try:
@@ -189,6 +191,9 @@ class SupervisorNode(RoleNode):
                     print(f"supervisor: dropped telemetry on {key}: {e}", file=sys.stderr, flush=True)
                 continue
             if isinstance(msg, Telemetry):
+                if key != self.keys.telemetry(msg.node):  # a node's file comes on its own key
+                    self.counters["misattributed"] = self.counters.get("misattributed", 0) + 1
+                    continue
                 store_telemetry(msg, self.telemetry_dir)
                 self.telemetry_received.setdefault((msg.node, msg.label), set()).add(msg.file)
                 continue
@@ -196,7 +201,8 @@ class SupervisorNode(RoleNode):
                 continue
             body = msg.body
             node = str(body.get("node"))
-            if node not in NODES:
+            if node not in NODES or key != self.keys.status(node):  # a STATUS speaks for its key's node
+                self.counters["misattributed"] = self.counters.get("misattributed", 0) + 1
                 continue
             self.status[node] = body
             arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
@@ -319,6 +325,21 @@ class SupervisorNode(RoleNode):
                     watchdog_own_stalls=self.own_stalls,
                     silence_counted_ms=round(counted * 1e3, 1),
                 )
+
+    def _acknowledge_estop(self, request: Any, recv_ns: int) -> None:
+        """Answer an e-stop at once, on this node's STATUS (`ddarm estop` waits for it): what the
+        stop does now ("safe_stop": the arm is active, its safe stop is commanded now; "held":
+        not active, no scheme starts), the plant's tick, and when it arrived here."""
+        plant = self.status.get("plant", {})
+        self.publish_status(
+            estop_ack={
+                "id": str(request) if request is not None else None,
+                "action": "safe_stop" if self.watching and not self.stopping else "held",
+                "stopping_already": self.stopping,
+                "tick": int(plant.get("tick", 0)) if isinstance(plant.get("tick", 0), int) else 0,
+                "received_ns": recv_ns,
+            }
+        )
 
     def _trouble(self, kind: str, node: str, message: str, **detail: Any) -> None:
         """While watching: a safe stop (raised once); while stopping: noted; otherwise RunFailed."""

@@ -92,3 +92,14 @@ def test_a_stall_does_not_hide_a_silent_axis_for_long(plant):
         on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
     assert node.plant.braked.tolist() == [False, False, True, False, False, False]
     assert np.count_nonzero(node.plant.braked) == 1
+
+
+def test_a_safe_stop_in_error_engages_every_brake_at_once(plant):
+    """The plant's loop failed (ERROR): a safe stop still holds the arm, with the brakes."""
+    node, clock, samples = plant
+    for _ in range(5):
+        on_time_tick(node, clock, samples)
+    node.fail("a stand-in failure")
+    node.on_command("safe_stop", {"command": "safe_stop", "reason": "test"})
+    assert node.plant.braked.all() and node.done
+    assert node.stop_status["complete_tick"] == node.k and "ERROR" in node.stop_status["note"]

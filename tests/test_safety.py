@@ -275,6 +275,7 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
             timeout=60,
         )
         assert estop.returncode == 0, estop.stderr
+        assert "acknowledged by the supervisor" in estop.stdout and "safe stop began" in estop.stdout
         out = proc.stdout.read()
         proc.wait(timeout=120)
     finally:
@@ -301,6 +302,7 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
             proc.wait(timeout=60)
     err = stderr.text()
     assert proc.returncode == 130, err
+    assert "e-stop acknowledged by the supervisor" in err
     latest = max((d for d in tmp_path.iterdir() if d != run_dir), key=lambda d: d.stat().st_mtime)
     summary = json.loads((latest / "summary.json").read_text())
     assert summary["safe_stop"]["kind"] == "estop" and "Ctrl-C" in summary["safe_stop"]["reason"]

@@ -79,3 +79,26 @@ def test_the_supervisor_asks_again_for_a_file_not_in_after_the_ack_and_gets_it(t
             sup.collect_telemetry(["joint3"], 1, "01-CT3", 2.0, "joint3's telemetry")
         assert len(asked) >= 2  # asked every TELEMETRY_REASK_S until the time-out
         sup.close()
+
+
+def test_a_status_or_telemetry_naming_another_node_than_its_key_is_dropped_and_counted(tmp_path):
+    """joint1 speaking for joint5 (a STATUS on status/joint1 saying node joint5, a file of joint5
+    on telemetry/joint1): the supervisor drops both and counts them; its own key's pass."""
+    import numpy as np
+
+    from supervisor.node import SupervisorNode
+
+    with InProcTransport(TransportConfig(backend="inproc", hub="test-misattributed")) as transport:
+        sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
+        sup.heartbeat_timeout = 60.0
+        as_joint1 = transport.publisher("ddarm/status/joint1", reliable=True)
+        files_joint1 = transport.publisher("ddarm/telemetry/joint1", reliable=True)
+        rec = Recorder(4, {"q": ()})
+        rec["q"][:] = np.arange(4.0)
+        as_joint1.put(m.encode_json(m.MessageType.STATUS, {"node": "joint5", "state": "error"}, 0))
+        files_joint1.put(m.encode_telemetry("joint5", "00-CT3", "joint5.npz", rec.npz_bytes(), 0))
+        as_joint1.put(m.encode_json(m.MessageType.STATUS, {"node": "joint1", "state": "inactive"}, 0))
+        sup.pump(lambda: "joint1" in sup.status, 5.0, "joint1's own status")
+        assert "joint5" not in sup.status and sup.counters["misattributed"] == 2
+        assert not (tmp_path / "00-CT3" / "joint5.npz").exists()
+        sup.close()
