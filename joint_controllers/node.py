@@ -116,6 +116,7 @@ class JointNode(RoleNode):
             None  # k, sample_time, sample sim_time, deadline_ns
         )
         self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
+        self.last_k = -1  # the newest row whose sample was handled
         self.plant_t0_ns: int | None = None  # the plant's schedule: wire tick K due at t0 + K·T
         self.counters.update(
             deadline_misses=0,
@@ -124,6 +125,7 @@ class JointNode(RoleNode):
             stray=0,
             lost_samples=0,
             stall_misses=0,
+            stale_samples=0,
             bad_torques=0,
             warmup_misses=0,
             warm_start_samples=0,
@@ -157,6 +159,7 @@ class JointNode(RoleNode):
         self.warm_pending = None
         self.pending_overdue = False
         self.plant_t0_ns = None
+        self.last_k = -1
 
     def on_activate(self, body: dict[str, Any]) -> None:
         if len(self.segments) != self.expected_segments:
@@ -170,6 +173,7 @@ class JointNode(RoleNode):
         self.end_of_activity()
         self.controller = None
         self.pending = None
+        self.warm_pending = None  # its deadline must not fire once the controller is gone
 
     def status_extra(self) -> dict[str, Any]:
         extra: dict[str, Any] = {"segments": len(self.segments), "expected_segments": self.expected_segments}
@@ -245,6 +249,10 @@ class JointNode(RoleNode):
         if not 0 <= k < self.n_ticks or self.controller is None or self.rec is None:
             self.counters["stray"] += 1
             return
+        if k <= self.last_k:  # a tick handled already (replayed or duplicated): never twice
+            self.counters["stale_samples"] += 1
+            return
+        self.last_k = k
         if self.pending is not None:  # the previous tick never got its torque: fall back now
             self._fallback(host_stalled=self.pending_overdue or overdue)
         self.pending_overdue = overdue
@@ -376,6 +384,9 @@ class JointNode(RoleNode):
         sample's wire tick; nothing recorded."""
         assert self.controller is not None
         h = msg.header
+        if self.last_warm_k is not None and h.k <= self.last_warm_k:  # handled already
+            self.counters["stale_samples"] += 1
+            return
         if self.warm_pending is not None:  # the previous warm tick's τ never came
             self._warm_fallback()
         self.counters["warm_start_samples"] += 1
@@ -409,6 +420,8 @@ class JointNode(RoleNode):
 
     def on_timeout(self) -> None:
         now = time.monotonic_ns()
+        if self.state != State.ACTIVE or self.controller is None:
+            return
         if self.warm_pending is not None and self.runtime.clock == "realtime" and now >= self.warm_pending[3]:
             self._warm_fallback()
         if self.pending is not None and self.runtime.clock == "realtime" and now >= self.pending[3]:
