@@ -301,6 +301,164 @@ def _decode_telemetry(head: Header, body: bytes) -> Telemetry:
     return Telemetry(head, node, label, file, data)
 
 
+# -- the control plane's bodies, checked on decode -------------------------------------------
+#
+# A CONTROL or STATUS body is a JSON object whose known fields must have the types below (other
+# fields pass: a newer peer may add some); anything else is a ProtocolError at `decode`, so no
+# node ever reads a malformed field (the receiver counts it as malformed and drops it).
+
+MAX_JSON_BYTES = 1 << 20  # a control-plane body larger than this is refused unparsed
+MAX_INT = 2**63 - 1
+
+_Check = Any  # a function (value) -> error text, or "" when the value is fine
+
+
+def _int(lo: int = -MAX_INT, hi: int = MAX_INT) -> _Check:
+    def check(v: Any) -> str:
+        if isinstance(v, bool) or not isinstance(v, int):
+            return "not an integer"
+        return "" if lo <= v <= hi else f"outside [{lo}, {hi}]"
+
+    return check
+
+
+def _num(v: Any) -> str:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return "not a number"
+    return "" if math.isfinite(v) else "not finite"
+
+
+def _str(v: Any) -> str:
+    return "" if isinstance(v, str) and len(v) <= 65536 else "not a string (≤ 64 KiB)"
+
+
+def _name(v: Any) -> str:
+    return "" if isinstance(v, str) and PLAIN_NAME.fullmatch(v) else "not a plain name"
+
+
+def _bool(v: Any) -> str:
+    return "" if isinstance(v, bool) else "not true/false"
+
+
+def _optional(check: _Check) -> _Check:
+    return lambda v: "" if v is None else check(v)
+
+
+def _list(check: _Check, max_len: int = 4096, length: int | None = None) -> _Check:
+    def run(v: Any) -> str:
+        if not isinstance(v, list) or len(v) > max_len or (length is not None and len(v) != length):
+            return f"not a list of {length if length is not None else f'≤ {max_len}'} items"
+        return next((f"item {i}: {e}" for i, x in enumerate(v) if (e := check(x))), "")
+
+    return run
+
+
+def _object(fields: dict[str, _Check], required: tuple[str, ...] = ()) -> _Check:
+    def run(v: Any) -> str:
+        if not isinstance(v, dict):
+            return "not an object"
+        missing = [f for f in required if f not in v]
+        if missing:
+            return f"missing {', '.join(missing)}"
+        for f, check in fields.items():
+            if f in v and (e := check(v[f])):
+                return f"{f}: {e}"
+        return ""
+
+    return run
+
+
+def _mapping(check: _Check) -> _Check:
+    def run(v: Any) -> str:
+        if not isinstance(v, dict) or len(v) > 4096:
+            return "not an object"
+        return next((f"{k}: {e}" for k, x in v.items() if (e := check(x))), "")
+
+    return run
+
+
+_TICK = _int(0, 2**32)
+NODE_STATES = ("unconfigured", "inactive", "active", "finalized", "error")  # bus.node.State
+_NS = _int(-MAX_INT, MAX_INT)
+
+#: STATUS: the fields the supervisor and the nodes read (bus.node.Node.publish_status and the
+#: roles' status_extra write them)
+STATUS_BODY = _object(
+    {
+        "node": _name,
+        "state": lambda v: (
+            "" if v in ("unconfigured", "inactive", "active", "finalized", "error") else "unknown"
+        ),
+        "seq": _int(0),
+        "pid": _int(0, 2**31),
+        "counters": _mapping(_int()),
+        "error": _str,
+        "detail": _str,
+        "ack": _str,
+        "run": _optional(_int(0, 65535)),
+        "refused": _str,
+        "telemetry": _list(_name, 64),
+        "peers": _optional(_int(0, 4096)),
+        "clock_seq": _optional(_int()),
+        "clock_t0": _optional(_NS),
+        "clock_node": _NS,
+        "tick": _TICK,
+        "n_ticks": _TICK,
+        "done": _bool,
+        "braked": _list(_int(1, 6), 6),
+        "watchdog": _mapping(_TICK),
+        "segments": _int(0, 65535),
+        "expected_segments": _int(-1, 65535),
+        "fault": _object(
+            {"kind": _name, "tick": _TICK, "consecutive": _int(0), "error": _num, "joint": _int(0, 6)},
+            required=("kind", "tick"),
+        ),
+        "safe_stop": _object(
+            {
+                "reason": _str,
+                "started_tick": _TICK,
+                "complete_tick": _TICK,
+                "braked_tick": _list(_optional(_TICK), 6),
+                "duration_s": _num,
+                "detected_ns": _NS,
+            }
+        ),
+        "warm_start": _object({"start_tick": _TICK, "seconds": _num, "on_time_in_a_row": _int(0)}),
+        "estop_ack": _object({"id": _optional(_str), "action": _name, "tick": _TICK, "received_ns": _NS}),
+    },
+    required=("node",),  # the plant's `start` message has no state
+)
+
+#: CONTROL: the supervisor's commands (supervisor.node) and their fields
+CONTROL_BODY = _object(
+    {
+        "command": _name,
+        "nodes": _optional(_list(_name, 16)),
+        "run_index": _optional(_int(0, 65535)),
+        "label": _name,
+        "scheme": _name,
+        "n_ticks": _int(1, 2**32),
+        "q0": _list(_num, length=6),
+        "segments": _list(_int(0, 65535), length=6),
+        "clock": _name,
+        "reason": _str,
+        "detected_ns": _num,
+        "seq": _optional(_int()),
+        "t0": _optional(_NS),
+        "files": _list(_name, 64),
+        "id": _optional(_str),
+    },
+    required=("command",),
+)
+
+
+def check_body(mtype: MessageType, obj: Any) -> None:
+    """ProtocolError if a CONTROL or STATUS body is not an object with well-typed known fields."""
+    error = (STATUS_BODY if mtype == MessageType.STATUS else CONTROL_BODY)(obj)
+    if error:
+        raise ProtocolError(f"{mtype.name}: {error}")
+
+
 def decode(payload: bytes) -> Message:
     """Decode any message. Raises ProtocolVersionError for another protocol version and
     ProtocolError for anything malformed (short, unknown type, wrong length, bad JSON)."""
@@ -320,12 +478,13 @@ def decode(payload: bytes) -> Message:
     head = Header(mtype, joint, k, sample_time, sim_time, send_ns)
     body = payload[HEADER.size :]
     if mtype in (MessageType.CONTROL, MessageType.STATUS):
+        if len(body) > MAX_JSON_BYTES:
+            raise ProtocolError(f"{mtype.name}: body of {len(body)} bytes, more than {MAX_JSON_BYTES}")
         try:
             obj = json.loads(body)
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ProtocolError(f"{mtype.name}: bad JSON: {e}") from None
-        if not isinstance(obj, dict):
-            raise ProtocolError(f"{mtype.name}: JSON body is not an object")
+        except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, 5000-digit ints, deep nests
+            raise ProtocolError(f"{mtype.name}: bad JSON: {str(e)[:200]}") from None
+        check_body(mtype, obj)
         return Json(head, obj)
     if mtype == MessageType.TELEMETRY:
         return _decode_telemetry(head, body)

@@ -233,9 +233,8 @@ class Node:
         """Decode one message and dispatch it: CONTROL to the lifecycle, the rest to on_message."""
         try:
             msg = decode(payload)
-        except ProtocolVersionError as e:
+        except ProtocolVersionError:  # dropped and counted: a stray peer must not stop this node
             self.counters["wrong_version"] += 1
-            self.fail(f"refusing peer on {key}: {e}")
             return
         except ProtocolError:
             self.counters["malformed"] += 1

@@ -45,6 +45,10 @@ DYNAMICS_FIELDS: dict[str, tuple[int, ...]] = {
 }
 
 
+#: an input this many ticks past the newest τ sent is no joint's (counted stray, never held)
+MAX_TICKS_AHEAD = 1000
+
+
 class _Slot:
     __slots__ = ("q", "v", "u", "have", "sim_time", "sample_time")
 
@@ -72,8 +76,11 @@ class DynamicsNode(RoleNode):
         self.listen(self.keys.start)  # the warm start's start tick (realtime)
         self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
         self.slots: dict[int, _Slot] = {}
+        self.newest_computed = -1  # wire tick of the newest τ sent
         self.rec: Recorder | None = None
-        self.counters.update(computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0)
+        self.counters.update(
+            computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
+        )
         self.last_input = np.zeros((6, 3))  # (q, v̂, u) of each joint's newest input
 
     def on_configure(self, body: dict[str, Any]) -> None:
@@ -81,9 +88,10 @@ class DynamicsNode(RoleNode):
         self.scheme = Scheme.parse(body["scheme"])
         self.n_ticks = int(body["n_ticks"])
         self.slots = {}
+        self.newest_computed = -1
         self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
         self.base = 0 if self.runtime.clock == "lockstep" else None
-        for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs"):
+        for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
         self.last_input = np.zeros((6, 3))
 
@@ -141,6 +149,12 @@ class DynamicsNode(RoleNode):
         if not self.scheme.uses_dynamics_server or (row is not None and row >= self.n_ticks):
             self.counters["stray"] += 1
             return
+        if k <= self.newest_computed:  # τ(k) went out already: a replayed or duplicated state
+            self.counters["stale_inputs"] += 1
+            return
+        if k > self.newest_computed + MAX_TICKS_AHEAD and self.newest_computed >= 0:
+            self.counters["stray"] += 1  # far in the future: no joint sends that (a forged tick)
+            return
         slot = self.slots.get(k)
         if slot is None:
             slot = self.slots[k] = _Slot()
@@ -184,6 +198,7 @@ class DynamicsNode(RoleNode):
             if publish_ns - complete_ns > self.deadlines.dynamics_budget * 1e9:
                 self.counters["budget_misses"] += 1
         del self.slots[k]
+        self.newest_computed = k
         for old in [t for t in self.slots if t < k]:
             del self.slots[old]
             self.counters["incomplete"] += 1

@@ -94,6 +94,7 @@ class SupervisorNode(RoleNode):
         super().__init__("supervisor", transport, sim, runtime, keys)
         self.telemetry_dir = Path(telemetry_dir)  # the nodes' files arrive over the bus (TELEMETRY)
         self.telemetry_received: dict[tuple[str, str], set[str]] = {}  # (node, label) → files
+        self.wrong_version_seen = ""  # the last message of another protocol version dropped
         self.active_cpu_s = 0.0  # CPU s of this process while the last scheme's arm was active
         self.telemetry_expected: dict[str, list[str]] = {}  # node → files its deactivate ack lists
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
@@ -154,6 +155,8 @@ class SupervisorNode(RoleNode):
             if now > end:
                 missing = [n for n in NODES if n not in self.status]
                 hint = f" (never heard from: {', '.join(missing)})" if missing else ""
+                if missing and self.wrong_version_seen:
+                    hint += f"; dropped messages of another protocol version, e.g. {self.wrong_version_seen}"
                 raise StepTimeout(
                     f"timed out after {timeout * self.runtime.timeout_scale:g} s waiting for {what}{hint}"
                 )
@@ -182,9 +185,10 @@ class SupervisorNode(RoleNode):
                 continue
             try:
                 msg = decode(payload)
-            except ProtocolVersionError as e:
+            except ProtocolVersionError as e:  # dropped and counted, and named if a node stays silent
                 self.counters["wrong_version"] += 1
-                raise RunFailed(f"refusing peer on {key}: {e}") from None
+                self.wrong_version_seen = f"{key}: {e}"
+                continue
             except ProtocolError as e:
                 self.counters["malformed"] += 1
                 if key.startswith(f"{self.keys.prefix}/telemetry/"):  # a lost file is worth a line

@@ -230,7 +230,9 @@ def assemble(
             "dynamics_budget": budget,
             "total": fallbacks + plant_late,
         },
-        "deadline_miss_rate": round((fallbacks + plant_late) / (6 * n), 6),
+        "deadline_miss_rate": round(
+            (fallbacks + plant_late) / (6 * max(n, 1)), 6
+        ),  # n = 0: stopped in the warm start
         # ticks with at least one joint's fallback or one command late at the plant
         "late_share": round(
             float(((np.nan_to_num(stack("fallback")) + np.nan_to_num(plant["late"])) > 0).any(axis=1).sum())

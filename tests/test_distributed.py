@@ -132,7 +132,7 @@ def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path)
     assert kinds["total"] == kinds["joint_fallbacks"] + kinds["late_at_plant"] == summary["deadline_misses"]
     for hop in ("sample", "command", "sample_to_applied"):
         assert summary["latency_us"][hop]["n"] > 0
-    assert set(summary["cpu_s"]) == {"plant", "dynamics", *(f"joint{j}" for j in range(1, 7))}
+    assert set(summary["cpu_s"]) == {"supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7))}
     run = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     assert np.isfinite(run["q"]).all()
     assert not ddarm_processes_with(str(run_dir))

@@ -76,16 +76,16 @@ def test_control_for_other_nodes_is_ignored(bus):
     assert node.state == State.UNCONFIGURED and node.calls == []
 
 
-def test_peer_with_another_protocol_version_puts_the_node_in_error_saying_why(bus):
+def test_a_message_of_another_protocol_version_is_dropped_and_counted_the_node_lives_on(bus):
+    """A stray peer speaking another version must not stop a node (a fuzzed bus carries such
+    messages too): dropped, counted in `wrong_version` (STATUS counters), state unchanged."""
     node = Probe(bus)
-    seen = statuses(bus)
     payload = bytearray(encode_command(0, 1, 0.0, 0.0, 0, 1.0, 0))
     payload[0] += 1
-    bus.subscribe("x/**", lambda k, p: None)
     node.listen("x/cmd")
+    before = node.state
     bus.publisher("x/cmd").put(bytes(payload))
-    assert node.state == State.ERROR
-    assert "protocol v2" in seen[-1]["error"] and "v1" in seen[-1]["error"]
+    assert node.state == before and node.counters["wrong_version"] == 1
 
 
 def test_malformed_message_is_counted_and_dropped(bus):
