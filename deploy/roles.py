@@ -220,6 +220,7 @@ def run_supervisor(
             )
             stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
             stats["cpu_s"]["supervisor"] = round(node.active_cpu_s, 4)  # the ninth process
+            stats["counters"]["supervisor"] = {k: v for k, v in node.counters.items() if v}
             warm = node.status.get("plant", {}).get("warm_start")
             if warm:  # realtime: how long the loop ran, arm held, before the trajectory's t = 0
                 stats["warm_start"] = warm
