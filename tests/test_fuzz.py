@@ -92,8 +92,10 @@ def harmless(payload: bytes) -> bool:
     return msg.header.k < 50 or msg.header.k >= 100_000
 
 
-def bad_message(rng: random.Random) -> tuple[str, bytes]:
-    """(kind, payload): one bad message."""
+def bad_message(rng: random.Random) -> tuple[str, bytes, str]:
+    """(kind, payload, key): one bad message and where to put it (a bad STATUS on its node's own
+    key half of the time, a bad CONTROL on `control`, so that they get past the key binding;
+    anything else on any key)."""
     while True:
         kind = rng.choice(
             [
@@ -111,6 +113,7 @@ def bad_message(rng: random.Random) -> tuple[str, bytes]:
             ]
         )
         base = rng.choice(templates(rng.randrange(0, 50)))
+        key = rng.choice(KEYS)
         if kind == "truncated":
             out = base[: rng.randrange(0, len(base))]
         elif kind == "bit-flipped":
@@ -130,25 +133,31 @@ def bad_message(rng: random.Random) -> tuple[str, bytes]:
             out = bytes([rng.choice([0, 2, 255])]) + base[1:]
         elif kind == "bad status":
             out = m.HEADER.pack(m.PROTOCOL_VERSION, MessageType.STATUS, m.ALL_JOINTS, 0, 0.0, 0.0, 0)
-            out += json.dumps(rng.choice(BAD_STATUS)).encode()
+            body = rng.choice(BAD_STATUS)
+            out += json.dumps(body).encode()
+            node = body.get("node") if isinstance(body, dict) else None
+            if f"ddarm/status/{node}" in KEYS and rng.random() < 0.5:
+                key = f"ddarm/status/{node}"
         elif kind == "bad control":
             out = m.HEADER.pack(m.PROTOCOL_VERSION, MessageType.CONTROL, m.ALL_JOINTS, 0, 0.0, 0.0, 0)
             out += json.dumps(rng.choice(BAD_CONTROL)).encode()
+            if rng.random() < 0.5:
+                key = "ddarm/control"
         elif kind == "deep JSON":
             t = rng.choice([MessageType.STATUS, MessageType.CONTROL])
             out = m.HEADER.pack(m.PROTOCOL_VERSION, t, m.ALL_JOINTS, 0, 0.0, 0.0, 0)
             out += rng.choice([b"[" * 10_000, b'{"a":' * 10_000, b'{"node": ' + b"9" * 5000 + b"}"])
         else:
             out = rng.randbytes(rng.randrange(0, 300))
-        if harmless(out):
-            return kind, out
+        if kind in ("bad status", "bad control") or harmless(out):  # those two: bad as written
+            return kind, out, key
 
 
 def test_the_fuzzer_only_sends_bad_input_and_decode_never_raises_anything_else():
     rng = random.Random(SEED)
     kinds = {}
     for _ in range(20_000):
-        kind, payload = bad_message(rng)
+        kind, payload, _ = bad_message(rng)
         kinds[kind] = kinds.get(kind, 0) + 1
     assert len(kinds) == 11 and min(kinds.values()) > 1000, kinds
     big = m.HEADER.pack(m.PROTOCOL_VERSION, MessageType.STATUS, 0, 0, 0.0, 0.0, 0) + b" " * (1 << 20) + b"{}"
@@ -203,8 +212,8 @@ class Fuzzer(threading.Thread):
                     + json.dumps({"node": "joint3", "state": "active", "pad": "x" * (1 << 20)}).encode()
                 )
             for _ in range(N_MESSAGES):
-                kind, payload = bad_message(rng)
-                pubs[rng.choice(KEYS)].put(payload)
+                kind, payload, key = bad_message(rng)
+                pubs[key].put(payload)
                 self.sent[kind] = self.sent.get(kind, 0) + 1
 
 
