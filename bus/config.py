@@ -74,6 +74,16 @@ class KalmanConfig:
     min_bandwidth_factor: float = 3.0
 
 
+def in_range(what: str, value: Any, lo: float, hi: float, integer: bool = False, unit: str = "") -> None:
+    """ConfigError unless `value` is a finite number (an integer if `integer`) in [lo, hi]."""
+    kind = int if integer else (int, float)
+    number = isinstance(value, kind) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and lo <= value <= hi):
+        what_kind = "an integer" if integer else "a finite number"
+        units = f" {unit}" if unit else ""
+        raise ConfigError(f"{what} = {value!r}: must be {what_kind} in [{lo:g}, {hi:g}]{units}")
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """The plant's own safety hardware (plant_sim): holding brakes, amplifier watchdogs, safe stop.
@@ -100,6 +110,7 @@ class SafetyConfig:
     stop_timeout: float = 2.0
 
     def __post_init__(self) -> None:
+        in_range("safety.watchdog_ticks", self.watchdog_ticks, 0, 10_000, integer=True)
         object.__setattr__(self, "brake_torque", tuple(float(x) for x in self.brake_torque))
         if len(self.brake_torque) != 6 or not all(math.isfinite(x) and x > 0 for x in self.brake_torque):
             raise ConfigError("safety.brake_torque must be six finite torques > 0 N·m")
@@ -152,6 +163,22 @@ class SimConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
+        # ranges first (a NaN or an infinity would pass the comparisons below)
+        in_range("period", self.period, 1e-4, 1.0, unit="s")
+        in_range("physics_substep", self.physics_substep, 1e-5, 5e-4 + 1e-12, unit="s")
+        in_range("compute_delay", self.compute_delay, 0.0, 1.0, unit="s")
+        in_range("settle_time", self.settle_time, 0.0, 60.0, unit="s")
+        in_range("tail_time", self.tail_time, 0.0, 60.0, unit="s")
+        in_range("encoder_bits", self.encoder_bits, 0, 32, integer=True)  # counts ride as int64
+        in_range("velocity_noise_std", self.velocity_noise_std, 0.0, 10.0, unit="rad/s")
+        in_range("encoder_noise_std", self.encoder_noise_std, 0.0, 1.0, unit="rad")
+        in_range("mismatch", self.mismatch, 0.0, 0.999999)
+        in_range("mismatch_seed", self.mismatch_seed, 0, 2**32 - 1, integer=True)
+        in_range("noise_seed", self.noise_seed, 0, 2**32 - 1, integer=True)
+        in_range("kalman.jerk_psd", self.kalman.jerk_psd, 1e-12, 1e12)
+        if self.kalman.encoder_std is not None:
+            in_range("kalman.encoder_std", self.kalman.encoder_std, 1e-15, 1.0, unit="rad")
+        in_range("kalman.min_bandwidth_factor", self.kalman.min_bandwidth_factor, 0.0, 100.0)
         substeps = self.period / self.physics_substep
         if self.period <= 0 or self.physics_substep <= 0 or self.physics_substep > 0.0005 + 1e-12:
             raise ConfigError("period must be > 0 and physics_substep in (0, 0.5 ms]")
@@ -211,7 +238,7 @@ class SimConfig:
         try:
             with open(path, "rb") as f:
                 return cls.from_dict(tomllib.load(f))
-        except (OSError, tomllib.TOMLDecodeError) as e:
+        except (OSError, tomllib.TOMLDecodeError, ConfigError) as e:
             raise ConfigError(f"{path}: {e}") from None
 
 
@@ -351,6 +378,18 @@ class RuntimeConfig:
                 raise ConfigError(f"process_faults: {pf!r}: needs action kill|stop and a node")
             if not (isinstance(pf.get("at"), int | float) and pf["at"] >= 0):
                 raise ConfigError(f"process_faults: {pf!r}: needs at ≥ 0 s")
+        in_range("max_consecutive_misses", self.max_consecutive_misses, 1, 2**31, integer=True)
+        in_range("tracking_error_limit", self.tracking_error_limit, 1e-6, 1e9, unit="rad")
+        in_range("timeout_scale", self.timeout_scale, 1.0, 1e4)
+        in_range("overrun_threshold", self.overrun_threshold, 1e-3, 1e3)
+        in_range("fault_seed", self.fault_seed, 0, 2**32 - 1, integer=True)
+        for name in ("heartbeat_period", "heartbeat_timeout"):
+            if getattr(self, name) is not None:
+                in_range(name, getattr(self, name), 1e-3, 3600.0, unit="s")
+        for name in ("torque_wait", "apply_deadline", "dynamics_budget"):
+            if getattr(self, name) is not None:
+                in_range(name, getattr(self, name), 1e-6, 10.0, unit="s")
+        in_range("lockstep_timeout", self.lockstep_timeout, 1e-3, 86400.0, unit="s")
         if not (math.isfinite(self.dynamics_slow) and self.dynamics_slow >= 0):
             raise ConfigError("dynamics_slow must be a finite time ≥ 0 s")
         if self.max_consecutive_misses < 1:

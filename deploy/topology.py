@@ -56,6 +56,12 @@ from bus.node import NODE_NAMES
 SAFE_PATH = re.compile(r"/[A-Za-z0-9_./+-]*")
 
 
+#: a plain name (hosts, the topology's own): no spaces, quotes or path separators
+PLAIN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: an IPv4/IPv6 address or a host name
+ADDRESS = re.compile(r"[A-Za-z0-9:._%-]{1,253}")
+
+
 def is_safe_path(path: object) -> bool:
     """An absolute path of SAFE_PATH characters with no `..` step (fit for a remote command line)."""
     return isinstance(path, str) and bool(SAFE_PATH.fullmatch(path)) and "/../" not in f"{path}/"
@@ -110,19 +116,38 @@ def load_topology(path: str | Path) -> Topology:
             raise ConfigError(
                 f"{path}: host {hname!r}: only 'exec', 'address', 'workdir' and 'can' are allowed"
             )
+        if not PLAIN.fullmatch(hname):
+            raise ConfigError(f"{path}: host name {hname!r}: letters, digits, -, _ and . only")
         prefix = h.get("exec", f"ssh {hname}")
+        if not isinstance(prefix, str):
+            raise ConfigError(
+                f"{path}: host {hname!r}: exec must be a command line (a string), got {prefix!r}"
+            )
+        try:
+            exec_prefix = tuple(shlex.split(prefix))
+        except ValueError as e:  # e.g. an unclosed quote
+            raise ConfigError(f"{path}: host {hname!r}: exec {prefix!r}: {e}") from None
+        address = h.get("address", "127.0.0.1")
+        if not (isinstance(address, str) and ADDRESS.fullmatch(address)):
+            raise ConfigError(
+                f"{path}: host {hname!r}: address must be an IP address or host name, got {address!r}"
+            )
         can = _links(path, f"hosts.{hname}.can", h.get("can", {}))
         workdir = h.get("workdir")
         if workdir is not None and not is_safe_path(workdir):
             raise ConfigError(
                 f"{path}: host {hname!r}: workdir must be an absolute path of letters, digits and _ . / + -"
             )
-        address = str(h.get("address", "127.0.0.1"))
-        hosts[hname] = Host(hname, tuple(shlex.split(prefix)), address, can, workdir)
+        hosts[hname] = Host(hname, exec_prefix, address, can, workdir)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] tables")
     placement: dict[str, str] = {}
-    for role, hname in (data.get("roles") or {}).items():
+    roles = data.get("roles") or {}
+    if not isinstance(roles, dict):
+        raise ConfigError(f'{path}: [roles] must be a table of role = "host"')
+    for role, hname in roles.items():
+        if not isinstance(hname, str):
+            raise ConfigError(f"{path}: role {role!r}: the host must be a name (a string), got {hname!r}")
         if hname not in hosts:
             raise ConfigError(f"{path}: role {role!r} is placed on unknown host {hname!r}")
         if role == "joints":
@@ -139,7 +164,10 @@ def load_topology(path: str | Path) -> Topology:
     if port is not None and not (isinstance(port, int) and 0 < port < 65536):
         raise ConfigError(f"{path}: zenoh_port must be a TCP port number")
     links = _links(path, "links", data.get("links", {}))
-    return Topology(str(data.get("name", Path(path).stem)), hosts, placement, port, str(path), links=links)
+    name = data.get("name", Path(path).stem)
+    if not (isinstance(name, str) and PLAIN.fullmatch(name)):
+        raise ConfigError(f"{path}: name {name!r}: letters, digits, -, _ and . only")
+    return Topology(name, hosts, placement, port, str(path), links=links)
 
 
 def _links(path: str | Path, where: str, table: Any) -> dict[str, str]:

@@ -2,7 +2,7 @@
 
 A trajectory file (TOML) lists waypoints, each a time t (s) and six joint angles q (rad):
 
-    name = "my move"          # optional
+    name = "my-move"          # optional: letters, digits, -, _, . (it names files)
     blend = 0.5               # optional, s
     [[waypoint]]
     t = 0.5
@@ -48,6 +48,7 @@ the joint (numbered from 1).
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,6 +68,14 @@ _WAYPOINT_KEYS = {"t", "q"}
 #: Tolerance on the time rules (s) and on the acceleration limit (rad/s²).
 _T_TOL = 1e-9
 _A_TOL = 1e-9
+#: what a trajectory file may ask for: waypoint times in [0, MAX_T] s at least MIN_SPACING s
+#: apart, a blend in [MIN_BLEND, MAX_BLEND] s, at most MAX_WAYPOINTS (each joint's segments must
+#: fit the SEGMENT message's 16-bit count), a name of letters, digits, -, _ and .
+MAX_T = 3600.0
+MIN_SPACING = 1e-3
+MIN_BLEND, MAX_BLEND = 1e-3, 60.0
+MAX_WAYPOINTS = 10_000
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 class TrajectoryError(ValueError):
@@ -165,17 +174,19 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
             f"unknown top-level key(s) {', '.join(sorted(unknown))}; expected {', '.join(sorted(_TOP_KEYS))}",
         )
     name = data.get("name", default_name)
-    if not isinstance(name, str):
-        raise _error(label, f"name must be a string, got {name!r}")
+    if not isinstance(name, str) or not NAME.fullmatch(name):
+        raise _error(label, f"name must be letters, digits, -, _ or . (up to 64; no path), got {name!r}")
     blend = None if data.get("blend") is None else _number(data["blend"], "blend", label)
-    if blend is not None and blend <= 0:
-        raise _error(label, f"blend must be > 0 s, got {blend} s")
+    if blend is not None and not MIN_BLEND <= blend <= MAX_BLEND:
+        raise _error(label, f"blend must be in [{MIN_BLEND:g}, {MAX_BLEND:g}] s, got {blend} s")
 
     wps = data.get("waypoint")
     if wps is None or (isinstance(wps, list) and not wps):
         raise _error(label, "no waypoints: expected a list of [[waypoint]] tables with t and q")
     if not isinstance(wps, list) or not all(isinstance(w, dict) for w in wps):
         raise _error(label, "waypoint must be a list of [[waypoint]] tables")
+    if len(wps) > MAX_WAYPOINTS:
+        raise _error(label, f"{len(wps)} waypoints: at most {MAX_WAYPOINTS}")
 
     times, angles = [], []
     for i, w in enumerate(wps, start=1):
@@ -196,12 +207,13 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
     q = np.array(angles)
 
     for i in range(len(t)):
-        if t[i] < 0:
-            raise _error(label, f"waypoint {i + 1}: t must be >= 0 s, got {t[i]} s")
-        if i and t[i] <= t[i - 1]:
+        if not 0 <= t[i] <= MAX_T:
+            raise _error(label, f"waypoint {i + 1}: t must be in [0, {MAX_T:g}] s, got {t[i]} s")
+        if i and t[i] - t[i - 1] < MIN_SPACING:
             raise _error(
                 label,
-                f"waypoint {i + 1}: t must be greater than waypoint {i}'s t ({t[i - 1]} s), got {t[i]} s",
+                f"waypoint {i + 1}: t must be at least {MIN_SPACING:g} s after waypoint {i}'s t "
+                f"({t[i - 1]} s), got {t[i]} s",
             )
     if blend is not None:
         if t[0] < blend / 2 - _T_TOL:

@@ -182,6 +182,17 @@ def test_topology_errors_are_one_clear_line(tmp_path):
     with pytest.raises(ConfigError, match="workdir must be an absolute path"):
         load_topology(bad)
     assert Path(topo.source) == good
+    for text, message in (
+        (good.read_text().replace('exec = ""', 'exec = "ssh \'arm"'), "exec .*No closing quotation"),
+        (good.read_text().replace('plant = "a"', 'plant = ["a"]'), "role 'plant': the host must be a name"),
+        (good.read_text().replace('exec = ""', "exec = 3"), "exec must be a command line"),
+        (good.read_text().replace('exec = ""', 'address = "a b"'), "address must be an IP"),
+        ('name = "../x"\n' + good.read_text(), "name '../x'"),
+    ):
+        bad.write_text(text)
+        with pytest.raises(ConfigError, match=message) as err:
+            load_topology(bad)
+        assert "\n" not in str(err.value) and str(bad) in str(err.value)
 
 
 @pytest.mark.timeout(300)
