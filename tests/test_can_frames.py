@@ -12,7 +12,15 @@ import pytest
 from bus import messages as m
 from bus.can_frames import DBC_CLASSIC, DBC_FD, ENCODER_RESOLUTION, FrameAssembler, FrameCodec, Quantizer
 from bus.can_load import budget, classic_frame_bits, frame_time_s
-from bus.can_transport import ACCEPT_NOTHING, CanLink, CanTransport, LinkRouter, acceptance_filters, open_bus
+from bus.can_transport import (
+    ACCEPT_NOTHING,
+    CAN_ERR_BUSOFF,
+    CanLink,
+    CanTransport,
+    LinkRouter,
+    acceptance_filters,
+    open_bus,
+)
 from bus.config import ConfigError, RuntimeConfig, SimConfig
 from bus.segments import Segment
 from bus.transport import TransportConfig
@@ -240,3 +248,46 @@ def test_the_router_sends_each_link_its_keys():
         assert wait_for(lambda: len(seen) == 2)
         assert sorted(seen) == sorted([KEYS.joint_state(0), KEYS.command(0)])
         assert a.can_stats()["fieldbus"]["frames_sent"] == 1
+
+
+def test_fuzzed_frames_between_real_ones_crash_nothing_and_lose_no_message(virtual_link):
+    """10 000 bad frames (seeded): unused ids, valid ids with the wrong length, error frames,
+    frames of ticks far ahead, interleaved with 200 real commands: every real command arrives,
+    in order, and every bad frame is counted. (A frame of the right id and length is a valid
+    frame: CAN carries no sender, so forging one is spoofing, not bad input.)"""
+    import random
+
+    transport, raw, got, arrived = virtual_link
+    codec = FrameCodec(False)
+    rng = random.Random(20261216)
+    real = [f for j in range(6) for f in codec.frames(m.encode_command(j, 1, 0, 0, 1, 1.0, 0))]
+    lengths = {f.frame_id: len(f.data) for f in real}
+    real_ids = sorted(lengths)
+    c = transport.counters
+    sent_real = []
+    for i in range(10_000):
+        kind = rng.randrange(5)
+        if kind == 0:  # an id nobody uses
+            frame = can.Message(arbitration_id=rng.choice([0x7F0, 0x7FF, 0x001]), data=rng.randbytes(8))
+        elif kind in (1, 2):  # a real id, the wrong length (the right one would be a forged frame)
+            frame_id = rng.choice(real_ids)
+            length = rng.choice([n for n in range(0, 9) if n != lengths[frame_id]])
+            frame = can.Message(arbitration_id=frame_id, data=rng.randbytes(length))
+        elif kind == 3:  # an error frame (not a bus-off: that one is the local controller's own word)
+            error_class = rng.randrange(0x800) & ~CAN_ERR_BUSOFF
+            frame = can.Message(arbitration_id=error_class, is_error_frame=True, data=b"\x00" * 8)
+        else:  # a command frame of a tick far ahead
+            for f in codec.frames(m.encode_command(rng.randrange(6), 20_000 + i, 0, 0, 1, 1.0, 0)):
+                raw.send(can.Message(arbitration_id=f.frame_id, data=f.data, is_extended_id=False))
+            frame = None
+        if frame is not None:
+            frame.is_extended_id = False
+            raw.send(frame)
+        if i % 50 == 0:  # a real command between the bad frames
+            k = 10 + i // 50
+            send_command(raw, codec, k % 6, k)
+            sent_real.append(k)
+    assert wait_for(lambda: len(got) >= len(sent_real), timeout=30)
+    assert [msg.header.k for msg in got] == sent_real  # none lost, none invented, in order
+    bad = c.unknown_id + c.wrong_length + c.bad_payload + c.future_tick + c.error_frames
+    assert bad >= 10_000
