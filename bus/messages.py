@@ -561,6 +561,13 @@ class KeySpace:
         return f"{self.prefix}/estop"
 
     @property
+    def died(self) -> str:
+        """The launcher's word that a role's process died (JSON {"node", "exit"}): the
+        supervisor acts at once (a safe stop if the arm is active, else the run fails naming
+        the role and the step), without waiting for its heartbeat watchdog."""
+        return f"{self.prefix}/died"
+
+    @property
     def start(self) -> str:
         """The realtime warm start's end: the plant names the trajectory's start tick here, once
         (plant_sim.node); the joints and the dynamics server take their row 0 from it."""
@@ -596,6 +603,7 @@ def key_publishers() -> dict[str, tuple[str, ...]]:
         "control": ("supervisor",),
         "start": ("plant",),
         "estop": ("operator",),
+        "died": ("operator",),  # the launcher, with the operator's certificate
         **{f"status/{n}": (n,) for n in ("supervisor", "plant", "dynamics", *joints)},
         **{f"telemetry/{n}": (n,) for n in ("plant", "dynamics", *joints)},
     }

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import queue
+import sys
 import threading
 import time
 import traceback
@@ -36,6 +37,10 @@ from bus.transport import ProtocolError, ProtocolVersionError, Transport
 
 #: serve() on a claimed inbox wakes at least this often (s), to notice a shutdown
 INBOX_POLL_S = 0.05
+#: a role whose supervisor has been silent this long (s: ORPHAN_FACTOR × the heartbeat watchdog,
+#: at least ORPHAN_MIN_S) stops by itself
+ORPHAN_FACTOR = 3.0
+ORPHAN_MIN_S = 5.0
 
 
 class State(StrEnum):
@@ -151,6 +156,10 @@ class Node:
                 self.publish_status(**self.status_extra())
             except Exception:  # a closed transport at shutdown ends the heartbeat
                 return
+            self.check_orphaned()
+
+    def check_orphaned(self) -> None:
+        """Called after each heartbeat (RoleNode: stop when the supervisor is gone)."""
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -391,6 +400,41 @@ class RoleNode(Node):
         self.telemetry_sent: list[str] = []
         self.telemetry_kept: dict[tuple[str, str], bytes] = {}  # (label, file) → TELEMETRY sent
         self._telemetry_pub = transport.publisher(self.keys.telemetry(name), reliable=True)
+        # An orphan (its supervisor silent for ORPHAN_TIMEOUT) stops by itself: no host keeps
+        # roles running when the launcher and the supervisor die.
+        self.orphan_timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * runtime.watchdog_timeout)
+        self.supervisor_seen: float | None = None  # CLOCK_MONOTONIC s of its newest STATUS
+        transport.subscribe(self.keys.status("supervisor"), self._supervisor_alive)
+
+    def _supervisor_alive(self, key: str, payload: bytes) -> None:
+        self.supervisor_seen = time.monotonic()  # (no decode: any STATUS on its key will do)
+
+    def check_orphaned(self) -> None:
+        """From the heartbeat thread: the supervisor, heard before, silent for orphan_timeout →
+        on_orphaned() (the plant brakes the arm), then FINALIZED: the process ends."""
+        seen = self.supervisor_seen
+        if seen is None or self.state == State.FINALIZED:
+            return
+        silence = time.monotonic() - seen
+        if silence <= self.orphan_timeout:
+            return
+        with self._lock:
+            print(
+                f"{self.name}: the supervisor has been silent for {silence:.1f} s: stopping (orphaned)",
+                file=sys.stderr,
+                flush=True,
+            )
+            self.counters["orphaned"] = 1
+            try:
+                self.on_orphaned()
+            finally:
+                self.state = State.FINALIZED
+                self._wakeup.notify()
+                if self._wake_inbox is not None:
+                    self._wake_inbox()
+
+    def on_orphaned(self) -> None:
+        """What the role does before it stops on its own (default: nothing)."""
 
     def send_telemetry(self, label: str, file: str, rec: Recorder, **meta: Any) -> None:
         """Send `rec` (its arrays, plus `meta` as meta_* arrays) as .npz file `file` of run `label`."""

@@ -27,7 +27,7 @@ from typing import Any
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.faults import LinkFaults
 from deploy.launch import LaunchFailed, run_distributed
-from supervisor.rundir import new_run_dir
+from supervisor.rundir import new_run_dir, write_atomic
 
 
 def run_campaign(
@@ -91,8 +91,10 @@ def run_campaign(
                     "run_dir": str(run_dir),
                 }
         points.append(point)
-        (out / "campaign.json").write_text(json.dumps({"trajectory": trajectory, "points": points}, indent=2))
-    (out / "campaign.md").write_text(format_campaign(points, [s.name for s in schemes]) + "\n")
+        write_atomic(
+            out / "campaign.json", json.dumps({"trajectory": trajectory, "points": points}, indent=2)
+        )
+    write_atomic(out / "campaign.md", format_campaign(points, [s.name for s in schemes]) + "\n")
     plot_campaign(points, [s.name for s in schemes], out / "campaign.png")
     return out, points
 

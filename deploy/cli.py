@@ -30,8 +30,16 @@ def parse_duration(text: str) -> float:
 
 
 def parse_schemes(text: str) -> list[Scheme]:
-    names = ALL_SCHEMES if text.strip().lower() == "all" else [s for s in text.split(",") if s.strip()]
-    return [Scheme.parse(s) for s in names]
+    """The schemes of --scheme; ConfigError for an unknown one or one named twice (each scheme's
+    records are filed under its name: a second run would overwrite the first's)."""
+    names = (
+        ALL_SCHEMES if text.strip().lower() == "all" else [s.strip() for s in text.split(",") if s.strip()]
+    )
+    schemes = [Scheme.parse(s) for s in names]
+    twice = sorted({s.name for s in schemes if [t.name for t in schemes].count(s.name) > 1})
+    if twice:
+        raise ConfigError(f"--scheme {text}: {', '.join(twice)} named twice; each scheme runs once")
+    return schemes
 
 
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
@@ -245,11 +253,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
         print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
     if summary.get("outcome") == "safe_stop":
-        stop = summary["safe_stop"]
-        print(f"\nSAFE STOP at tick {stop.get('tick')}: {stop['reason']}")
-        plant = stop.get("plant", {})
-        if plant.get("duration_s") is not None:
-            print(f"  the arm was at rest and braked after {plant['duration_s']:.3f} s (simulated)")
+        for stop in summary.get("safe_stops", [summary["safe_stop"]]):
+            print(f"\nSAFE STOP ({stop.get('scheme', '')}) at tick {stop.get('tick')}: {stop['reason']}")
+            plant = stop.get("plant", {})
+            if plant.get("duration_s") is not None:
+                print(f"  the arm was at rest and braked after {plant['duration_s']:.3f} s (simulated)")
+    for skipped in summary.get("not_run", []):
+        print(f"  not run: {skipped['scheme']} ({skipped['reason']})")
         for e in summary.get("process_exits", []):
             print(f"  process {e['node']} (pid {e['pid']}) {e['exit']} {e['after_s']:.1f} s after start")
     if "can_bus_load" in summary:

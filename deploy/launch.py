@@ -32,7 +32,7 @@ from bus.transport import TransportConfig, TransportUnavailable
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.staging import RunStaging, StagingError
 from deploy.topology import Topology
-from supervisor.rundir import new_run_dir
+from supervisor.rundir import new_run_dir, write_atomic
 
 
 class LaunchFailed(RuntimeError):
@@ -327,10 +327,10 @@ def run_distributed(
                 },
                 indent=2,
             )
-            (run_dir / "pids.json").write_text(text)
+            write_atomic(run_dir / "pids.json", text)  # a reader never sees half of it
             if state_file is not None:
                 state_file.parent.mkdir(parents=True, exist_ok=True)
-                state_file.write_text(text)
+                write_atomic(state_file, text)
 
         group.start(
             "supervisor",
@@ -401,6 +401,12 @@ def run_distributed(
                     }
                 )
                 print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
+                threading.Thread(  # tell the supervisor now, not after its heartbeat watchdog
+                    target=report_death,
+                    args=(hub, name, describe_exit(code), transport, time.monotonic_ns()),
+                    name=f"report death of {name}",
+                    daemon=True,
+                ).start()
             if exits and time.monotonic() - started - exits[0]["after_s"] > grace:
                 first = exits[0]
                 raise LaunchFailed(
@@ -409,16 +415,14 @@ def run_distributed(
                 )
         if rc not in (0, 4) and exits:  # 4: the supervisor stopped the arm safely (the run dir says why)
             first = exits[0]
+            said = supervisor_said(run_dir)
             raise LaunchFailed(
                 f"process {first['node']} (pid {first['pid']}) {first['exit']} during the run, "
-                f"and the supervisor {describe_exit(rc)}; see {run_dir / 'logs'}"
+                f"and the supervisor {describe_exit(rc)}{': ' + said if said else ''}; see {run_dir / 'logs'}"
             )
         if rc not in (0, 4):
-            reason = ""
-            log = run_dir / "logs" / "supervisor.log"
-            if log.exists():
-                failed = [ln for ln in log.read_text(errors="replace").splitlines() if "run failed" in ln]
-                reason = f": {failed[-1]}" if failed else ""
+            said = supervisor_said(run_dir)
+            reason = f": {said}" if said else ""
             raise LaunchFailed(f"the supervisor {describe_exit(rc)}{reason}; run directory {run_dir}")
         end = time.monotonic() + 5.0  # the others got SHUTDOWN: let them exit cleanly
         while time.monotonic() < end and any(p.poll() is None for p in group.procs.values()):
@@ -432,7 +436,7 @@ def run_distributed(
         summary["can_bus_load"] = can_bus_load(monitor.logs, sim, summary, schemes)
     summary["run_dir"] = str(run_dir)
     summary["wall_time_s"] = round(time.monotonic() - started, 2)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return run_dir, summary
 
 
@@ -496,6 +500,15 @@ def can_bus_load(
             "log": str(path),
         }
     return out
+
+
+def supervisor_said(run_dir: Path) -> str:
+    """The supervisor's last "run failed" line in its log ("" if none)."""
+    log = run_dir / "logs" / "supervisor.log"
+    if not log.exists():
+        return ""
+    failed = [ln for ln in log.read_text(errors="replace").splitlines() if "run failed" in ln]
+    return failed[-1].strip() if failed else ""
 
 
 class EstopFailed(Exception):
@@ -571,6 +584,44 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
             return {**ack, "seconds": round(time.monotonic() - sent, 3)}
     who = " (was it sent with the operator certificate?)" if base.tls_dir else ""
     raise EstopFailed(f"the supervisor at {hub} did not answer the e-stop in {ESTOP_ANSWER_S:g} s{who}")
+
+
+def report_death(
+    hub: str, node: str, exit_text: str, transport: TransportConfig | None = None, seen_ns: int = 0
+) -> bool:
+    """Tell the supervisor at `hub` that `node`'s process died (key `died`, with the operator's
+    certificate in a secured run): it stops the arm at once, or fails the run naming the step,
+    instead of waiting for its heartbeat watchdog. Best effort (a dead supervisor cannot hear
+    it); True when a peer was reached and the word was put."""
+    import dataclasses
+
+    from bus.messages import KeySpace, MessageType, encode_json
+    from bus.transport import open_transport
+
+    base = transport or TransportConfig()
+    config = dataclasses.replace(
+        base,
+        backend="zenoh",
+        connect=(hub,),
+        listen=(),
+        tls_identity="operator" if base.tls_dir else "",
+        access_control=bool(base.tls_dir and base.access_control),
+    )
+    try:
+        with open_transport(config) as bus:
+            pub = bus.publisher(KeySpace().died, reliable=True)
+            end = time.monotonic() + ESTOP_CONNECT_S
+            while not bus.peer_count() and time.monotonic() < end:
+                time.sleep(0.01)
+            if not bus.peer_count():
+                return False
+            body = {"node": node, "exit": exit_text, "seen_ns": seen_ns}  # a STATUS body, of `node`
+            for _ in range(3):  # a put may race the link's set-up
+                pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
+                time.sleep(0.05)
+            return True
+    except Exception:  # the run is failing already; the launcher's own grace still ends it
+        return False
 
 
 def describe_estop(ack: dict[str, Any]) -> str:

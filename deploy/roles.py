@@ -172,6 +172,9 @@ def run_supervisor(
 
     node = SupervisorNode(transport, sim, runtime, run_dir / "telemetry", progress=progress)
     stop_record: dict[str, Any] | None = None
+    stops: list[dict[str, Any]] = []  # each scheme's safe stop, in order
+    not_run: list[dict[str, str]] = []  # the schemes a stop left out, with the reason
+    left_out: str | None = None
     runs, entries, histograms = [], [], {}
     all_hops: dict[str, list[Any]] = {}
 
@@ -190,11 +193,19 @@ def run_supervisor(
             n: off for n, (off, _) in node.clock_offsets.items() if (placement or {}).get(n, here) != here
         }
         for i, scheme in enumerate(schemes):
+            if left_out is not None:  # a stop that ends the run: the rest are not run, and say why
+                not_run.append({"scheme": scheme.name, "reason": left_out})
+                print(f"  {scheme.name}: not run ({left_out})", file=sys.stderr, flush=True)
+                continue
+            stop_record = None
             try:
                 label = node.run_scheme(trajectory, scheme, i)
             except SafetyStop:
                 stop_record = node.stop_record
                 assert stop_record is not None
+                stop_record["scheme"] = scheme.name
+                stops.append(stop_record)
+                node.stop_record = None
                 label = stop_record["label"]
                 if "phase" in stop_record:  # e-stopped before the arm moved: nothing to score
                     entries.append(
@@ -207,7 +218,8 @@ def run_supervisor(
                     )
                     print(f"  {scheme.name}: SAFE STOP before the arm moved", file=sys.stderr, flush=True)
                     print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
-                    break
+                    left_out = f"the run was e-stopped: {stop_record['reason']}"
+                    continue
             run, stats, hops = assemble(
                 run_dir / "telemetry" / label,
                 scheme,
@@ -242,7 +254,9 @@ def run_supervisor(
             report_steps()
             if stop_record is not None:
                 print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
-                break
+                left_out = ends_the_run(stop_record, node.lost)
+                if left_out is None and i + 1 < len(schemes):
+                    print("  the next scheme starts from rest", file=sys.stderr, flush=True)
     except RunFailed as e:
         print(f"ddarm run failed: {e}", file=sys.stderr, flush=True)
         node.shutdown()
@@ -263,9 +277,13 @@ def run_supervisor(
             for n, (o, r) in sorted(node.clock_offsets.items())
         },
     }
-    summary["outcome"] = "safe_stop" if stop_record is not None else "completed"
-    if stop_record is not None:
-        summary["safe_stop"] = stop_record
+    summary["outcome"] = "safe_stop" if stops else "completed"
+    if stops:
+        summary["safe_stop"] = stops[0]
+        if len(stops) > 1:
+            summary["safe_stops"] = stops
+    if not_run:
+        summary["not_run"] = not_run
     elif node.estop_request is not None:  # came as the last scheme ended: the arm was at rest
         summary["estop_after_completion"] = node.estop_request.record()
     faults = {n: f for n, f in stats_faults(run_dir / "telemetry").items()}
@@ -288,7 +306,19 @@ def run_supervisor(
         figures=figures,
     )
     node.close()
-    return 4 if stop_record is not None else 0
+    return 4 if stops else 0
+
+
+def ends_the_run(stop: dict[str, Any], lost: set[str]) -> str | None:
+    """Why a scheme's safe stop leaves the schemes after it out, or None when the next can start
+    from rest: a fault a node reported (a tracking error, misses in a row) leaves every node
+    alive and the next configure releases the brakes; an operator's e-stop, a lost node or one
+    in ERROR ends the run."""
+    if stop.get("kind") == "fault" and not lost:
+        return None
+    if stop.get("kind") == "estop":
+        return f"the run was e-stopped: {stop['reason']}"
+    return f"{stop.get('scheme', 'a scheme')} stopped and its cause stays: {stop['reason']}"
 
 
 def stats_faults(telemetry: Path) -> dict[str, dict[str, int]]:

@@ -603,6 +603,13 @@ class PlantNode(RoleNode):
             self._stop_check()  # at sample k0: no physics since, the brakes act from substep 0
         self._free_due = 0.0
 
+    def on_orphaned(self) -> None:
+        """The supervisor is gone (bus.node.RoleNode.check_orphaned): every brake engages, as a
+        real arm's fail-safe brakes would hold it, before this process stops."""
+        for j in range(6):
+            self.plant.engage_brake(j)
+        self.done = True
+
     def _stop_in_warm_start(self, reason: str, recv_ns: int, detected: Any) -> None:
         """A safe stop before the trajectory began: the arm is held at q(0) already; every brake
         engages and the stop is complete at once (complete_tick 0)."""

@@ -80,6 +80,10 @@ class SupervisorNode(RoleNode):
     """Drives the other eight nodes through each scheme's run."""
 
     heartbeat_timeout = 2.0  # s without a STATUS from a node that was seen → the run fails
+
+    def check_orphaned(self) -> None:
+        """The supervisor is nobody's orphan (it hears its own STATUS anyway)."""
+
     use_inbox = True  # the supervisor runs its own loop (pump), not the callback dispatch
 
     def __init__(
@@ -94,6 +98,7 @@ class SupervisorNode(RoleNode):
         super().__init__("supervisor", transport, sim, runtime, keys)
         self.telemetry_dir = Path(telemetry_dir)  # the nodes' files arrive over the bus (TELEMETRY)
         self.telemetry_received: dict[tuple[str, str], set[str]] = {}  # (node, label) → files
+        self.killed_here: set[str] = set()  # nodes this supervisor killed (process_faults)
         self.wrong_version_seen = ""  # the last message of another protocol version dropped
         self.active_cpu_s = 0.0  # CPU s of this process while the last scheme's arm was active
         self.telemetry_expected: dict[str, list[str]] = {}  # node → files its deactivate ack lists
@@ -101,6 +106,7 @@ class SupervisorNode(RoleNode):
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
         self.listen(f"{self.keys.prefix}/status/*")
         self.listen(self.keys.estop)
+        self.listen(self.keys.died)
         self.listen(self.keys.telemetry_all)
         self.watching = False  # the arm is active: the strict watchdog, and trouble → safe stop
         self.stopping = False
@@ -172,6 +178,9 @@ class SupervisorNode(RoleNode):
             try:
                 key, payload, recv_ns = self.inbox.get(timeout=0.004 if self.watching else 0.02)
             except queue.Empty:
+                continue
+            if key == self.keys.died:
+                self._on_death(payload, what)
                 continue
             if key == self.keys.estop:
                 try:
@@ -279,6 +288,8 @@ class SupervisorNode(RoleNode):
             try:
                 if pid <= 0:
                     raise ProcessLookupError(pid)
+                if fault["action"] == "kill":
+                    self.killed_here.add(node)  # its death is for the heartbeat watchdog to find
                 os.kill(pid, sig)
             except ProcessLookupError:
                 done["error"] = "no such process"
@@ -330,6 +341,30 @@ class SupervisorNode(RoleNode):
                     silence_counted_ms=round(counted * 1e3, 1),
                 )
 
+    def _on_death(self, payload: bytes, step: str) -> None:
+        """The launcher saw a role's process die: a safe stop now if the arm is active (the node
+        counts as lost), else the run fails naming the role and the step it died in. A death the
+        supervisor injected itself (process_faults) is left to the heartbeat watchdog it tests."""
+        try:
+            msg = decode(payload)
+        except ProtocolError:
+            self.counters["malformed"] = self.counters.get("malformed", 0) + 1
+            return
+        body = msg.body if isinstance(msg, Json) else {}
+        node, exit_text = str(body.get("node", "")), str(body.get("exit", "died"))
+        if node not in NODES or node in self.lost or node in self.killed_here:
+            return
+        self.lost.add(node)
+        phase = "while the arm was active" if self.watching else f"while waiting for {step}"
+        seen = body.get("seen_ns")
+        detail = {}
+        if isinstance(seen, int) and seen > 0:  # the launcher's clock: this host's, if it runs here
+            detail = {
+                "death_seen_ns": seen,
+                "death_to_decision_ms": round((time.monotonic_ns() - seen) / 1e6, 1),
+            }
+        self._trouble("died", node, f"{node} {exit_text} {phase}", **detail)
+
     def _acknowledge_estop(self, request: Any, recv_ns: int) -> None:
         """Answer an e-stop at once, on this node's STATUS (`ddarm estop` waits for it): what the
         stop does now ("safe_stop": the arm is active, its safe stop is commanded now; "held":
@@ -353,9 +388,11 @@ class SupervisorNode(RoleNode):
             seen = {"kind": kind, "node": node, "reason": message}
             if seen not in self.during_stop:  # a fault rides every heartbeat of its node: note it once
                 self.during_stop.append(seen)
-            if node == "plant" and kind in ("heartbeat", "error"):
+            if node == "plant" and kind in ("heartbeat", "error", "died"):
                 raise RunFailed(f"the plant was lost during the safe stop: {message}")
             return
+        if kind == "fault" and not self.watching:
+            return  # the last scheme's fault, riding its node's heartbeats until the next configure
         if kind == "estop" and not self.watching:
             # the arm is not moving (configuring, or between schemes): nothing to brake now, but
             # the run must not put it in motion again

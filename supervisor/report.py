@@ -34,8 +34,11 @@ _N_JOINTS = 6
 
 
 def _sig3(x: float) -> str:
-    """3 significant digits, trailing zeros kept (0.0120, 1.23e-05); nan/inf as such."""
+    """3 significant digits, trailing zeros kept (0.0120, 1.23e-05); NaN (no scored sample: the
+    scheme stopped before t = 0) as "not scored", inf as such."""
     x = float(x)
+    if math.isnan(x):
+        return "not scored"
     if not math.isfinite(x):
         return str(x)
     if x == 0.0:
@@ -74,6 +77,7 @@ def format_table2(summaries: list[dict]) -> str:
     the paper's Table 2 and ran on T1, a compact comparison (scheme, joint 1-3, ours, paper,
     ours/paper), and a line on torque saturation if any scheme hit the limit.
     """
+    summaries = [s for s in summaries if "max_pos_error" in s]  # (a scheme stopped before it moved)
     if not summaries:
         return "(no runs)"
     schemes = [str(s["scheme"]) for s in summaries]

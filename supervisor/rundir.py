@@ -10,6 +10,7 @@ A run directory holds
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -73,8 +74,31 @@ def provenance(config: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def write_atomic(path: str | Path, data: bytes | str) -> None:
+    """Write `data` to `path` so that a reader (or a crash) never sees half of it: a temporary
+    file beside it, fsync'd, then renamed over it (and the folder fsync'd)."""
+    path = Path(path)
+    raw = data.encode() if isinstance(data, str) else data
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(raw)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    try:
+        folder = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(folder)
+    except OSError:
+        pass
+    finally:
+        os.close(folder)
+
+
 def write_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(data, indent=2) + "\n")
+    write_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def write_run_directory(
@@ -85,12 +109,16 @@ def write_run_directory(
     mcap_metadata: dict[str, Any],
     figures: bool = True,
 ) -> None:
-    """The files every run directory has: summary.json, provenance.json, timeseries.mcap and
-    (unless figures=False) figures/*.png."""
+    """The files every run directory has: provenance.json, timeseries.mcap, (unless
+    figures=False) figures/*.png, and summary.json last, with the outcome: a run directory
+    without summary.json is incomplete, whatever else it holds."""
     from supervisor import report
 
-    write_json(run_dir / "summary.json", summary)
     write_json(run_dir / "provenance.json", provenance_record)
-    report.write_mcap(run_dir / "timeseries.mcap", runs, mcap_metadata)
+    mcap = run_dir / "timeseries.mcap"
+    partial = mcap.with_name(f".{mcap.name}.tmp")
+    report.write_mcap(partial, runs, mcap_metadata)
+    os.replace(partial, mcap)
     if figures:
         report.write_figures(run_dir / "figures", runs)
+    write_json(run_dir / "summary.json", summary)

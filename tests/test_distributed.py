@@ -80,9 +80,10 @@ def test_negative_control_one_tick_of_delay_on_one_link_breaks_the_match(tmp_pat
 
 @pytest.mark.timeout(300)
 def test_a_process_killed_from_outside_ends_the_run_naming_it(tmp_path):
-    """Killed 6 s after start (by then the arm is active here): the supervisor's watchdog stops
-    the arm safely and the run ends saying which process died, how, and when. (Killed before
-    the arm is active, the run fails at once instead, also naming it.)"""
+    """Killed 6 s after start (by then the arm is active here): the launcher tells the
+    supervisor at once, which stops the arm safely, and the run ends saying which process died,
+    how, and when. (Killed before the arm is active, the run fails at once instead, also naming
+    it and the step.)"""
     started = time.monotonic()
     try:
         run_dir, summary = run_distributed(
@@ -97,17 +98,48 @@ def test_a_process_killed_from_outside_ends_the_run_naming_it(tmp_path):
     except LaunchFailed as err:  # a slow host: still setting up at 6 s
         assert "joint3" in str(err) and "SIGKILL" in str(err)
     else:
-        assert summary["outcome"] == "safe_stop" and summary["safe_stop"]["node"] == "joint3"
+        stop = summary["safe_stop"]
+        assert summary["outcome"] == "safe_stop" and stop["node"] == "joint3"
         assert summary["process_exits"][0]["node"] == "joint3"
         assert "SIGKILL" in summary["process_exits"][0]["exit"]
+        # the launcher's word, not the 2 s heartbeat watchdog: a safe stop within 1 s of the death
         assert (
-            summary["safe_stop"]["silence_ms"] <= RuntimeConfig(clock="lockstep").watchdog_timeout * 1e3 + 100
+            stop["kind"] == "died"
+            and "SIGKILL" in stop["reason"]
+            and "while the arm was active" in stop["reason"]
         )
+        assert stop["death_to_decision_ms"] < 1000  # the safe stop decided within 1 s of the death
+        died_at = summary["process_exits"][0]["after_s"]
+        assert stop["stop_delivery_ms"] >= 0 and summary["wall_time_s"] - died_at < 10.0
     assert time.monotonic() - started < 60
     run_dirs = list(tmp_path.iterdir())
     assert len(run_dirs) == 1
     time.sleep(0.2)
     assert not ddarm_processes_with(str(run_dirs[0]))
+
+
+@pytest.mark.timeout(120)
+def test_a_role_killed_while_starting_fails_the_run_at_once_naming_it_and_the_step(tmp_path):
+    """SIGKILL joint3 1.5 s after the launch (the roles are still starting): the launcher tells
+    the supervisor, which fails the run naming the role and the step it was waiting for; the run
+    ends, every process gone, within 10 s of the kill."""
+    started = time.monotonic()
+    with pytest.raises(LaunchFailed) as err:
+        run_distributed(
+            "T1",
+            [Scheme.parse("CT3")],
+            SIM,
+            RuntimeConfig(),
+            out_base=tmp_path,
+            kill_after=("joint3", 1.5),
+            quiet=True,
+        )
+    took = time.monotonic() - started - 1.5
+    assert (
+        "joint3" in str(err.value) and "SIGKILL" in str(err.value) and "while waiting for" in str(err.value)
+    ), err
+    assert took < 10.0, took
+    assert not ddarm_processes_with(str(next(tmp_path.iterdir())))
 
 
 @pytest.mark.timeout(300)

@@ -307,3 +307,82 @@ def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
     summary = json.loads((latest / "summary.json").read_text())
     assert summary["safe_stop"]["kind"] == "estop" and "Ctrl-C" in summary["safe_stop"]["reason"]
     assert not ddarm_processes_with(str(latest))
+
+
+@pytest.mark.timeout(600)
+def test_a_safe_stop_ends_its_scheme_and_the_next_starts_from_rest(tmp_path):
+    """A fieldbus delay past the torque wait (1.6 ms > 0.75 T) makes CT3 miss its torques 20 in
+    a row (a joint's fault: a safe stop), but not IJC3, which needs no torque from the dynamics
+    server: IJC3 still runs, from rest, and completes; the run's outcome says a stop happened;
+    nothing is left out; CT3's errors, stopped before t = 0, read "not scored"."""
+    from supervisor.report import format_table2
+
+    faults = {"fieldbus": {"delay": 0.0016}}
+    _, summary = run(tmp_path, schemes="CT3,IJC3", faults=faults)
+    by_scheme = {e["scheme"]: e for e in summary["schemes"]}
+    assert by_scheme["CT3"]["outcome"] == "safe_stop" and by_scheme["IJC3"]["outcome"] == "completed"
+    assert summary["outcome"] == "safe_stop" and summary["safe_stop"]["scheme"] == "CT3"
+    assert "not_run" not in summary
+    from supervisor.trajectory import load_trajectory
+
+    assert by_scheme["IJC3"]["ticks"] == SIM.tick_count(load_trajectory("T1").t_end)
+    if by_scheme["CT3"]["safe_stop"]["tick"] < SIM.settle_ticks:  # stopped while settling
+        assert "not scored" in format_table2(summary["schemes"])
+
+
+@pytest.mark.timeout(600)
+def test_a_lost_node_leaves_the_schemes_after_it_out_saying_why(tmp_path):
+    kill = [{"action": "kill", "node": "joint3", "at": 0.2, "scheme": "IJC3"}]
+    _, summary = run(tmp_path, schemes="IJC3,CT3", process_faults=kill, heartbeat_timeout=1.0)
+    assert summary["safe_stop"]["kind"] == "heartbeat" and summary["safe_stop"]["node"] == "joint3"
+    assert [e["scheme"] for e in summary["schemes"]] == ["IJC3"]
+    assert summary["not_run"] == [{"scheme": "CT3", "reason": summary["not_run"][0]["reason"]}]
+    assert "joint3 lost" in summary["not_run"][0]["reason"]
+
+
+def test_a_scheme_named_twice_is_refused():
+    from bus.config import ConfigError
+    from deploy.cli import parse_schemes
+
+    with pytest.raises(ConfigError, match="CT3 named twice"):
+        parse_schemes("CT3,IJC3,CT3")
+
+
+@pytest.mark.timeout(300)
+def test_roles_whose_supervisor_died_stop_by_themselves(tmp_path):
+    """SIGKILL the launcher, then the supervisor, mid-run: nobody is left to stop the eight roles,
+    and each stops by itself once the supervisor has been silent for its orphan timeout (lockstep:
+    6 s); the plant brakes the arm first."""
+    from bus.node import ORPHAN_FACTOR, ORPHAN_MIN_S
+
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "--trajectory", "T1", "--scheme", "CT3"]
+    proc = subprocess.Popen(
+        [*cmd, "--no-figures", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    stderr = StderrLines(proc)
+    try:
+        end = time.monotonic() + 120
+        run_dir = None
+        while time.monotonic() < end and run_dir is None:
+            run_dir = next((d for d in tmp_path.iterdir() if nine_up(d)), None)
+            time.sleep(0.1)
+        assert run_dir is not None
+        stderr.wait_for_tick("CT3", 100, 120)
+        pids = {n: p["pid"] for n, p in json.loads((run_dir / "pids.json").read_text())["processes"].items()}
+        proc.kill()  # the launcher: it cannot clean up now
+        proc.wait(timeout=30)
+        subprocess.run(["kill", "-9", str(pids["supervisor"])], timeout=10, check=False)
+        killed = time.monotonic()
+        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().watchdog_timeout)
+        while ddarm_processes_with(str(run_dir)) and time.monotonic() - killed < timeout + 30:
+            time.sleep(0.2)
+        left = ddarm_processes_with(str(run_dir))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert not left, left
+    assert time.monotonic() - killed >= timeout - 1.0  # they waited for the timeout, not less
