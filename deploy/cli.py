@@ -249,7 +249,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(format_table2(summary["schemes"]))
     print("\nPer scheme: ticks, deadline misses (joint fallbacks + late at plant), latency p50/p99 (µs)")
     for e in summary["schemes"]:
-        lat = e["latency_us"]
+        lat = e.get("latency_us", {})
         hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
         print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
     if summary.get("outcome") == "safe_stop":

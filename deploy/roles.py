@@ -207,6 +207,21 @@ def run_supervisor(
                 stops.append(stop_record)
                 node.stop_record = None
                 label = stop_record["label"]
+                if stop_record.get("plant_lost"):  # no record of the arm: nothing to score
+                    entries.append(
+                        {
+                            "scheme": scheme.name,
+                            "ticks": 0,
+                            "deadline_misses": {"total": 0},
+                            "outcome": "safe_stop",
+                            "safe_stop": stop_record,
+                            "not_scored": stop_record["plant"]["note"],
+                        }
+                    )
+                    print(f"  {scheme.name}: SAFE STOP: {stop_record['reason']}", file=sys.stderr, flush=True)
+                    print(f"safe stop: {stop_record['plant']['note']}", file=sys.stderr, flush=True)
+                    left_out = f"the plant is gone: {stop_record['reason']}"
+                    continue
                 if "phase" in stop_record:  # e-stopped before the arm moved: nothing to score
                     entries.append(
                         {

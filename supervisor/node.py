@@ -601,6 +601,8 @@ class SupervisorNode(RoleNode):
         self.pending_process_faults = []
         detected_ns = int(stop.detail.get("detected_ns", time.monotonic_ns()))
         print(f"supervisor: safe stop: {stop}", file=sys.stderr, flush=True)
+        if "plant" in self.lost:  # nothing left to command: a real arm's fail-safe brakes hold it
+            return self._without_the_plant(stop, run_index, label)
         self.send("safe_stop", nodes=["plant"], reason=str(stop), detected_ns=detected_ns)
 
         def complete() -> bool:
@@ -641,6 +643,30 @@ class SupervisorNode(RoleNode):
         if received is not None:
             record["stop_delivery_ms"] = round((int(received) - detected_ns) / 1e6, 2)
         return record
+
+    def _without_the_plant(self, stop: SafetyStop, run_index: int, label: str) -> dict[str, Any]:
+        """The plant itself is gone (dead or silent): no stop to command, no record of the arm.
+        The live nodes are deactivated (their telemetry comes in); the record says so."""
+        try:
+            alive = [n for n in NODES if n not in self.lost]
+            self.send("deactivate", run_index=run_index, nodes=alive)
+            try:
+                self.collect_telemetry(alive, run_index, label, 5.0, "the live nodes to deactivate")
+            except RunFailed:
+                silent = [n for n in alive if not self.deactivated([n], run_index, label)()]
+                self.during_stop.append({"kind": "no_deactivate", "nodes": silent})
+        finally:
+            self.stopping = False
+        self.resume_stopped()
+        note = "the plant is gone: nothing left to command (a real arm's fail-safe brakes would hold it)"
+        return {
+            **stop.record(),
+            "label": label,
+            "plant": {"note": note},
+            "plant_lost": True,
+            "during_stop": self.during_stop,
+            "process_faults": self.process_faults_done,
+        }
 
     def shutdown(self) -> None:
         """Tell every node to finish (best effort; the launcher reaps them)."""
