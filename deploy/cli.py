@@ -280,7 +280,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     topology = load_topology(args.topology)
     state = Path(args.out) / f"deploy-{topology.name}.json"
     if args.action == "down":
-        for line in stop_recorded(state):
+        for line in stop_recorded(state, topology=topology):
             print(line)
         print(f"ddarm deploy down: nothing of {topology.name} is running")
         return 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -648,11 +649,24 @@ def _on_host(proc: dict[str, Any], *argv: str) -> bool:
     return subprocess.run([*proc["exec"], *argv], capture_output=True, timeout=15).returncode == 0
 
 
-def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
+def stop_recorded(state_file: Path, grace: float = 3.0, topology: Topology | None = None) -> list[str]:
     """`ddarm deploy down`: stop every process a (possibly dead) launcher recorded in state_file,
     on its host (through the host's exec prefix), SIGTERM then SIGKILL. Idempotent: a missing file
     or processes already gone are fine. Also removes the run's folders on hosts with a workdir.
+    A state file that cannot be read (truncated, damaged) with the topology given: every role of
+    this deployment is stopped on each of its hosts by its command line (`stop_by_command_line`).
     Returns what it did, a line per process ("stopped ...") and per folder ("removed ...")."""
+    try:
+        _recorded(state_file)
+    except (OSError, ValueError, AttributeError) as e:
+        if topology is None:
+            raise
+        done = [
+            f"{state_file}: unreadable ({type(e).__name__}): stopping this deployment's roles by command line"
+        ]
+        done += stop_by_command_line(topology, state_file.parent, grace)
+        state_file.unlink(missing_ok=True)
+        return done
     done = []
     alive = {}
     for name, proc in _recorded(state_file).items():
@@ -673,6 +687,24 @@ def stop_recorded(state_file: Path, grace: float = 3.0) -> list[str]:
         if _on_host(staged, "test", "-e", staged["dir"]) and _on_host(staged, "rm", "-rf", staged["dir"]):
             done.append(f"removed {staged['dir']} on {host}")
     state_file.unlink(missing_ok=True)
+    return done
+
+
+def stop_by_command_line(topology: Topology, out: Path, grace: float = 3.0) -> list[str]:
+    """Stop, on every host of `topology`, the `ddarm role` processes of runs under `out` (or, on a
+    host with a workdir, under it): their command lines name their run's config.json there."""
+    done = []
+    for host in {topology.host_of(n).name: topology.host_of(n) for n in NODE_NAMES}.values():
+        where = host.workdir or str(out.resolve())
+        pattern = f"ddarm role .*--config {re.escape(where)}/"
+        proc = {"exec": list(host.exec_prefix)}
+        if _on_host(proc, "pkill", "-TERM", "-f", pattern):
+            done.append(f"stopped the roles on {host.name} (pkill -f '{pattern}'): SIGTERM")
+            end = time.monotonic() + grace
+            while time.monotonic() < end and _on_host(proc, "pgrep", "-f", pattern):
+                time.sleep(0.1)
+            if _on_host(proc, "pkill", "-KILL", "-f", pattern):
+                done.append(f"stopped the roles left on {host.name}: SIGKILL")
     return done
 
 

@@ -262,3 +262,53 @@ def test_deploy_down_removes_the_folders_a_dead_launcher_left_on_hosts(tmp_path)
     assert stop_recorded(state) == [f"removed {left} on arm"]
     assert not left.exists() and left.parent.exists() and not state.exists()
     assert stop_recorded(state) == []  # idempotent
+
+
+@pytest.mark.timeout(300)
+def test_a_truncated_state_file_still_lets_deploy_down_stop_everything(tmp_path):
+    """The launcher of `deploy up` is killed and its state file is damaged (half written by
+    hand: ddarm itself writes it atomically): `deploy down` stops every role of the deployment
+    on each host by its command line, and says so."""
+    import signal
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "runs"
+    topo = tmp_path / "here.toml"
+    topo.write_text(
+        '[hosts.here]\nexec = ""\n[roles]\nsupervisor = "here"\nplant = "here"\n'
+        'dynamics = "here"\njoints = "here"\n'
+    )
+    cli = [sys.executable, "-m", "deploy.cli", "deploy"]
+    up = subprocess.Popen(
+        [*cli, "up", "--topology", str(topo), "--out", str(out), "--json"],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while len(ddarm_processes_with(str(out))) < 9 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(ddarm_processes_with(str(out))) == 9
+        up.send_signal(signal.SIGKILL)
+        up.wait(timeout=10)
+        state = out / "deploy-here.json"
+        state.write_text(state.read_text()[: len(state.read_text()) // 2])  # truncated
+        down = subprocess.run(
+            [*cli, "down", "--topology", str(topo), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert down.returncode == 0 and "unreadable" in down.stdout, down.stdout + down.stderr
+        time.sleep(0.3)
+        assert not ddarm_processes_with(str(out))
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        for line in ddarm_processes_with(str(out)):
+            subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
