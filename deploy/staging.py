@@ -79,7 +79,27 @@ def fetch(host: Host, src: str, local: Path, skip: tuple[str, ...] = ()) -> list
             if m.isfile():
                 copied.append(name)
         tar.extractall(local, members=members, filter="data")
+    verify(host, src, local, copied)
     return copied
+
+
+def verify(host: Host, src: str, local: Path, names: list[str]) -> None:
+    """StagingError unless every file in `names` here has the SHA-256 its original has on the
+    host (sha256sum there, hashlib here): a copy is trusted before the host's is deleted."""
+    import hashlib
+
+    if not names:
+        return
+    base = src.rstrip("/")
+    paths = [_checked(f"{base}/{n}") for n in names]
+    listing = _run(host, ["sha256sum", "--", *paths], timeout=600.0)
+    remote = {}
+    for line in listing.decode(errors="replace").splitlines():
+        digest, _, path = line.partition("  ")
+        remote[path.strip().removeprefix(base + "/")] = digest.strip()
+    bad = [n for n in names if remote.get(n) != hashlib.sha256((local / n).read_bytes()).hexdigest()]
+    if bad:
+        raise StagingError(f"{len(bad)} file(s) differ from their originals on {host.name}, e.g. {bad[0]}")
 
 
 def remove(host: Host, path: str) -> None:
@@ -128,18 +148,26 @@ class RunStaging:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        keep = None
         try:
             sup = self.supervisor_host
             if sup in self.dirs:
                 try:
                     fetch(self.hosts[sup], self.dirs[sup], self.run_dir, skip=self.LOCAL_ONLY)
-                except StagingError as e:
-                    print(f"ddarm: could not bring the run directory back: {e}", file=sys.stderr)
+                except StagingError as e:  # the host's copy is the only one: keep it
+                    keep = sup
+                    print(
+                        f"ddarm: could not bring the run directory back ({e}); it stays on {sup} "
+                        f"at {self.dirs[sup]}",
+                        file=sys.stderr,
+                    )
         finally:
-            self._remove_all()
+            self._remove_all(keep=keep)
 
-    def _remove_all(self) -> None:
+    def _remove_all(self, keep: str | None = None) -> None:
         for name, folder in self.dirs.items():
+            if name == keep:
+                continue
             try:
                 remove(self.hosts[name], folder)
             except StagingError as e:

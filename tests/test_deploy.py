@@ -312,3 +312,28 @@ def test_a_truncated_state_file_still_lets_deploy_down_stop_everything(tmp_path)
             up.wait(timeout=10)
         for line in ddarm_processes_with(str(out)):
             subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
+
+
+def test_a_fetch_is_verified_and_a_host_copy_that_did_not_come_back_whole_is_kept(tmp_path, monkeypatch):
+    from deploy import staging
+    from deploy.topology import Host
+
+    host = Host("here", (), "127.0.0.1", {}, str(tmp_path / "work"))
+    remote = tmp_path / "work" / "run1"
+    (remote / "telemetry").mkdir(parents=True)
+    (remote / "summary.json").write_text('{"outcome": "completed"}')
+    (remote / "telemetry" / "plant.npz").write_bytes(b"\x00" * 1000)
+    local = tmp_path / "local" / "run1"
+    local.mkdir(parents=True)
+    assert sorted(staging.fetch(host, str(remote), local)) == ["summary.json", "telemetry/plant.npz"]
+    (local / "summary.json").write_text('{"outcome": "forged"}')
+    with pytest.raises(staging.StagingError, match="differ from their originals"):
+        staging.verify(host, str(remote), local, ["summary.json"])
+
+    run = staging.RunStaging({"here": host}, "here", local, {})
+    monkeypatch.setattr(staging, "verify", lambda *a: (_ for _ in ()).throw(staging.StagingError("damaged")))
+    run.__exit__(None, None, None)
+    assert remote.exists()  # not deleted: the only good copy
+    monkeypatch.undo()
+    run.__exit__(None, None, None)
+    assert not remote.exists()  # fetched, verified, then removed
