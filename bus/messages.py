@@ -391,6 +391,7 @@ STATUS_BODY = _object(
         ),
         "seq": _int(0),
         "pid": _int(0, 2**31),
+        "host": _str,
         "counters": _mapping(_int()),
         "error": _str,
         "detail": _str,

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import queue
+import socket
 import sys
 import threading
 import time
@@ -37,6 +38,8 @@ from bus.transport import ProtocolError, ProtocolVersionError, Transport
 
 #: serve() on a claimed inbox wakes at least this often (s), to notice a shutdown
 INBOX_POLL_S = 0.05
+HOSTNAME = socket.gethostname()
+
 #: a role whose supervisor has been silent this long (s: ORPHAN_FACTOR × the heartbeat watchdog,
 #: at least ORPHAN_MIN_S) stops by itself
 ORPHAN_FACTOR = 3.0
@@ -142,6 +145,7 @@ class Node:
                 "state": self.state.value,
                 "seq": self._seq,
                 "pid": os.getpid(),
+                "host": HOSTNAME,  # with the pid: where `ddarm deploy down` finds this process
                 "counters": dict(self.counters),
                 "error": self.last_error,
                 **extra,

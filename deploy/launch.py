@@ -303,6 +303,8 @@ def run_distributed(
             where = str(trajectory_file)
         sup += ["--trajectory", where, "--schemes", scheme_arg]
 
+        reported: dict[str, dict[str, Any]] = {}  # each role's own pid, from the supervisor's roles.json
+
         def record() -> None:
             """Write down every process started so far: pids.json, and the deploy state file
             that `ddarm deploy down` reads should this launcher itself die."""
@@ -317,6 +319,7 @@ def run_distributed(
                             "pid": p.pid,
                             "host": topology.placement[n],
                             "exec": list(topology.host_of(n).exec_prefix),
+                            **({"role_pid": reported[n]["pid"]} if reported.get(n, {}).get("pid") else {}),
                         }
                         for n, p in group.procs.items()
                     },
@@ -384,6 +387,12 @@ def run_distributed(
             if kill_after and not killed and time.monotonic() - started >= kill_after[1]:
                 group.procs[kill_after[0]].kill()
                 killed = True
+            if not reported and (run_dir / "roles.json").exists():  # (a local supervisor's run dir)
+                try:
+                    reported.update(json.loads((run_dir / "roles.json").read_text()))
+                    record()
+                except (OSError, ValueError):
+                    pass
             rc = group.procs["supervisor"].poll()
             if rc is not None:
                 break
@@ -670,6 +679,8 @@ def stop_recorded(state_file: Path, grace: float = 3.0, topology: Topology | Non
     done = []
     alive = {}
     for name, proc in _recorded(state_file).items():
+        # the role's own pid where it reported one (over ssh the launcher's is its ssh client's)
+        proc = {**proc, "pid": proc.get("role_pid") or proc["pid"]}
         # only a process that is still ours (pids are reused): its command line names ddarm
         if not _on_host(proc, "grep", "-qa", "ddarm", f"/proc/{proc['pid']}/cmdline"):
             continue
@@ -710,7 +721,8 @@ def stop_by_command_line(topology: Topology, out: Path, grace: float = 3.0) -> l
 
 def recorded_status(state_file: Path) -> list[tuple[str, str, int, bool]]:
     """(node, host, pid, alive) of every process recorded in state_file."""
-    return [
-        (name, proc["host"], int(proc["pid"]), _on_host(proc, "kill", "-0", str(proc["pid"])))
-        for name, proc in _recorded(state_file).items()
-    ]
+    rows = []
+    for name, proc in _recorded(state_file).items():
+        pid = int(proc.get("role_pid") or proc["pid"])  # the role's own, where it reported it
+        rows.append((name, proc["host"], pid, _on_host(proc, "kill", "-0", str(pid))))
+    return rows

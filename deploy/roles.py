@@ -14,7 +14,9 @@ closes its bus session on exit, including on SIGTERM and Ctrl-C.
 from __future__ import annotations
 
 import json
+import os
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -186,6 +188,17 @@ def run_supervisor(
     try:
         node.wait_ready()
         report_steps()
+        # each role's own pid and host, as it reports them (over ssh the launcher knows only its
+        # ssh client's pid): what `ddarm deploy down` stops
+        write_json(
+            run_dir / "roles.json",
+            {
+                "supervisor": {"pid": os.getpid(), "host": socket.gethostname()},
+                **{
+                    n: {"pid": st.get("pid"), "host": st.get("host")} for n, st in sorted(node.status.items())
+                },
+            },
+        )
         # Clock offsets correct the hop latencies only between nodes on different hosts: on one
         # host CLOCK_MONOTONIC is shared, and an estimate (± half a round trip) would add noise.
         here = (placement or {}).get("supervisor")

@@ -337,3 +337,59 @@ def test_a_fetch_is_verified_and_a_host_copy_that_did_not_come_back_whole_is_kep
     monkeypatch.undo()
     run.__exit__(None, None, None)
     assert not remote.exists()  # fetched, verified, then removed
+
+
+@pytest.mark.timeout(300)
+def test_deploy_down_stops_the_roles_own_pids_not_their_wrappers(tmp_path):
+    """Each host's exec prefix here is a shell that forks the role (as ssh does: the launcher's
+    child is not the role): the roles report their own pids (run_dir/roles.json, into the
+    state file), and `deploy down` after a killed launcher stops those, not the shells."""
+    import json
+    import signal
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "runs"
+    topo = tmp_path / "forking.toml"
+    topo.write_text(
+        '[hosts.here]\nexec = "sh -c \'\\"$0\\" \\"$@\\"; exit $?\'"\n[roles]\nsupervisor = "here"\n'
+        'plant = "here"\ndynamics = "here"\njoints = "here"\n'
+    )
+    cli = [sys.executable, "-m", "deploy.cli", "deploy"]
+    up = subprocess.Popen(
+        [*cli, "up", "--topology", str(topo), "--out", str(out), "--json"],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    state = out / "deploy-forking.json"
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                procs = json.loads(state.read_text())["processes"]
+            except (OSError, ValueError, KeyError):
+                procs = {}
+            if len(procs) == 9 and all("role_pid" in p for p in procs.values()):
+                break
+            time.sleep(0.2)
+        assert len(procs) == 9 and all(p["role_pid"] != p["pid"] for p in procs.values()), procs
+        up.send_signal(signal.SIGKILL)
+        up.wait(timeout=10)
+        down = subprocess.run(
+            [*cli, "down", "--topology", str(topo), "--out", str(out)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert down.returncode == 0, down.stdout + down.stderr
+        time.sleep(0.5)
+        assert not ddarm_processes_with(str(out)), ddarm_processes_with(str(out))
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        for line in ddarm_processes_with(str(out)):
+            subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
