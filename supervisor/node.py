@@ -468,6 +468,7 @@ class SupervisorNode(RoleNode):
         label = f"{run_index:02d}-{scheme.name}"
         n_ticks = self.sim.tick_count(trajectory.t_end)
         self._stop_if_estopped(label, "before configure")
+        print(f"  {scheme.name}: configuring", file=sys.stderr, flush=True)
         counts = [len(segs) for segs in trajectory.segments]
         self.send(
             "configure",

@@ -19,7 +19,9 @@ from test_safety import StderrLines
 
 ROLES = ("plant", "dynamics", "joint3", "supervisor")
 CASES = [(role, "starting", "lockstep") for role in ROLES]
+CASES += [(role, "configuring", "lockstep") for role in ("plant", "joint3")]
 CASES += [(role, "active", clock) for clock in ("lockstep", "realtime") for role in ROLES]
+CASES += [(role, "after the arm", "lockstep") for role in ("plant", "joint3")]
 
 
 def recorded_pid(out: Path, role: str) -> tuple[Path, int] | None:
@@ -49,8 +51,12 @@ def kill_and_measure(role: str, phase: str, clock: str, out: Path) -> dict:
         run_dir, pid = found
         if phase == "starting":
             time.sleep(1.0)  # the roles are still starting
-        else:
+        elif phase == "configuring":
+            stderr.wait_for_line("CT3: configuring", 120)  # configure, segments, activate
+        elif phase == "active":
             stderr.wait_for_tick("CT3", 100, 120)
+        else:  # the plant has finished: deactivate and telemetry (or just after)
+            stderr.wait_for_tick("CT3", 1876, 120)
         subprocess.run(["kill", "-9", str(pid)], timeout=10, check=False)
         killed = time.monotonic()
         proc.stdout.read()
@@ -89,12 +95,13 @@ def test_a_killed_role_ends_the_run_promptly_and_safely(tmp_path, role, phase, c
     if role == "supervisor":  # the launcher sees it die and stops the rest
         assert r["exit"] == 1 and "supervisor was killed by SIGKILL" in r["stderr"], r["stderr"][-2000:]
         return
-    if phase == "starting" or (phase == "active" and r["exit"] == 1 and "while waiting" in r["stderr"]):
-        assert r["exit"] == 1 and role in r["stderr"] and "while waiting for" in r["stderr"], r["stderr"][
-            -2000:
-        ]
+    if phase in ("configuring", "after the arm") and r["exit"] == 0:  # it ended before the kill landed
         return
-    assert r["exit"] == 4, r["stderr"][-2000:]  # a safe stop
+    if r["exit"] == 1:  # the arm was not active (the phase is raced: configure takes ~0.1 s)
+        assert phase != "active" or "while waiting" in r["stderr"], r["stderr"][-2000:]
+        assert role in r["stderr"] and "while waiting for" in r["stderr"], r["stderr"][-2000:]
+        return
+    assert phase != "starting" and r["exit"] == 4, r["stderr"][-2000:]  # the arm was active: a safe stop
     stop = r["summary"]["safe_stop"]
     named = stop["node"] == role or any(d.get("node") == role for d in stop.get("during_stop", []))
     assert named, stop  # the dead role is named, as the stop's cause or noted during it

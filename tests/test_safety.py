@@ -237,6 +237,15 @@ class StderrLines:
             f"no progress to {scheme} tick {tick} in {timeout} s: {''.join(self.lines)[-2000:]}"
         )
 
+    def wait_for_line(self, fragment: str, timeout: float) -> None:
+        """Until a line containing `fragment` has come."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(fragment in line for line in list(self.lines)):
+                return
+            time.sleep(0.02)
+        raise AssertionError(f"no line with {fragment!r} in {timeout} s: {''.join(self.lines)[-2000:]}")
+
     def text(self) -> str:
         self._thread.join(timeout=60)
         return "".join(self.lines)
