@@ -439,7 +439,7 @@ def run_distributed(
             time.sleep(0.02)
     if state_file is not None:
         state_file.unlink(missing_ok=True)
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = read_records(run_dir)
     if exits:
         summary["process_exits"] = exits
     if monitor.logs:
@@ -447,7 +447,35 @@ def run_distributed(
     summary["run_dir"] = str(run_dir)
     summary["wall_time_s"] = round(time.monotonic() - started, 2)
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if summary["outcome"] == "incomplete":
+        raise LaunchFailed(
+            f"the run's records are incomplete ({summary['incomplete']}); run directory {run_dir}"
+        )
     return run_dir, summary
+
+
+def read_records(run_dir: Path) -> dict[str, Any]:
+    """summary.json, checked against the files it stands on: the time series, and each scheme's
+    telemetry folder. A summary that is missing, unreadable, or says more than the files hold
+    becomes outcome "incomplete", with what is missing ("incomplete"), never "completed"."""
+    path = run_dir / "summary.json"
+    try:
+        summary = json.loads(path.read_text())
+        if not isinstance(summary, dict):
+            raise ValueError("not an object")
+    except (OSError, ValueError) as e:
+        return {"outcome": "incomplete", "incomplete": f"no readable summary.json ({type(e).__name__})"}
+    missing = []
+    scored = [e for e in summary.get("schemes", []) if e.get("ticks")]
+    if scored and not (run_dir / "timeseries.mcap").exists():
+        missing.append("timeseries.mcap")
+    labels = {p.name.split("-", 1)[-1] for p in (run_dir / "telemetry").glob("*") if p.is_dir()}
+    missing += [f"telemetry of {e['scheme']}" for e in scored if e["scheme"] not in labels]
+    if missing:
+        summary["outcome_claimed"] = summary.get("outcome")
+        summary["outcome"] = "incomplete"
+        summary["incomplete"] = "missing: " + ", ".join(missing)
+    return summary
 
 
 class CanMonitor:

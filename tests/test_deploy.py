@@ -393,3 +393,49 @@ def test_deploy_down_stops_the_roles_own_pids_not_their_wrappers(tmp_path):
             up.wait(timeout=10)
         for line in ddarm_processes_with(str(out)):
             subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_supervisor_leaves_no_role_running_on_any_host(three_hosts, tmp_path):
+    """The launcher of `deploy up` over three namespace hosts and then its supervisor are
+    killed (SIGKILL): nobody is left to stop the roles, and on every host each stops by itself
+    once the supervisor has been silent for its orphan timeout."""
+    import json
+    import signal
+    import sys
+    import time
+
+    from bus.config import RuntimeConfig
+    from bus.node import ORPHAN_FACTOR, ORPHAN_MIN_S
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "runs"
+    cli = [sys.executable, "-m", "deploy.cli", "deploy"]
+    up = subprocess.Popen(
+        [*cli, "up", "--topology", str(three_hosts), "--out", str(out), "--json", "--scheme", "CT3"],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        supervisor = None
+        while supervisor is None and time.monotonic() < deadline:
+            for pids in out.glob("*/roles.json"):  # the roles are up and have reported
+                supervisor = json.loads(pids.read_text())["supervisor"]["pid"]
+            time.sleep(0.2)
+        assert supervisor is not None
+        up.send_signal(signal.SIGKILL)
+        up.wait(timeout=10)
+        subprocess.run(["kill", "-9", str(supervisor)], timeout=10, check=False)
+        killed = time.monotonic()
+        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().watchdog_timeout)
+        while ddarm_processes_with(str(out)) and time.monotonic() - killed < timeout + 30:
+            time.sleep(0.2)
+        assert not ddarm_processes_with(str(out)), ddarm_processes_with(str(out))
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        for line in ddarm_processes_with(str(out)):
+            subprocess.run(["kill", "-9", line.split()[0]], timeout=10)
