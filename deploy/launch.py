@@ -358,6 +358,10 @@ def run_distributed(
         grace = runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
         interrupted = False
         terminated = False
+        # the death reporters' zenoh sessions must be closed before this process may exit (an
+        # interpreter finalized under zenoh's native threads aborts: SIGABRT)
+        reporters: list[threading.Thread] = []
+        leaving.callback(lambda: [t.join(timeout=ESTOP_CONNECT_S + 2.0) for t in reporters])
 
         def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
             nonlocal terminated
@@ -411,12 +415,14 @@ def run_distributed(
                     }
                 )
                 print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
-                threading.Thread(  # tell the supervisor now, not after its heartbeat watchdog
+                reporter = threading.Thread(  # tell the supervisor now, not after its watchdog
                     target=report_death,
                     args=(hub, name, describe_exit(code), transport, time.monotonic_ns()),
                     name=f"report death of {name}",
                     daemon=True,
-                ).start()
+                )
+                reporter.start()
+                reporters.append(reporter)
             if exits and time.monotonic() - started - exits[0]["after_s"] > grace:
                 first = exits[0]
                 raise LaunchFailed(
