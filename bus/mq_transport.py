@@ -126,8 +126,8 @@ class MqPublisher(Publisher):
     def __init__(self, transport: MqTransport, key: str, reliable: bool) -> None:
         super().__init__(key)
         self.transport = transport
-        self.targets = [transport.queue_to(node) for node in receivers(key)]
         self.names = receivers(key)
+        self.targets: list[Any] = [transport.queue_to(node) for node in self.names]  # None: not yet
         self.link = key.split("/")[1]
         self.prefix = key.encode() + b"\0"
         self.timeout = RELIABLE_WAIT_S if reliable else 0.0
@@ -138,7 +138,12 @@ class MqPublisher(Publisher):
         if self._closed:
             raise BusError(f"{self!r} is closed")
         message = self.prefix + payload
-        for node, queue in zip(self.names, self.targets, strict=True):
+        for i, (node, queue) in enumerate(zip(self.names, self.targets, strict=True)):
+            if queue is None:  # its owner has not created it (yet), or has gone: a drop
+                queue = self.targets[i] = self.transport.queue_to(node)
+                if queue is None:
+                    self.transport.count_drop(self.link, node)
+                    continue
             try:
                 queue.send(message, timeout=self.timeout)
             except posix_ipc.BusyError:
@@ -169,9 +174,18 @@ class MqTransport(Transport):
             self._rx.start()
 
     def queue_to(self, node: str) -> Any:
+        """`node`'s inbox, opened (never created: only its owner creates it, and unlinks it when it
+        closes, so no queue outlives its node), or None while it does not exist."""
+        import posix_ipc
+
         queue = self._queues.get(node)
         if queue is None:
-            queue = self._queues[node] = _open(queue_name(self.namespace, node))
+            if node == self.node and self._inbox is not None:
+                return self._inbox
+            try:
+                queue = self._queues[node] = posix_ipc.MessageQueue(queue_name(self.namespace, node))
+            except posix_ipc.ExistentialError:
+                return None
         return queue
 
     def count_drop(self, link: str, node: str) -> None:

@@ -65,6 +65,8 @@ def test_a_message_reaches_every_reader_of_its_key_and_wildcards_match(tmp_path)
             t.close()
     with pytest.raises(posix_ipc.ExistentialError):  # each node unlinked its inbox
         posix_ipc.MessageQueue(queue_name(ns, "dynamics"))
+    with pytest.raises(posix_ipc.ExistentialError):  # and a sender never creates another's:
+        posix_ipc.MessageQueue(queue_name(ns, "joint3"))  # τ to absent joints 3-6 was a drop
 
 
 def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
