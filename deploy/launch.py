@@ -555,6 +555,19 @@ def supervisor_said(run_dir: Path) -> str:
     return failed[-1].strip() if failed else ""
 
 
+def operator_session(hub: str, base: TransportConfig) -> TransportConfig:
+    """A zenoh session to the run's hub as the operator (its certificate in a secured run: the
+    identity that may put `estop` and `died`)."""
+    return dataclasses.replace(
+        base,
+        backend="zenoh",
+        connect=(hub,),
+        listen=(),
+        tls_identity="operator" if base.tls_dir else "",
+        access_control=bool(base.tls_dir and base.access_control),
+    )
+
+
 class EstopFailed(Exception):
     """The e-stop was not acknowledged: no route to the supervisor, or no answer."""
 
@@ -570,7 +583,6 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
     identity, the only one that may publish the e-stop. Returns the acknowledgement plus
     "seconds" (request → answer); raises EstopFailed with one line otherwise (no route in
     ESTOP_CONNECT_S, no answer in ESTOP_ANSWER_S)."""
-    import dataclasses
     import queue
     import uuid
 
@@ -578,14 +590,7 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
     from bus.transport import ProtocolError, open_transport
 
     base = transport or TransportConfig()
-    config = dataclasses.replace(
-        base,
-        backend="zenoh",
-        connect=(hub,),
-        listen=(),
-        tls_identity="operator" if base.tls_dir else "",
-        access_control=bool(base.tls_dir and base.access_control),
-    )
+    config = operator_session(hub, base)
     keys = KeySpace()
     request = uuid.uuid4().hex
     answers: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
@@ -637,20 +642,12 @@ def report_death(
     certificate in a secured run): it stops the arm at once, or fails the run naming the step,
     instead of waiting for its heartbeat watchdog. Best effort (a dead supervisor cannot hear
     it); True when a peer was reached and the word was put."""
-    import dataclasses
 
     from bus.messages import KeySpace, MessageType, encode_json
     from bus.transport import open_transport
 
     base = transport or TransportConfig()
-    config = dataclasses.replace(
-        base,
-        backend="zenoh",
-        connect=(hub,),
-        listen=(),
-        tls_identity="operator" if base.tls_dir else "",
-        access_control=bool(base.tls_dir and base.access_control),
-    )
+    config = operator_session(hub, base)
     try:
         with open_transport(config) as bus:
             pub = bus.publisher(KeySpace().died, reliable=True)
