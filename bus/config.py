@@ -510,18 +510,28 @@ class RealtimeKnobs:
     sched_fifo: SCHED_FIFO priority for every node (1-99), 0 = the normal scheduler. Note that
       on a 2-core host nine FIFO processes can starve the kernel's own threads.
     timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
+    cpu_latency_us: in realtime, every node holds this CPU wake-up latency limit (µs) for its
+      lifetime (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU
+      waits for the next wake-up in a polling idle state instead of halting: a halted vCPU here
+      comes back to cold caches, and the same Python tick then costs ~3× its CPU
+      (bench/joint_tick.py). The kernel takes the lowest limit of all holders and drops a
+      holder's when its process ends. The price: the CPUs spin while idle (the processes' CPU
+      time does not show it). None = leave the kernel's default; lockstep never holds one.
     """
 
     cpu_affinity: dict[str, list[int]] = field(default_factory=dict)
     gc_mode: str = "default"
     sched_fifo: int = 0
     timer_slack_ns: int | None = None
+    cpu_latency_us: int | None = 0
 
     def __post_init__(self) -> None:
         if self.gc_mode not in ("default", "freeze"):
             raise ConfigError(f"gc_mode must be default or freeze, not {self.gc_mode!r}")
         if not 0 <= self.sched_fifo <= 99:
             raise ConfigError("sched_fifo must be 0 (off) or a priority 1..99")
+        if self.cpu_latency_us is not None and not 0 <= self.cpu_latency_us <= 2_000_000_000:
+            raise ConfigError("cpu_latency_us must be None (the kernel's default) or 0..2000000000 µs")
 
     def cpus_for(self, node: str) -> list[int] | None:
         if node in self.cpu_affinity:

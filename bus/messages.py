@@ -71,7 +71,7 @@ import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 from bus.control_plane import PLAIN_NAME, Control, Status
 from bus.segments import Segment
@@ -129,8 +129,11 @@ PAYLOADS = {
 }
 
 
-@dataclass(frozen=True)
-class Header:
+# The tick's messages are NamedTuples, immutable like the dataclasses below and built per message
+# at a fraction of a frozen dataclass's cost (its __init__ sets each field through object.__setattr__).
+
+
+class Header(NamedTuple):
     type: MessageType
     joint: int
     k: int
@@ -139,8 +142,7 @@ class Header:
     send_ns: int
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """All six encoder readings of sample k (v_meas NaN when the arm has no velocity sensor)."""
 
     header: Header
@@ -149,23 +151,20 @@ class Sample:
     v_meas: tuple[float, ...]
 
 
-@dataclass(frozen=True)
-class JointStateMsg:
+class JointStateMsg(NamedTuple):
     header: Header
     q: float
     v_hat: float
     u: float
 
 
-@dataclass(frozen=True)
-class Torque:
+class Torque(NamedTuple):
     header: Header
     tau: tuple[float, ...]
     compute_ns: int
 
 
-@dataclass(frozen=True)
-class Command:
+class Command(NamedTuple):
     header: Header
     tau: float
     flags: int

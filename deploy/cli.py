@@ -29,6 +29,13 @@ def parse_duration(text: str) -> float:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def _cpu_latency(text: str) -> str:
+    """--cpu-latency-us: "off" or a limit in µs (an int ≥ 0)."""
+    if text == "off" or (text.isdigit() and int(text) <= 2_000_000_000):
+        return text
+    raise argparse.ArgumentTypeError(f"expected off or a latency in µs (0, 10, ...), not {text!r}")
+
+
 def parse_schemes(text: str) -> list[Scheme]:
     """The schemes of --scheme; ConfigError for an unknown one or one named twice (each scheme's
     records are filed under its name: a second run would overwrite the first's)."""
@@ -158,6 +165,8 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
         knobs["sched_fifo"] = args.sched_fifo
     if getattr(args, "timer_slack_ns", None) is not None:
         knobs["timer_slack_ns"] = args.timer_slack_ns
+    if getattr(args, "cpu_latency_us", None) is not None:
+        knobs["cpu_latency_us"] = None if args.cpu_latency_us == "off" else int(args.cpu_latency_us)
     data["knobs"] = knobs
     links = dict(data.get("links", {}))
     for name in ("fieldbus", "wiring"):
@@ -465,6 +474,14 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         dest="timer_slack_ns",
         type=int,
         help="prctl(PR_SET_TIMERSLACK) for every process (kernel default 50000)",
+    )
+    p.add_argument(
+        "--cpu-latency-us",
+        dest="cpu_latency_us",
+        type=_cpu_latency,
+        metavar="US|off",
+        help="realtime: every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, "
+        "root), so idle CPUs poll instead of halting (default 0; off = the kernel's default)",
     )
     links = p.add_argument_group(
         "links",

@@ -45,12 +45,42 @@ def load_figures(path: str | Path) -> bool:
     return bool(json.loads(Path(path).read_text()).get("figures", True))
 
 
-def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
-    """Apply CPU affinity, SCHED_FIFO and timer slack to this process; say what took effect."""
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_cpu_latency_fd: int | None = None  # held open for the process's lifetime: the request stands
+
+
+def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
+    """Ask the kernel (PM QoS) to keep every CPU's wake-up latency ≤ limit_us until this process
+    ends: write the limit as a 32-bit int to /dev/cpu_dma_latency and keep the file open (closing
+    it, or exiting, withdraws the request). Returns what took effect, for the knobs line."""
+    import os
+    import struct
+
+    global _cpu_latency_fd
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as e:
+        return f"not applied: {device}: {e.strerror}"
+    try:
+        os.write(fd, struct.pack("i", limit_us))
+    except OSError as e:
+        os.close(fd)
+        return f"not applied: {device}: {e.strerror}"
+    if _cpu_latency_fd is not None:
+        os.close(_cpu_latency_fd)
+    _cpu_latency_fd = fd
+    return f"{limit_us} us"
+
+
+def apply_knobs(knobs: Any, node: str, clock: str = "realtime") -> dict[str, str]:
+    """Apply CPU affinity, SCHED_FIFO, timer slack and (realtime) the CPU latency limit to this
+    process; say what took effect."""
     import ctypes
     import os
 
     applied = {}
+    if clock == "realtime" and knobs.cpu_latency_us is not None:
+        applied["cpu_latency"] = hold_cpu_latency(knobs.cpu_latency_us)
     cpus = knobs.cpus_for(node)
     if cpus:
         try:
@@ -98,7 +128,7 @@ def main(
 
         runtime = dataclasses.replace(runtime, links={**runtime.links, **links})
     node_name = f"joint{joint}" if role == "joint" else role
-    applied = apply_knobs(runtime.knobs, node_name)
+    applied = apply_knobs(runtime.knobs, node_name, runtime.clock)
     if applied:
         print(f"{node_name}: real-time knobs: {applied}", file=sys.stderr, flush=True)
     from bus.node import Node

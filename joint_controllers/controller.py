@@ -23,7 +23,8 @@ simulation; it does no I/O and keeps no history.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
+from typing import NamedTuple
 
 from bus.arm import N_JOINTS, TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
 from bus.config import KalmanConfig, Scheme, SimConfig
@@ -32,8 +33,7 @@ from joint_controllers.control_law import clamp_torque, commanded_acceleration, 
 from joint_controllers.kalman import VelocityEstimator, encoder_measurement_std, jerk_psd_for_bandwidth
 
 
-@dataclass(frozen=True)
-class JointState:
+class JointState(NamedTuple):
     """One joint's result of sample k.
 
     k: tick; t: trajectory time, s (negative while settling); q: measured encoder angle, rad;

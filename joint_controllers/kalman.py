@@ -164,7 +164,8 @@ class VelocityEstimator:
 
     @property
     def filter(self) -> KalmanFilter:
-        """The underlying filterpy KalmanFilter (read-only use: x, P, K)."""
+        """The underlying filterpy KalmanFilter (read-only use: x, P, K; while `steady` its x is
+        the one the steady state began from: the estimate is `state`)."""
         return self._kf
 
     def reset(self, q0: float) -> None:
@@ -173,6 +174,8 @@ class VelocityEstimator:
         self._kf.P = self._P0.copy()
         self._steady = False  # the gain K still changes from sample to sample
         self._K_prev: np.ndarray | None = None
+        self._x: list[float] | None = None  # x = [q, v, a] as floats while steady
+        self._gain: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the converged K, while steady
 
     @property
     def steady(self) -> bool:
@@ -182,6 +185,9 @@ class VelocityEstimator:
     @property
     def state(self) -> tuple[float, float, float]:
         """Current estimate (q̂ rad, v̂ rad/s, â rad/s²)."""
+        if self._x is not None:
+            q, v, a = self._x
+            return q, v, a
         x = self._kf.x
         return float(x[0, 0]), float(x[1, 0]), float(x[2, 0])
 
@@ -194,17 +200,16 @@ class VelocityEstimator:
 
         The model is time-invariant, so without a velocity sensor the gain K converges (in ~100
         samples at 2 ms): once it changes by less than STEADY_RTOL (relative) from one sample
-        to the next, the filter keeps K and P and takes filterpy's steady-state predict and
-        update (x⁻ = F x, x = x⁻ + K (z − H x⁻): a third of the full update's cost). A skipped
-        measurement (P grows) returns it to the full update until K has converged again.
+        to the next, the filter keeps K and P and takes the steady-state predict and update of
+        filterpy's `predict_steadystate` / `update_steadystate` (x⁻ = F x, x = x⁻ + K (z − H x⁻),
+        H = [1 0 0]) on the three state floats (`_steady_step`). A skipped measurement (P grows)
+        returns it to filterpy's full update until K has converged again.
         """
+        if self._x is not None:
+            if math.isfinite(q_meas):
+                return self._steady_step(self._x, q_meas)
+            self._leave_steady()
         kf = self._kf
-        if self._steady and math.isfinite(q_meas):
-            kf.predict_steadystate()
-            self._z1[0, 0] = q_meas
-            kf.update_steadystate(self._z1)
-            x = kf.x
-            return float(x[0, 0]), float(x[1, 0])
         kf.predict()
         if not math.isfinite(q_meas):
             kf.update(None)
@@ -221,8 +226,41 @@ class VelocityEstimator:
         x = kf.x
         return float(x[0, 0]), float(x[1, 0])
 
+    def _steady_step(self, x: list[float], z: float) -> tuple[float, float]:
+        """One steady-state sample on floats, in place: x⁻ = F x (F of the module docstring),
+        y = z − q⁻, x = x⁻ + K y; returns (q̂, v̂). The arithmetic of filterpy's steady-state
+        predict and update on the 3×1 x (the same products and sums, to the last bits: a test holds
+        them within 1e-12 rad, rad/s), without numpy: in the loop each wake-up of a joint finds its
+        caches cold, and numpy's calls cost ~5× their warm time there (bench/joint_tick.py)."""
+        q, v, a = x
+        T, half_T2 = self._F01, self._F02
+        q_prior = q + T * v + half_T2 * a
+        v_prior = v + T * a
+        y = z - q_prior
+        K0, K1, K2 = self._gain
+        x[0] = q_hat = q_prior + K0 * y
+        x[1] = v_hat = v_prior + K1 * y
+        x[2] = a + K2 * y
+        return q_hat, v_hat
+
+    def _enter_steady(self) -> None:
+        """K has converged: keep x and K as floats and run `_steady_step` from now on."""
+        kf = self._kf
+        self._steady = True
+        self._F01, self._F02 = float(kf.F[0, 1]), float(kf.F[0, 2])
+        self._gain = (float(kf.K[0, 0]), float(kf.K[1, 0]), float(kf.K[2, 0]))
+        self._x = [float(kf.x[0, 0]), float(kf.x[1, 0]), float(kf.x[2, 0])]
+
+    def _leave_steady(self) -> None:
+        """Back to filterpy's full filter (a skipped measurement): x as it stands; P is the
+        converged P that the steady state kept."""
+        assert self._x is not None
+        self._kf.x = np.array([[self._x[0]], [self._x[1]], [self._x[2]]])
+        self._x = None
+        self._steady, self._K_prev = False, None
+
     def _check_steady(self, K: np.ndarray) -> None:
         prev = self._K_prev
         if prev is not None and np.max(np.abs(K - prev)) <= STEADY_RTOL * np.max(np.abs(K)):
-            self._steady = True
+            self._enter_steady()
         self._K_prev = K.copy()

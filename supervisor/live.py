@@ -34,6 +34,7 @@ arrival as its log time (the ones made from one LIVE share it: /plant and /arm/t
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -327,6 +328,10 @@ class LiveView:
             ),
             log_time=now,
         )
+
+    def next_due(self) -> float:
+        """CLOCK_MONOTONIC s of poll's next update (/health, /safe_stop or the scene)."""
+        return min(self._health_due, self._scene_due if self.scene.has_sinks() else math.inf)
 
     def poll(self, supervisor: Any) -> None:
         """From the supervisor's loop, as often as it likes: /health and /safe_stop every

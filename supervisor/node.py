@@ -30,8 +30,10 @@ and safe-stop channels.
 
 Safe stop = CONTROL safe_stop to the plant, which then ignores the joints, damps every axis and
 engages the holding brakes (plant_sim.node). The watchdog tells its own stall from a peer's
-silence: it checks every WATCH_POLL_S (4 ms); a check that comes more than half the timeout after the
-previous one means this process stalled (this VM pauses whole, up to ~120 ms), so that round
+silence: it waits on its inbox until the first instant a peer could pass the timeout (the oldest
+heartbeat + the timeout), at most a quarter of the timeout (`watch_wait`); a check that comes
+more than half the timeout after the previous one means this process stalled (this VM pauses
+whole, up to ~120 ms), so that round
 declares nobody lost, the stall is counted and reported, and every peer's silence is counted
 from the end of the stall (their heartbeats were held up by the same pause). A detection
 reports the silence, the detection latency (silence − heartbeat_period: past the heartbeat that
@@ -75,10 +77,10 @@ if TYPE_CHECKING:  # (the live view is imported only by runs that serve it: depl
 NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 
 
-#: while the arm is active the watchdog looks at least this often (s): a detection comes at most
-#: this late past the timeout (10 ms saved no CPU that the benchmark could see, and let a
-#: detection in tests/test_safety.py pass its bound)
+#: while process faults wait for their instant, the loop looks this often (s)
 WATCH_POLL_S = 0.004
+#: the watchdog's wait past a peer's deadline (s): it then finds the peer past the timeout
+WATCH_MARGIN_S = 0.0002
 TELEMETRY_REASK_S = 3.0  # a node's file not in this long after its deactivate ack: ask again
 
 
@@ -207,7 +209,9 @@ class SupervisorNode(RoleNode):
             elif self.inbox.empty():
                 self._check_silence(now, silence_limit)
             try:
-                key, payload, recv_ns = self.inbox.get(timeout=WATCH_POLL_S if self.watching else 0.02)
+                key, payload, recv_ns = self.inbox.get(
+                    timeout=self.watch_wait(now, silence_limit) if self.watching else 0.02
+                )
             except queue.Empty:
                 continue
             if key == self.keys.died:
@@ -365,6 +369,21 @@ class SupervisorNode(RoleNode):
             os.kill(pid, signal.SIGCONT)
         except ProcessLookupError:
             pass
+
+    def watch_wait(self, now: float, limit: float) -> float:
+        """How long the watching loop may wait for a message (s): until the first instant a
+        peer not yet lost passes `limit` without a heartbeat (plus WATCH_MARGIN_S), at most
+        limit / 4 (so a longer gap between two checks is this process's own stall), at most
+        WATCH_POLL_S while process faults wait, and no later than the live view's next update."""
+        wait = limit / 4
+        for node, seen in self.last_seen.items():
+            if node not in self.lost:
+                wait = min(wait, max(seen, self._stall_end) + limit + WATCH_MARGIN_S - now)
+        if self.pending_process_faults:
+            wait = min(wait, WATCH_POLL_S)
+        if self.live is not None:
+            wait = min(wait, self.live.next_due() - now)
+        return max(wait, 0.0)
 
     def _check_silence(self, now: float, limit: float) -> None:
         for node, seen in self.last_seen.items():

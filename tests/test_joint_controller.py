@@ -137,6 +137,28 @@ def test_kf_steady_state_path_matches_the_full_update_and_a_skipped_sample_leave
     assert steady_from is not None and steady_from < 500 and fast.steady
 
 
+def test_kf_steady_step_on_floats_is_filterpys_steady_state_predict_and_update():
+    """The steady state's float step (`_steady_step`) against filterpy's own
+    predict_steadystate / update_steadystate on the same converged filter: the same estimates
+    to 1e-12 rad and rad/s over 5000 samples (the last bits of a sum may differ)."""
+    import copy
+
+    rng = np.random.default_rng(5)
+    q = quantize(0.3 + np.cumsum(rng.normal(0.0, 1e-3, 5500)))
+    est = VelocityEstimator(T, KalmanConfig(), 16, False, 0.0, q[0])
+    k = 0
+    while not est.steady:
+        est.update(q[k])
+        k += 1
+    kf = copy.deepcopy(est.filter)  # filterpy's filter at the instant the steady state began
+    for qk in q[k : k + 5000]:
+        q_hat, v_hat = est.update(qk)
+        kf.predict_steadystate()
+        kf.update_steadystate(np.array([[qk]]))
+        assert abs(q_hat - kf.x[0, 0]) <= 1e-12 and abs(v_hat - kf.x[1, 0]) <= 1e-12
+    assert est.state == pytest.approx((kf.x[0, 0], kf.x[1, 0], kf.x[2, 0]), abs=1e-9)
+
+
 def test_kf_ramp_converges_unquantized():
     t = np.arange(int(0.5 / T) + 1) * T
     q = 0.3 + 1.0 * t
