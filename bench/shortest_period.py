@@ -22,6 +22,10 @@ to all of its channels for the run, as Foxglove would: the view's cost is then i
 late share (compare with runs without --live on the same day; the client's count of messages
 is reported as live_messages).
 
+The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default in realtime: idle
+CPUs poll instead of halting) is held by this process for the whole benchmark, so the floors run
+under the same idle states as the runs (`--cpu-latency-us off`: neither holds it).
+
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
 run directories are kept under --out. Figures are of this machine on this day only (the date
@@ -52,9 +56,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.config import LiveConfig, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.config import LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
+from deploy.roles import hold_cpu_latency  # noqa: E402
 
 FRAME = struct.Struct("<Qq")  # tick, tag
 STOP = 2**63
@@ -211,12 +216,23 @@ class LiveClient(threading.Thread):
 
 
 def ours(
-    period: float, runs: int, out: Path, link: str = "zenoh", trajectory: str = "T1", live: bool = False
+    period: float,
+    runs: int,
+    out: Path,
+    link: str = "zenoh",
+    trajectory: str = "T1",
+    live: bool = False,
+    cpu_latency_us: int | None = RealtimeKnobs.cpu_latency_us,
 ) -> dict:
     """`runs` realtime CT3 runs on `trajectory` at `period`, default options but both links on
-    `link` (module docstring, 2); with `live`, each with the live view on and a client watching."""
+    `link` (module docstring, 2); with `live`, each with the live view on and a client watching;
+    cpu_latency_us: the knob (bus.config.RealtimeKnobs), the default's unless told."""
     sim = SimConfig(period=period)
-    runtime = RuntimeConfig(clock="realtime", links={"fieldbus": link, "wiring": link})
+    runtime = RuntimeConfig(
+        clock="realtime",
+        links={"fieldbus": link, "wiring": link},
+        knobs=RealtimeKnobs(cpu_latency_us=cpu_latency_us),
+    )
     completed, outcomes = 0, []
     to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
     live_messages = 0
@@ -326,14 +342,24 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="every run with the live view on and a Foxglove client subscribed to all of it",
     )
+    p.add_argument(
+        "--cpu-latency-us",
+        default=str(RealtimeKnobs.cpu_latency_us),
+        help="the realtime knob cpu_latency_us for the runs, and held by this process for the "
+        "floors too (both under the same idle states); off: neither (default %(default)s, the "
+        "runtime's default)",
+    )
     args = p.parse_args(argv)
+    cpu_latency = None if args.cpu_latency_us == "off" else int(args.cpu_latency_us)
+    held = hold_cpu_latency(cpu_latency) if cpu_latency is not None else "off"
     periods = [parse_duration(x) for x in args.periods.split(",")]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
         f"shortest period, realtime CT3 on {args.trajectories}, {args.link} on every link"
-        f"{', live view on, a client watching' if args.live else ''}; {when}; {os.cpu_count()} cores",
+        f"{', live view on, a client watching' if args.live else ''}; {when}; {os.cpu_count()} cores; "
+        f"CPU latency limit (floor and runs): {held}",
         flush=True,
     )
     results = []
@@ -344,7 +370,9 @@ def main(argv: list[str] | None = None) -> int:
         fl = floor(period, args.floor_seconds)
         for trajectory in args.trajectories.split(","):
             print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
-            ran = ours(period, args.runs, out, args.link, trajectory, live=args.live)
+            ran = ours(
+                period, args.runs, out, args.link, trajectory, live=args.live, cpu_latency_us=cpu_latency
+            )
             results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
     print(format_table(results))
     for trajectory in args.trajectories.split(","):
@@ -360,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.json:
         Path(args.json).write_text(
-            json.dumps({"date": when, "live": args.live, "results": results}, indent=2)
+            json.dumps({"date": when, "live": args.live, "cpu_latency": held, "results": results}, indent=2)
         )
     return 0
 
