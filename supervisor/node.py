@@ -81,6 +81,10 @@ NODES = NODE_NAMES[1:]  # the nodes the supervisor drives
 WATCH_POLL_S = 0.004
 #: the watchdog's wait past a peer's deadline (s): it then finds the peer past the timeout
 WATCH_MARGIN_S = 0.0002
+#: the supervisor's own heartbeat period (s): only the roles' orphan check reads it (a silence of
+#: ≥ bus.node.ORPHAN_MIN_S = 5 s), so it need not beat at the roles' rate; each beat costs every
+#: role a delivery
+SUPERVISOR_BEAT_S = 0.5
 TELEMETRY_REASK_S = 3.0  # a node's file not in this long after its deactivate ack: ask again
 
 
@@ -124,6 +128,7 @@ class SupervisorNode(RoleNode):
         live: LiveView | None = None,
     ):
         super().__init__("supervisor", transport, sim, runtime, keys)
+        self.heartbeat_period = max(runtime.beat_period, SUPERVISOR_BEAT_S)
         self.live = live  # the live view (--live): fed from this loop (supervisor.live)
         self.telemetry_dir = Path(telemetry_dir)  # the nodes' files arrive over the bus (TELEMETRY)
         self.telemetry_received: dict[tuple[str, str], set[str]] = {}  # (node, label) → files
