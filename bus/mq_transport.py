@@ -218,7 +218,7 @@ class MqTransport(Transport):
             return None  # unlinked and closed under us: the transport is closing
         key_bytes, sep, payload = message.partition(b"\0")
         if sep and key_bytes:
-            self._subs.dispatch(key_bytes.decode(errors="replace"), payload)
+            self._subs.dispatch_bytes(key_bytes, payload)
         return True
 
     def wake(self) -> None:

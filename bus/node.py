@@ -236,12 +236,11 @@ class Node:
                 with self._lock:
                     if self.state == State.FINALIZED:
                         return
-                    deadline = self.next_deadline()
-                    remaining = deadline - time.monotonic()
+                    remaining = self.next_timeout()
                     if remaining <= 0:
                         self.on_timeout()
                         continue
-                    self._wake_at = deadline
+                    self._wake_at = time.monotonic() + remaining
                 wait = 0.0 if remaining <= self.spin_below else min(remaining - self.spin_below, INBOX_POLL_S)
                 came = receive_one(wait)  # its handlers take the lock themselves
                 self._wake_at = math.inf  # (a stale read elsewhere only costs a spare wake-up)

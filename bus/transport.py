@@ -308,12 +308,14 @@ class Subscribers:
         # concrete key → the subscriptions it matches; emptied on every add or remove (a tick
         # key is matched against every key expression once, not once per message)
         self._matches: dict[str, tuple[ListedSubscription, ...]] = {}
+        # the same by the key's bytes off the wire (same-host inboxes): (the key, its matches)
+        self._by_bytes: dict[bytes, tuple[str, tuple[ListedSubscription, ...]]] = {}
 
     def add(self, key_expr: str, callback: Callback) -> ListedSubscription:
         sub = ListedSubscription(self, key_expr, callback)
         with self._lock:
             self._subs.append(sub)
-            self._matches = {}
+            self._matches, self._by_bytes = {}, {}
         if self._on_change is not None:
             self._on_change()
         return sub
@@ -322,7 +324,7 @@ class Subscribers:
         with self._lock:
             if sub in self._subs:
                 self._subs.remove(sub)
-            self._matches = {}
+            self._matches, self._by_bytes = {}, {}
         if self._on_change is not None:
             self._on_change()
 
@@ -339,6 +341,24 @@ class Subscribers:
                 subs = tuple(s for s in self._subs if key_matches(s.chunks, chunks))
                 if len(self._matches) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
                     self._matches[key] = subs
+        for sub in subs:
+            try:
+                sub.callback(key, payload)
+            except Exception:
+                log.exception("subscription %r callback failed", sub)
+
+    def dispatch_bytes(self, key_bytes: bytes, payload: bytes) -> None:
+        """dispatch() for a key as it came off the wire (UTF-8; undecodable bytes replaced),
+        without decoding again a key seen before."""
+        hit = self._by_bytes.get(key_bytes)
+        if hit is None:
+            key = key_bytes.decode(errors="replace")
+            self.dispatch(key, payload)
+            subs = self._matches.get(key)
+            if subs is not None and len(self._by_bytes) < MAX_MATCH_CACHE:
+                self._by_bytes[key_bytes] = (key, subs)
+            return
+        key, subs = hit
         for sub in subs:
             try:
                 sub.callback(key, payload)
