@@ -36,7 +36,9 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -196,8 +198,9 @@ class _Tick:
 
 
 class LiveView:
-    """The Foxglove server and its channels (module docstring). Not thread-safe: called from the
-    supervisor's loop only (the server's own threads send what is logged)."""
+    """The Foxglove server and its channels (module docstring). Thread-safe: `on_live` runs in
+    the transport's callback threads, `start_scheme` and `poll` in the supervisor's loop, one at
+    a time (the server's own threads send what is logged)."""
 
     def __init__(self, config: LiveConfig, sim: SimConfig, clock: str):
         import foxglove
@@ -222,6 +225,7 @@ class LiveView:
         self.received = 0  # LIVE messages handed in
         self._health_due = 0.0
         self._scene_due = 0.0
+        self._lock = threading.Lock()
 
     @property
     def url(self) -> str:
@@ -236,6 +240,10 @@ class LiveView:
 
     def start_scheme(self, scheme: str, label: str, n_ticks: int, uses_dynamics: bool) -> None:
         """A scheme is configured: what /run says from now on; the last scheme's ticks flushed."""
+        with self._lock:
+            self._start_scheme(scheme, label, n_ticks, uses_dynamics)
+
+    def _start_scheme(self, scheme: str, label: str, n_ticks: int, uses_dynamics: bool) -> None:
         self._flush(None)
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = scheme, label, n_ticks, uses_dynamics
         self.braked = (False,) * 6
@@ -245,6 +253,10 @@ class LiveView:
     def on_live(self, msg: LiveMsg) -> None:
         """One node's LIVE (decoded and checked: bus.messages): its channels now, its share of
         its tick's /latency and /deadline_misses."""
+        with self._lock:
+            self._on_live(msg)
+
+    def _on_live(self, msg: LiveMsg) -> None:
         self.received += 1
         now = time.time_ns()
         k = msg.header.k
@@ -255,9 +267,9 @@ class LiveView:
         tick.sources.add(msg.node)
         if isinstance(msg, LiveJoint):
             j = msg.header.joint
-            self._log(
+            self._log_if_watched(
                 f"/joint{j + 1}",
-                {
+                lambda: {
                     "k": k,
                     "t": t,
                     "q": msg.q,
@@ -290,9 +302,9 @@ class LiveView:
     def _on_plant(self, msg: LivePlant, k: int, t: float, now: int) -> None:
         from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
 
-        self._log(
+        self._log_if_watched(
             "/plant",
-            {
+            lambda: {
                 "k": k,
                 "t": t,
                 "q": list(msg.q),
@@ -306,7 +318,7 @@ class LiveView:
             },
             now,
         )
-        self._log("/run", self._run_record(k), now)
+        self._log_if_watched("/run", lambda: self._run_record(k), now)
         if msg.braked != self.braked:
             self.braked = msg.braked
             self._scene_due = 0.0  # redraw now: a braked link turns red
@@ -337,6 +349,10 @@ class LiveView:
         """From the supervisor's loop, as often as it likes: /health and /safe_stop every
         HEALTH_PERIOD_S, /arm/scene every SCENE_PERIOD_S (and at once after a brake engaged).
         `supervisor`: the SupervisorNode (its status, last_seen, lost, watching, stopping)."""
+        with self._lock:
+            self._poll(supervisor)
+
+    def _poll(self, supervisor: Any) -> None:
         mono = time.monotonic()
         if mono >= self._health_due:
             self._health_due = mono + HEALTH_PERIOD_S
@@ -354,6 +370,12 @@ class LiveView:
         if channel.has_sinks():  # a client subscribed: encode it (else nothing to do)
             channel.log(json.dumps(record).encode(), log_time=now)
 
+    def _log_if_watched(self, topic: str, record: Callable[[], dict[str, Any]], now: int) -> None:
+        """_log, the record built only if a client subscribed to `topic` (most LIVE go unwatched)."""
+        channel = self.channels[topic]
+        if channel.has_sinks():
+            channel.log(json.dumps(record()).encode(), log_time=now)
+
     def _run_record(self, k: int) -> dict[str, Any]:
         return {
             "scheme": self.scheme,
@@ -368,11 +390,13 @@ class LiveView:
 
     def _send_tick(self, k: int, tick: _Tick, now: int) -> None:
         t = self.sim.tick_time(k)
-        self._log("/latency", {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now)
+        self._log_if_watched(
+            "/latency", lambda: {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now
+        )
         total = sum(tick.fallbacks) + tick.late_at_plant
-        self._log(
+        self._log_if_watched(
             "/deadline_misses",
-            {
+            lambda: {
                 "k": k,
                 "t": t,
                 "joint_fallbacks": tick.fallbacks,

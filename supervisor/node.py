@@ -23,10 +23,11 @@ safe stop (SafetyStop, a RunFailed), driven by this state machine:
     STOPPING   no completion within stop_timeout + 5 s, or the plant
                itself lost                                           → RunFailed
 
-Live view (`--live`, supervisor.live): the nodes' LIVE messages come into the same loop, are
-checked like every message (a malformed one dropped and counted, one on another node's key
-counted misattributed) and handed to the LiveView, which the loop also polls for its health
-and safe-stop channels.
+Live view (`--live`, supervisor.live): the nodes' LIVE messages are handled where they arrive,
+in the transport's callback thread (no hand-off to this loop: at 400 a second each would cost
+a wake-up of this thread too), checked like every message (a malformed one dropped and
+counted, one on another node's key counted misattributed) and handed to the LiveView; the loop
+polls the view for its health and safe-stop channels.
 
 Safe stop = CONTROL safe_stop to the plant, which then ignores the joints, damps every axis and
 engages the holding brakes (plant_sim.node). The watchdog tells its own stall from a peer's
@@ -44,6 +45,7 @@ from __future__ import annotations
 
 import queue
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -142,8 +144,9 @@ class SupervisorNode(RoleNode):
         self.listen(self.keys.estop)
         self.listen(self.keys.died)
         self.listen(self.keys.telemetry_all)
+        self._count_lock = threading.Lock()  # counters: this loop and the live callbacks
         if live is not None:
-            self.listen(self.keys.live_all)
+            transport.subscribe(self.keys.live_all, self._on_live)
         self.watching = False  # the arm is active: the strict watchdog, and trouble → safe stop
         self.stopping = False
         self.lost: set[str] = set()
@@ -245,13 +248,13 @@ class SupervisorNode(RoleNode):
                 continue
             if isinstance(msg, LivePlant | LiveDynamics | LiveJoint):
                 if key != self.keys.live(msg.node):  # a node's stream comes on its own key
-                    self.counters["misattributed"] = self.counters.get("misattributed", 0) + 1
+                    self.count("misattributed")
                 elif self.live is not None:
                     self.live.on_live(msg)
                 continue
             if isinstance(msg, Telemetry):
                 if key != self.keys.telemetry(msg.node):  # a node's file comes on its own key
-                    self.counters["misattributed"] = self.counters.get("misattributed", 0) + 1
+                    self.count("misattributed")
                     continue
                 store_telemetry(msg, self.telemetry_dir)
                 self.telemetry_received.setdefault((msg.node, msg.label), set()).add(msg.file)
@@ -263,7 +266,7 @@ class SupervisorNode(RoleNode):
             if node == self.name and key == self.keys.status(self.name):
                 continue  # its own heartbeat (status/* matches it): nobody else's, not misattributed
             if node not in NODES or key != self.keys.status(node):  # a STATUS speaks for its key's node
-                self.counters["misattributed"] = self.counters.get("misattributed", 0) + 1
+                self.count("misattributed")
                 continue
             self.status[node] = body
             arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
@@ -374,6 +377,31 @@ class SupervisorNode(RoleNode):
             os.kill(pid, signal.SIGCONT)
         except ProcessLookupError:
             pass
+
+    def count(self, name: str) -> None:
+        """One more of counter `name` (from this loop or a live callback)."""
+        with self._count_lock:
+            self.counters[name] = self.counters.get(name, 0) + 1
+
+    def count_drop(self, why: str, key: str) -> None:
+        with self._count_lock:
+            super().count_drop(why, key)
+
+    def _on_live(self, key: str, payload: bytes) -> None:
+        """A LIVE (transport callback thread): checked, and handed to the live view; anything
+        else on a live key is misattributed, a malformed one dropped: both counted."""
+        try:
+            msg = decode(payload)
+        except ProtocolVersionError:
+            self.count_drop("wrong_version", key)
+            return
+        except ProtocolError:
+            self.count_drop("malformed", key)
+            return
+        if not isinstance(msg, LivePlant | LiveDynamics | LiveJoint) or key != self.keys.live(msg.node):
+            self.count("misattributed")  # a node's stream comes on its own key, and is LIVE
+        elif self.live is not None:
+            self.live.on_live(msg)
 
     def watch_wait(self, now: float, limit: float) -> float:
         """How long the watching loop may wait for a message (s): until the first instant a
