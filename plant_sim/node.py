@@ -254,6 +254,8 @@ class PlantNode(RoleNode):
         self.sample_pub = transport.publisher(self.keys.sample)
         self.start_pub = transport.publisher(self.keys.start, reliable=True)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
+        self.lockstep = runtime.clock == "lockstep"
+        self._key_joint: dict[str, int] = {}  # command key → its joint (0-based)
         self.k = 0
         self.n_ticks = 0
         self.done = False
@@ -480,7 +482,7 @@ class PlantNode(RoleNode):
             self.counters["stale_commands"] += 1
             return
         self.newest_cmd_tick[j] = kc
-        rec = self.rec
+        rec = self.rec.arrays  # (the arrays themselves: this runs six times a tick)
         if isinstance(msg, Lost):
             self.counters["lost_commands"] += 1
             rec["lost"][kc, j] = 1.0
@@ -507,7 +509,7 @@ class PlantNode(RoleNode):
             return
         tau = self.plant.clamp_one(j, msg.tau)
         rec["tau"][kc, j] = tau
-        if self.runtime.clock == "lockstep":
+        if self.lockstep:
             t_apply = max(msg.header.sim_time, msg.header.sample_time + self.sim.compute_delay)
             substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)
             late = t_apply - msg.header.sample_time > self.deadlines.apply_deadline + 1e-12
@@ -516,7 +518,7 @@ class PlantNode(RoleNode):
             substep = self.k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
             late = (recv_ns - int(rec["publish_ns"][kc])) > self.deadlines.apply_deadline * 1e9
         rec["apply_substep"][kc, j] = substep - kc * self.n_sub
-        rec["applied_ns"][kc, j] = time.monotonic_ns() if self.runtime.clock == "realtime" else recv_ns
+        rec["applied_ns"][kc, j] = recv_ns if self.lockstep else time.monotonic_ns()
         rec["late"][kc, j] = 1.0 if late else 0.0
         if late:
             self.counters["late_commands"] += 1
@@ -536,10 +538,14 @@ class PlantNode(RoleNode):
         h = msg.header
         j, k, corrupt = h.joint, h.k, False  # k: the wire tick until the end
         base = self.base
-        try:
-            j_key = int(key.rsplit("/", 1)[1]) - 1
-        except ValueError:
-            j_key = j
+        j_key = self._key_joint.get(key)
+        if j_key is None:
+            try:
+                j_key = int(key.rsplit("/", 1)[1]) - 1
+            except ValueError:
+                j_key = j
+            if len(self._key_joint) < 64:  # (six keys in a run; a hostile peer's are not kept)
+                self._key_joint[key] = j_key
         if j != j_key and 0 <= j_key < 6:
             j, corrupt = j_key, True
         period = self.sim.period
