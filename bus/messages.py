@@ -43,17 +43,22 @@ system): sent once at deactivate (reliable, off the tick path). `decode` refuses
 label that is not a plain name (no path) and a file whose SHA-256 does not match.
 
 LIVE is the live view's stream (`ddarm run --live`, bus.config.LiveConfig; off by default, and
-then never sent): every N-th tick (trajectory row k, N = LiveConfig.every(T)) each node puts one
-on its own key, from its tick path, over the control plane; the supervisor serves them to
-Foxglove (supervisor.live). The header's k is the row, joint the joint's index (ALL_JOINTS for
+then never sent): every N-th tick (trajectory row k, N = LiveConfig.every(T)) the plant and the
+dynamics server each put one on their own key, from their tick path, over the control plane,
+and each joint every JOINT_LIVE_DECIMATION·N-th (its hops and v̂: the joints' other fields reach
+the view in the plant's and the dynamics server's, and six joints' 50 puts a second cost more
+CPU than the rest of the view); the supervisor serves them to Foxglove (supervisor.live). The
+header's k is the row, joint the joint's index (ALL_JOINTS for
 the plant and the dynamics server), sample_time the row's wire sample time. Payload by source:
 
     PLANT     q 6 f64 rad, v 6 f64 rad/s (true, at sample k), τ 6 f64 N·m taken for tick k
               (NaN: not in yet), command hop latency 6 i64 ns (−1: none yet, −2: not measured),
               braked u8 (bit j: axis j+1), flags u8 (LIVE_STOPPING, LIVE_DONE), late commands
-              u32, watchdog trips u32 (the counts so far)
+              u32, watchdog trips u32 (the counts so far); then the six joints' side of tick k:
+              q_meas 6 f64 rad (the encoder readings sent), saturated u8 and fallback u8 (bit
+              j: joint j+1's command flags), fallback commands so far 6 u32
     DYNAMICS  state hop latency 6 i64 ns, compute i64 ns (inverse dynamics + encode), budget
-              misses u32, τ computed u32
+              misses u32, τ computed u32; v̂ 6 f64 rad/s (the joints' estimates it computed on)
     JOINT     q, q_d, v̂, τ f64 (rad, rad, rad/s, N·m: the command sent), sample and torque hop
               latency i64 ns (−1: none, IJC has no torque hop), flags u8 (LIVE_SATURATED,
               LIVE_FALLBACK), deadline misses u32 (so far)
@@ -108,8 +113,8 @@ class LiveSource(IntEnum):
 
 #: LIVE payloads by source (after the source byte; module docstring)
 LIVE_PAYLOADS = {
-    LiveSource.PLANT: struct.Struct("<6d6d6d6qBBII"),
-    LiveSource.DYNAMICS: struct.Struct("<6qqII"),
+    LiveSource.PLANT: struct.Struct("<6d6d6d6qBBII6dBB6I"),
+    LiveSource.DYNAMICS: struct.Struct("<6qqII6d"),
     LiveSource.JOINT: struct.Struct("<ddddqqBI"),
 }
 LIVE_STOPPING = 1  # plant: a safe stop is under way (or complete)
@@ -117,6 +122,7 @@ LIVE_DONE = 2  # plant: the run is over (its last tick, or the safe stop complet
 LIVE_SATURATED = 1  # joint: the torque was clamped to its limit
 LIVE_FALLBACK = 2  # joint: the declared fallback τ = J u (no τ(k) by the deadline)
 MAX_COUNT = 2**32 - 1  # LIVE counts are u32: larger ones are sent as this
+JOINT_LIVE_DECIMATION = 10  # a joint's LIVE every 10·N ticks (5 Hz at the default 50 Hz)
 
 
 PAYLOADS = {
@@ -229,6 +235,10 @@ class LivePlant:
     done: bool
     late_commands: int
     watchdog_trips: int
+    q_meas: tuple[float, ...]
+    saturated: tuple[bool, ...]
+    fallback: tuple[bool, ...]
+    fallbacks: tuple[int, ...]
 
     @property
     def node(self) -> str:
@@ -237,13 +247,15 @@ class LivePlant:
 
 @dataclass(frozen=True)
 class LiveDynamics:
-    """The dynamics server's LIVE of row k: each joint's state hop latency, its compute time."""
+    """The dynamics server's LIVE of row k: each joint's state hop latency and v̂, its compute
+    time."""
 
     header: Header
     state_latency_ns: tuple[int, ...]
     compute_ns: int
     budget_misses: int
     computed: int
+    v_hat: tuple[float, ...]
 
     @property
     def node(self) -> str:
@@ -439,10 +451,16 @@ def encode_live_plant(
     done: bool,
     late_commands: int,
     watchdog_trips: int,
+    q_meas: Any = None,
+    saturated: Any = (False,) * 6,
+    fallback: Any = (False,) * 6,
+    fallbacks: Any = (0,) * 6,
 ) -> bytes:
-    """LIVE of the plant for row k (module docstring; arrays of six)."""
+    """LIVE of the plant for row k (module docstring; arrays of six; q_meas: q unless given)."""
     mask = sum(1 << j for j in range(6) if braked[j])
     flags = (LIVE_STOPPING if stopping else 0) | (LIVE_DONE if done else 0)
+    sat_mask = sum(1 << j for j in range(6) if saturated[j])
+    fallback_mask = sum(1 << j for j in range(6) if fallback[j])
     return _live_header(ALL_JOINTS, k, sample_time, send_ns, LiveSource.PLANT) + LIVE_PAYLOADS[
         LiveSource.PLANT
     ].pack(
@@ -454,6 +472,10 @@ def encode_live_plant(
         flags,
         _count(late_commands),
         _count(watchdog_trips),
+        *(float(x) for x in (q if q_meas is None else q_meas)),
+        sat_mask,
+        fallback_mask,
+        *(_count(x) for x in fallbacks),
     )
 
 
@@ -465,11 +487,18 @@ def encode_live_dynamics(
     compute_ns: int,
     budget_misses: int,
     computed: int,
+    v_hat: Any = (0.0,) * 6,
 ) -> bytes:
     """LIVE of the dynamics server for row k (module docstring)."""
     return _live_header(ALL_JOINTS, k, sample_time, send_ns, LiveSource.DYNAMICS) + LIVE_PAYLOADS[
         LiveSource.DYNAMICS
-    ].pack(*(int(x) for x in state_latency_ns), int(compute_ns), _count(budget_misses), _count(computed))
+    ].pack(
+        *(int(x) for x in state_latency_ns),
+        int(compute_ns),
+        _count(budget_misses),
+        _count(computed),
+        *(float(x) for x in v_hat),
+    )
 
 
 def encode_live_joint(
@@ -535,13 +564,22 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
     if head.joint != ALL_JOINTS:
         raise ProtocolError(f"LIVE {source.name}: joint index {head.joint}, expected all joints")
     if source == LiveSource.DYNAMICS:
-        return LiveDynamics(head, tuple(v[0:6]), v[6], v[7], v[8])
-    q, vel, tau = tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18])
+        v_hat = tuple(v[9:15])
+        if not all(math.isfinite(x) for x in v_hat):
+            raise ProtocolError("LIVE DYNAMICS: a non-finite velocity estimate")
+        return LiveDynamics(head, tuple(v[0:6]), v[6], v[7], v[8], v_hat)
+    q, vel, tau, q_meas = tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]), tuple(v[28:34])
     mask, flags, late, trips = v[24:28]
-    if not all(math.isfinite(x) for x in q + vel) or any(math.isinf(x) for x in tau):
+    sat_mask, fallback_mask = v[34:36]
+    if not all(math.isfinite(x) for x in q + vel + q_meas) or any(math.isinf(x) for x in tau):
         raise ProtocolError("LIVE PLANT: a non-finite angle or velocity, or an infinite torque")
-    if mask >= 1 << 6 or flags & ~(LIVE_STOPPING | LIVE_DONE):
-        raise ProtocolError(f"LIVE PLANT: unknown bits in braked {mask:#x} or flags {flags:#x}")
+    if (
+        mask >= 1 << 6
+        or sat_mask >= 1 << 6
+        or fallback_mask >= 1 << 6
+        or flags & ~(LIVE_STOPPING | LIVE_DONE)
+    ):
+        raise ProtocolError(f"LIVE PLANT: unknown bits in braked {mask:#x}, the joints' flags or {flags:#x}")
     return LivePlant(
         head,
         q,
@@ -553,6 +591,10 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
         bool(flags & LIVE_DONE),
         late,
         trips,
+        q_meas,
+        tuple(bool(sat_mask & (1 << j)) for j in range(6)),
+        tuple(bool(fallback_mask & (1 << j)) for j in range(6)),
+        tuple(v[36:42]),
     )
 
 

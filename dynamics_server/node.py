@@ -212,6 +212,7 @@ class DynamicsNode(RoleNode):
                         compute_ns,
                         self.counters["budget_misses"],
                         self.counters["computed"],
+                        v_hat=slot.v,
                     )
                 )
         del self.slots[k]

@@ -5,7 +5,7 @@ Inputs:  SAMPLE on ddarm/wiring/sample            encoder readings of tick k (al
          SEGMENT on ddarm/fieldbus/segment/{j}   this joint's trajectory, sent ahead of time
 Outputs: JOINT_STATE on ddarm/fieldbus/state/{j} (q, v̂, u of tick k; CT and RCT only)
          COMMAND on ddarm/wiring/command/{j}     the torque for its amplifier, N·m
-         LIVE on ddarm/live/joint{j}             with --live only: every N-th row, after its
+         LIVE on ddarm/live/joint{j}             with --live only: every 10·N-th row, after its
                                                  command (q, q_d, v̂, τ, flags, hops, misses)
 
 Per sample k: Kalman update and u (JointController.update). IJC: command τ = J u at once.
@@ -45,6 +45,7 @@ from bus.control_plane import Control
 from bus.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
+    JOINT_LIVE_DECIMATION,
     KeySpace,
     Lost,
     Message,
@@ -102,6 +103,7 @@ class JointNode(RoleNode):
     ):
         super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
         self.joint = joint
+        self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.messages: LIVE)
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
         self.listen(self.keys.sample)
@@ -383,7 +385,7 @@ class JointNode(RoleNode):
         rec["fallback"][k] = 1.0 if flags & FLAG_FALLBACK else 0.0
         rec["saturated"][k] = 1.0 if saturated else 0.0
         rec["command_sent_ns"][k] = now
-        if self.live_pub is not None and k % self.live_every == 0:  # after the command: off its path
+        if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
             self._publish_live(k, sample_time, saturated, bool(flags & FLAG_FALLBACK))
 
     def _publish_live(self, k: int, sample_time: float, saturated: bool, fallback: bool) -> None:

@@ -273,6 +273,7 @@ class PlantNode(RoleNode):
         self.tick_unusable = np.zeros(6, dtype=bool)  # lockstep: tick k's input was LOST or bad
         self.missing_run = np.zeros(6, dtype=int)  # lockstep: consecutive unusable ticks
         self.last_tau = np.zeros(6)  # the torque each amplifier last took, N·m
+        self.fallbacks_per_joint = np.zeros(6, dtype=np.int64)  # fallback commands taken, by joint
         self.watchdog: dict[str, int] = {}  # "joint number" → tick its watchdog tripped
         self.sample_out = False  # sample self.k has been published
         self.last_publish_ns = 0
@@ -423,8 +424,10 @@ class PlantNode(RoleNode):
         rec = self.rec
         if rec is not None and row < rec.n and not (self.stopping and row > self.stop_k0):
             tau, latency = rec["tau"][row], rec["cmd_latency_ns"][row]
+            q_meas, saturated, fallback = rec["q_meas"][row], rec["saturated"][row], rec["fallback"][row]
         else:  # past the record (a safe stop runs on past its rows): no commands are taken
             tau, latency = np.full(6, math.nan), np.full(6, -1)
+            q_meas, saturated, fallback = q_row, np.zeros(6), np.zeros(6)
         return encode_live_plant(
             row,
             row_time,
@@ -438,6 +441,10 @@ class PlantNode(RoleNode):
             self.done,
             self.counters["late_commands"],
             self.counters["watchdog_trips"],
+            q_meas=q_meas,
+            saturated=saturated == 1.0,  # (NaN: not in yet)
+            fallback=fallback == 1.0,
+            fallbacks=self.fallbacks_per_joint,
         )
 
     def _advance(self) -> None:
@@ -501,6 +508,8 @@ class PlantNode(RoleNode):
         self.counters["commands"] += 1
         self.newest_usable_tick[j] = kc
         rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
+        if msg.flags & FLAG_FALLBACK:
+            self.fallbacks_per_joint[j] += 1  # the joint's deadline misses, as the live view shows them
         rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0
         if self.plant.is_braked(j):  # the amplifier is off for good this run
             self.counters["commands_to_braked"] += 1

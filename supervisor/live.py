@@ -1,20 +1,26 @@
 """The live view (`ddarm run --live`): a Foxglove WebSocket server in the supervisor's process.
 
-The plant, the dynamics server and the six joints put one LIVE message every N-th tick (N =
-round(1 / (50 Hz · T)), bus.config.LiveConfig) on `live/{node}` (bus.messages); the supervisor
-hands each to `LiveView.on_live` from its own loop, adds what it knows itself (each node's
-health, the safe stop) from `poll`, and the server sends every channel to the Foxglove clients
-subscribed to it (none subscribed: nothing is encoded nor sent). Channels (JSON with a JSON
+The plant and the dynamics server put one LIVE message every N-th tick (N = round(1 / (50 Hz ·
+T)), bus.config.LiveConfig) on `live/{node}` (bus.messages), each joint one every 10·N-th (its
+sample and torque hops, and v̂ where no dynamics server computes); the supervisor hands each to
+`LiveView.on_live` as it arrives, adds what it knows itself (each joint's q_d from the run's
+trajectory, each node's health, the safe stop) from `poll`, and the server sends every channel
+to the Foxglove clients subscribed to it (none subscribed: nothing is encoded nor sent). A
+joint's channel at tick k is made of the plant's LIVE of k (the encoder reading q it sent, the
+τ it took with its flags, the joint's fallbacks so far), the dynamics server's (v̂) and q_d(t)
+of the trajectory: the same values the joint had, without six more streams. Channels (JSON with a JSON
 schema, except the two foxglove ones; k the trajectory's tick, t its time (k − settle)·T in s):
 
-    /joint1 … /joint6   ddarm.Joint: k, t, q, q_d, error = q_d − q (rad), v_hat (rad/s), tau
-                        (N·m, the command sent), saturated, fallback, deadline_misses (so far)
+    /joint1 … /joint6   ddarm.Joint: k, t, q (the encoder reading), q_d, error = q_d − q (rad),
+                        v_hat (rad/s; IJC: the joint's newest, ≤ 10 N ticks old), tau (N·m, the
+                        command taken), saturated, fallback, deadline_misses (fallbacks so far)
     /plant              ddarm.Plant: k, t, the true q (rad) and v (rad/s) at sample k, tau taken
                         for tick k (N·m; null: not in yet), braked (6), stopping, done,
                         late_commands, watchdog_trips
     /latency            ddarm.Latency: k, t, per joint the four hops' latency, µs (sample: plant →
                         joint, state: joint → dynamics, torque: dynamics → joint, command: joint
-                        → plant; null where there is none, as IJC's state and torque)
+                        → plant; null where there is none, as IJC's state and torque; sample and
+                        torque: the joint's newest, ≤ 10 N ticks old)
     /deadline_misses    ddarm.DeadlineMisses: k, t, joint_fallbacks (6), late_at_plant,
                         dynamics_budget, total = fallbacks + late at the plant (so far)
     /run                ddarm.Run: scheme, label, k, n_ticks, t, clock, period_s, every (N)
@@ -26,8 +32,9 @@ schema, except the two foxglove ones; k the trajectory's tick, t its time (k −
     /arm/scene          foxglove.SceneUpdate: each link's shapes from the MJCF, in its own frame
                         (frame-locked; a braked link red), every 1 s and when a brake engages
 
-/latency and /deadline_misses are per tick k: sent once every node's LIVE of k is in (or, partial,
-once a tick 2 N later arrives). Every message carries the supervisor's wall-clock time of its
+The joints' channels, /latency and /deadline_misses are per tick k: sent once the plant's and
+(CT, RCT) the dynamics server's LIVE of k are in (or, partial, once a tick 2 N later arrives).
+Every message carries the supervisor's wall-clock time of its
 arrival as its log time (the ones made from one LIVE share it: /plant and /arm/transforms).
 """
 
@@ -47,6 +54,7 @@ import numpy as np
 from bus.arm import Link, arm_links, link_frames
 from bus.config import LiveConfig, SimConfig
 from bus.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
+from bus.segments import SegmentTable
 
 HEALTH_PERIOD_S = 0.1  # /health and /safe_stop
 SCENE_PERIOD_S = 1.0  # /arm/scene again (for clients that connected since)
@@ -195,6 +203,8 @@ class _Tick:
     fallbacks: list[int] = field(default_factory=lambda: [0] * 6)
     late_at_plant: int = 0
     dynamics_budget: int = 0
+    plant: LivePlant | None = None
+    v_hat: tuple[float, ...] | None = None  # the dynamics server's inputs of k
 
 
 class LiveView:
@@ -221,6 +231,8 @@ class LiveView:
         self.links: tuple[Link, ...] = arm_links()
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = "", "", 0, False
         self.ticks: dict[int, _Tick] = {}
+        self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
+        self.joint_newest: list[LiveJoint | None] = [None] * 6  # each joint's newest LIVE
         self.braked: tuple[bool, ...] = (False,) * 6
         self.received = 0  # LIVE messages handed in
         self._health_due = 0.0
@@ -238,14 +250,18 @@ class LiveView:
 
     # -- from the supervisor -------------------------------------------------------------------
 
-    def start_scheme(self, scheme: str, label: str, n_ticks: int, uses_dynamics: bool) -> None:
-        """A scheme is configured: what /run says from now on; the last scheme's ticks flushed."""
+    def start_scheme(
+        self, scheme: str, label: str, n_ticks: int, uses_dynamics: bool, tables: list[SegmentTable]
+    ) -> None:
+        """A scheme is configured: what /run says from now on, the trajectory's per-joint segment
+        tables (q_d); the last scheme's ticks flushed."""
         with self._lock:
-            self._start_scheme(scheme, label, n_ticks, uses_dynamics)
+            self._flush(None)
+            self.scheme, self.label, self.n_ticks, self.uses_dynamics = scheme, label, n_ticks, uses_dynamics
+            self.tables, self.joint_newest = tables, [None] * 6
+            self._start_scheme()
 
-    def _start_scheme(self, scheme: str, label: str, n_ticks: int, uses_dynamics: bool) -> None:
-        self._flush(None)
-        self.scheme, self.label, self.n_ticks, self.uses_dynamics = scheme, label, n_ticks, uses_dynamics
+    def _start_scheme(self) -> None:
         self.braked = (False,) * 6
         self._log("/run", self._run_record(0), time.time_ns())
         self._scene_due = 0.0
@@ -261,39 +277,24 @@ class LiveView:
         now = time.time_ns()
         k = msg.header.k
         t = self.sim.tick_time(k)
+        if isinstance(msg, LiveJoint):  # not one of the tick's sources: its newest, for the hops
+            self.joint_newest[msg.header.joint] = msg
+            return
         tick = self.ticks.get(k)
         if tick is None:
             tick = self.ticks[k] = _Tick()
         tick.sources.add(msg.node)
-        if isinstance(msg, LiveJoint):
-            j = msg.header.joint
-            self._log_if_watched(
-                f"/joint{j + 1}",
-                lambda: {
-                    "k": k,
-                    "t": t,
-                    "q": msg.q,
-                    "q_d": msg.q_d,
-                    "error": msg.q_d - msg.q,
-                    "v_hat": msg.v_hat,
-                    "tau": msg.tau,
-                    "saturated": msg.saturated,
-                    "fallback": msg.fallback,
-                    "deadline_misses": msg.deadline_misses,
-                },
-                now,
-            )
-            tick.hops["sample"][j] = _us(msg.sample_latency_ns)
-            tick.hops["torque"][j] = _us(msg.torque_latency_ns)
-            tick.fallbacks[j] = msg.deadline_misses
-        elif isinstance(msg, LivePlant):
+        if isinstance(msg, LivePlant):
             self._on_plant(msg, k, t, now)
+            tick.plant = msg
             tick.hops["command"] = [_us(ns) for ns in msg.command_latency_ns]
             tick.late_at_plant = msg.late_commands
+            tick.fallbacks = list(msg.fallbacks)
         elif isinstance(msg, LiveDynamics):
             tick.hops["state"] = [_us(ns) for ns in msg.state_latency_ns]
             tick.dynamics_budget = msg.budget_misses
-        expected = 7 + (1 if self.uses_dynamics else 0)
+            tick.v_hat = msg.v_hat
+        expected = 2 if self.uses_dynamics else 1
         if len(tick.sources) >= expected:
             self._send_tick(k, tick, now)
             del self.ticks[k]
@@ -390,6 +391,13 @@ class LiveView:
 
     def _send_tick(self, k: int, tick: _Tick, now: int) -> None:
         t = self.sim.tick_time(k)
+        for j, newest in enumerate(self.joint_newest):
+            if newest is not None:
+                tick.hops["sample"][j] = _us(newest.sample_latency_ns)
+                tick.hops["torque"][j] = _us(newest.torque_latency_ns)
+        if tick.plant is not None:
+            for j in range(6):
+                self._log_if_watched(f"/joint{j + 1}", lambda j=j: self._joint_record(j, k, t, tick), now)
         self._log_if_watched(
             "/latency", lambda: {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now
         )
@@ -406,6 +414,27 @@ class LiveView:
             },
             now,
         )
+
+    def _joint_record(self, j: int, k: int, t: float, tick: _Tick) -> dict[str, Any]:
+        """Joint j's channel at tick k: the plant's side of it, v̂, q_d(t) of the trajectory."""
+        plant = tick.plant
+        assert plant is not None
+        q = plant.q_meas[j]
+        q_d = self.tables[j].evaluate(t)[0] if j < len(self.tables) else None
+        newest = self.joint_newest[j]
+        v_hat = tick.v_hat[j] if tick.v_hat is not None else (newest.v_hat if newest is not None else None)
+        return {
+            "k": k,
+            "t": t,
+            "q": q,
+            "q_d": q_d,
+            "error": None if q_d is None else q_d - q,
+            "v_hat": v_hat,
+            "tau": _finite_or_none(plant.tau[j]),
+            "saturated": plant.saturated[j],
+            "fallback": plant.fallback[j],
+            "deadline_misses": plant.fallbacks[j],
+        }
 
     def _flush(self, before: int | None) -> None:
         """Send, partial, every tick below `before` (None: all) that is still waiting."""

@@ -572,7 +572,9 @@ class SupervisorNode(RoleNode):
         self._stop_if_estopped(label, "before configure")
         print(f"  {scheme.name}: configuring", file=sys.stderr, flush=True)
         if self.live is not None:
-            self.live.start_scheme(scheme.name, label, n_ticks, scheme.uses_dynamics_server)
+            self.live.start_scheme(
+                scheme.name, label, n_ticks, scheme.uses_dynamics_server, trajectory.tables()
+            )
         counts = [len(segs) for segs in trajectory.segments]
         self.send(
             "configure",

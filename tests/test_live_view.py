@@ -77,8 +77,14 @@ def live_messages() -> list[bytes]:
             False,
             3,
             1,
+            q_meas=[0.11] * 6,
+            saturated=[False, True, False, False, False, False],
+            fallback=[False, False, True, False, False, False],
+            fallbacks=[0, 1, 2, 3, 4, 5],
         ),
-        m.encode_live_dynamics(40, 0.08, 7, [100, 200, 300, 400, 500, 600], 25_000, 2, 41),
+        m.encode_live_dynamics(
+            40, 0.08, 7, [100, 200, 300, 400, 500, 600], 25_000, 2, 41, v_hat=[-0.2, 0, 0, 0, 0, 0.3]
+        ),
         m.encode_live_joint(1, 40, 0.08, 7, 0.5, 0.51, -0.2, 3.5, 800, 900, True, False, 4),
     ]
 
@@ -90,8 +96,11 @@ def test_live_messages_decode_to_what_was_sent():
     assert plant.command_latency_ns == (500, -1, -2, 0, 0, 0)
     assert plant.braked == (True, False, False, False, False, True) and plant.stopping and not plant.done
     assert (plant.late_commands, plant.watchdog_trips) == (3, 1)
+    assert plant.q_meas == (0.11,) * 6 and plant.saturated[1] and plant.fallback[2]
+    assert sum(plant.saturated) == sum(plant.fallback) == 1 and plant.fallbacks == (0, 1, 2, 3, 4, 5)
     assert isinstance(dynamics, m.LiveDynamics) and dynamics.node == "dynamics"
     assert dynamics.state_latency_ns == (100, 200, 300, 400, 500, 600) and dynamics.computed == 41
+    assert dynamics.v_hat == (-0.2, 0, 0, 0, 0, 0.3)
     assert isinstance(joint, m.LiveJoint) and joint.node == "joint2" and joint.header.joint == 1
     assert (joint.q, joint.q_d, joint.v_hat, joint.tau) == (0.5, 0.51, -0.2, 3.5)
     assert joint.saturated and not joint.fallback and joint.deadline_misses == 4
@@ -116,9 +125,21 @@ def malformed_live() -> list[bytes]:
     ]
     bad_flags = bytearray(joint)
     bad_flags[-5] |= 0x80  # a flag bit this version does not know
+    braked_at = head + 1 + 4 * 6 * 8  # after the source byte, q, v, τ and the command hops
     bad_mask = bytearray(plant)
-    bad_mask[-10] = 0x40  # a seventh axis braked
-    return [*out, bytes(bad_flags), bytes(bad_mask)]
+    bad_mask[braked_at] = 0x40  # a seventh axis braked
+    bad_joint_flags = bytearray(plant)
+    bad_joint_flags[braked_at + 2 + 8 + 6 * 8] = 0x40  # a seventh joint saturated
+    return [
+        *out,
+        bytes(bad_flags),
+        bytes(bad_mask),
+        bytes(bad_joint_flags),
+        m.encode_live_plant(
+            40, 0.08, 7, [0.1] * 6, [0] * 6, [0] * 6, [0] * 6, [0] * 6, 0, 0, 0, 0, q_meas=[math.nan] * 6
+        ),
+        m.encode_live_dynamics(40, 0.08, 7, [0] * 6, 0, 0, 0, v_hat=[math.inf] * 6),
+    ]
 
 
 def test_a_malformed_live_message_is_refused_on_decode():
@@ -296,13 +317,14 @@ def test_a_run_without_live_publishes_nothing_on_the_live_keys():
 
 @pytest.mark.parametrize("n_ticks", [25, 21])
 def test_with_live_each_node_puts_one_message_every_n_ticks_with_its_record_s_values(n_ticks):
-    """Rows 0, 10, 20 (N = 10 at 2 ms); the plant's row k goes out with sample k + 1, or when
-    the run ends at k + 1 (n_ticks = 21: its last row is one)."""
+    """The plant and the dynamics server: rows 0, 10, 20 (N = 10 at 2 ms); the plant's row k
+    goes out with sample k + 1, or when the run ends at k + 1 (n_ticks = 21: its last row is one).
+    The joints: every 10 N = 100 rows, row 0 here."""
     got, nodes = mini_run(live=True, n_ticks=n_ticks)
-    rows = [0, 10, 20]
     assert set(got) == {KEYS.live(n) for n in nodes}
     for name, node in nodes.items():
         msgs = got[KEYS.live(name)]
+        rows = [0] if name.startswith("joint") else [0, 10, 20]
         assert sorted(msg.header.k for msg in msgs) == rows, name
         assert all(msg.node == name for msg in msgs)
         rec = node.rec  # type: ignore[attr-defined]
@@ -322,12 +344,16 @@ def test_with_live_each_node_puts_one_message_every_n_ticks_with_its_record_s_va
                 np.testing.assert_array_equal(msg.v, rec["v"][k])
                 np.testing.assert_array_equal(msg.tau, rec["tau"][k])
                 np.testing.assert_array_equal(msg.command_latency_ns, rec["cmd_latency_ns"][k])
+                np.testing.assert_array_equal(msg.q_meas, rec["q_meas"][k])
+                np.testing.assert_array_equal(msg.saturated, rec["saturated"][k] == 1.0)
+                np.testing.assert_array_equal(msg.fallback, rec["fallback"][k] == 1.0)
                 assert not msg.stopping and msg.braked == (False,) * 6
                 assert msg.done == (k == n_ticks - 1)
             else:
                 assert isinstance(msg, m.LiveDynamics)
                 np.testing.assert_array_equal(msg.state_latency_ns, rec["state_latency_ns"][k])
                 assert msg.computed == k + 1
+                assert msg.v_hat == tuple(nodes[f"joint{j + 1}"].rec["v_hat"][k] for j in range(6))  # type: ignore[attr-defined]
 
 
 # -- a lockstep run watched through a Foxglove WebSocket client -------------------------------------
@@ -609,7 +635,7 @@ def test_the_safe_stop_and_the_brakes_as_the_live_view_shows_them():
             watching=False,
             stopping=True,
         )
-        view.start_scheme("CT3", "00-CT3", 1000, True)
+        view.start_scheme("CT3", "00-CT3", 1000, True, [])
         view.poll(sup)
         braked = [False, False, True, False, False, False]
         stopping = m.encode_live_plant(
