@@ -11,9 +11,10 @@ joint's channel at tick k is made of the plant's LIVE of k (the encoder reading 
 of the trajectory: the same values the joint had, without six more streams. Channels (JSON with a JSON
 schema, except the two foxglove ones; k the trajectory's tick, t its time (k − settle)·T in s):
 
-    /joint1 … /joint6   ddarm.Joint: k, t, q (the encoder reading), q_d, error = q_d − q (rad),
-                        v_hat (rad/s; IJC: the joint's newest, ≤ 10 N ticks old), tau (N·m, the
-                        command taken), saturated, fallback, deadline_misses (fallbacks so far)
+    /joints             ddarm.Joints: k, t, and six of each (index j: joint j+1): q (the encoder
+                        reading), q_d, error = q_d − q (rad), v_hat (rad/s; IJC: the joint's
+                        newest, ≤ 10 N ticks old), tau (N·m, the command taken), saturated,
+                        fallback, deadline_misses (fallbacks so far); one message, not six
     /plant              ddarm.Plant: k, t, the true q (rad) and v (rad/s) at sample k, tau taken
                         for tick k (N·m; null: not in yet), braked (6), stopping, done,
                         late_commands, watchdog_trips
@@ -23,7 +24,7 @@ schema, except the two foxglove ones; k the trajectory's tick, t its time (k −
                         torque: the joint's newest, ≤ 10 N ticks old)
     /deadline_misses    ddarm.DeadlineMisses: k, t, joint_fallbacks (6), late_at_plant,
                         dynamics_budget, total = fallbacks + late at the plant (so far)
-    /run                ddarm.Run: scheme, label, k, n_ticks, t, clock, period_s, every (N)
+    /run                ddarm.Run (10 Hz): scheme, label, k, n_ticks, t, clock, period_s, every (N)
     /health             ddarm.Health (10 Hz): per node its state, ms since its last STATUS, lost,
                         error; whether the arm is watched (active)
     /safe_stop          ddarm.SafeStop (10 Hz): state (idle, active, stopping, stopped), reason,
@@ -32,7 +33,7 @@ schema, except the two foxglove ones; k the trajectory's tick, t its time (k −
     /arm/scene          foxglove.SceneUpdate: each link's shapes from the MJCF, in its own frame
                         (frame-locked; a braked link red), every 1 s and when a brake engages
 
-The joints' channels, /latency and /deadline_misses are per tick k: sent once the plant's and
+/joints, /latency and /deadline_misses are per tick k: sent once the plant's and
 (CT, RCT) the dynamics server's LIVE of k are in (or, partial, once a tick 2 N later arrives).
 Every message carries the supervisor's wall-clock time of its
 arrival as its log time (the ones made from one LIVE share it: /plant and /arm/transforms).
@@ -84,19 +85,19 @@ def _schema(title: str, description: str, properties: dict[str, Any]) -> dict[st
 _TICK = {"k": _INT, "t": _NUMBER}
 
 SCHEMAS: dict[str, dict[str, Any]] = {
-    "joint": _schema(
-        "ddarm.Joint",
-        "One joint's loop at tick k: rad, rad/s, N·m",
+    "joints": _schema(
+        "ddarm.Joints",
+        "The six joints' loops at tick k (index j: joint j+1): rad, rad/s, N·m",
         {
             **_TICK,
-            "q": _NUMBER,
-            "q_d": _NUMBER,
-            "error": _NUMBER,
-            "v_hat": _NUMBER,
-            "tau": _NUMBER,
-            "saturated": _BOOL,
-            "fallback": _BOOL,
-            "deadline_misses": _INT,
+            "q": _six(_NUMBER),
+            "q_d": _six(_nullable(_NUMBER)),
+            "error": _six(_nullable(_NUMBER)),
+            "v_hat": _six(_nullable(_NUMBER)),
+            "tau": _six(_nullable(_NUMBER)),
+            "saturated": _six(_BOOL),
+            "fallback": _six(_BOOL),
+            "deadline_misses": _six(_INT),
         },
     ),
     "plant": _schema(
@@ -173,7 +174,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 #: each JSON channel: topic → its schema's key in SCHEMAS
 JSON_TOPICS: dict[str, str] = {
-    **{f"/joint{j}": "joint" for j in range(1, 7)},
+    "/joints": "joints",
     "/plant": "plant",
     "/latency": "latency",
     "/deadline_misses": "misses",
@@ -232,6 +233,7 @@ class LiveView:
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = "", "", 0, False
         self.ticks: dict[int, _Tick] = {}
         self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
+        self.run_k = 0  # the newest tick of the plant's LIVE (/run)
         self.joint_newest: list[LiveJoint | None] = [None] * 6  # each joint's newest LIVE
         self.braked: tuple[bool, ...] = (False,) * 6
         self.received = 0  # LIVE messages handed in
@@ -258,7 +260,7 @@ class LiveView:
         with self._lock:
             self._flush(None)
             self.scheme, self.label, self.n_ticks, self.uses_dynamics = scheme, label, n_ticks, uses_dynamics
-            self.tables, self.joint_newest = tables, [None] * 6
+            self.tables, self.joint_newest, self.run_k = tables, [None] * 6, 0
             self._start_scheme()
 
     def _start_scheme(self) -> None:
@@ -319,7 +321,7 @@ class LiveView:
             },
             now,
         )
-        self._log_if_watched("/run", lambda: self._run_record(k), now)
+        self.run_k = k
         if msg.braked != self.braked:
             self.braked = msg.braked
             self._scene_due = 0.0  # redraw now: a braked link turns red
@@ -360,6 +362,8 @@ class LiveView:
             now = time.time_ns()
             self._log("/health", self._health(supervisor, mono), now)
             self._log("/safe_stop", self._safe_stop(supervisor), now)
+            if self.scheme:  # (a scheme configured)
+                self._log("/run", self._run_record(self.run_k), now)
         if mono >= self._scene_due and self.scene.has_sinks():
             self._scene_due = mono + SCENE_PERIOD_S
             self.scene.log(self._scene_update(), log_time=time.time_ns())
@@ -396,8 +400,7 @@ class LiveView:
                 tick.hops["sample"][j] = _us(newest.sample_latency_ns)
                 tick.hops["torque"][j] = _us(newest.torque_latency_ns)
         if tick.plant is not None:
-            for j in range(6):
-                self._log_if_watched(f"/joint{j + 1}", lambda j=j: self._joint_record(j, k, t, tick), now)
+            self._log_if_watched("/joints", lambda: self._joints_record(k, t, tick), now)
         self._log_if_watched(
             "/latency", lambda: {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now
         )
@@ -415,25 +418,26 @@ class LiveView:
             now,
         )
 
-    def _joint_record(self, j: int, k: int, t: float, tick: _Tick) -> dict[str, Any]:
-        """Joint j's channel at tick k: the plant's side of it, v̂, q_d(t) of the trajectory."""
+    def _joints_record(self, k: int, t: float, tick: _Tick) -> dict[str, Any]:
+        """/joints at tick k: the plant's side of each joint, v̂, q_d(t) of the trajectory."""
         plant = tick.plant
         assert plant is not None
-        q = plant.q_meas[j]
-        q_d = self.tables[j].evaluate(t)[0] if j < len(self.tables) else None
-        newest = self.joint_newest[j]
-        v_hat = tick.v_hat[j] if tick.v_hat is not None else (newest.v_hat if newest is not None else None)
+        q_d: list[float | None] = [table.evaluate(t)[0] for table in self.tables] or [None] * 6
+        if tick.v_hat is not None:
+            v_hat: list[float | None] = list(tick.v_hat)
+        else:  # no dynamics server (IJC): each joint's newest
+            v_hat = [None if newest is None else newest.v_hat for newest in self.joint_newest]
         return {
             "k": k,
             "t": t,
-            "q": q,
+            "q": list(plant.q_meas),
             "q_d": q_d,
-            "error": None if q_d is None else q_d - q,
+            "error": [None if d is None else d - q for d, q in zip(q_d, plant.q_meas, strict=True)],
             "v_hat": v_hat,
-            "tau": _finite_or_none(plant.tau[j]),
-            "saturated": plant.saturated[j],
-            "fallback": plant.fallback[j],
-            "deadline_misses": plant.fallbacks[j],
+            "tau": [_finite_or_none(x) for x in plant.tau],
+            "saturated": list(plant.saturated),
+            "fallback": list(plant.fallback),
+            "deadline_misses": list(plant.fallbacks),
         }
 
     def _flush(self, before: int | None) -> None:

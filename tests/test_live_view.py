@@ -527,7 +527,7 @@ def test_a_lockstep_run_watched_live_in_foxglove(tmp_path):
     assert set(topics) == {*JSON_TOPICS, TRANSFORMS_TOPIC, SCENE_TOPIC}
     assert topics[TRANSFORMS_TOPIC]["schemaName"] == "foxglove.FrameTransforms"
     assert topics[SCENE_TOPIC]["schemaName"] == "foxglove.SceneUpdate"
-    assert topics["/joint2"]["schemaName"] == "ddarm.Joint" and topics["/joint2"]["encoding"] == "json"
+    assert topics["/joints"]["schemaName"] == "ddarm.Joints" and topics["/joints"]["encoding"] == "json"
 
     def received(topic):
         return [(t, p) for name, t, p in watcher.messages if name == topic]
@@ -537,14 +537,16 @@ def test_a_lockstep_run_watched_live_in_foxglove(tmp_path):
 
     joint_dir = run_dir / "telemetry" / "00-CT3"
     joint2, plant = np.load(joint_dir / "joint2.npz"), np.load(joint_dir / "plant.npz")
-    j2 = records("/joint2")
-    assert len(j2) >= 20, len(j2)  # V1: 601 ticks, one in N = 10 (the client connects before the arm moves)
-    for r in j2:
+    joints = records("/joints")
+    assert len(joints) >= 20, len(joints)  # V1: 601 ticks, one in N = 10 (the client connects first)
+    for r in joints:  # joint 2 (index 1): the values it had, from the plant's, the dynamics' LIVE
         k = r["k"]
         assert k % N == 0
-        assert abs(r["q"] - joint2["q"][k]) <= 1e-9 and abs(r["q_d"] - joint2["q_d"][k]) <= 1e-9
-        assert abs(r["error"] - (joint2["q_d"][k] - joint2["q"][k])) <= 1e-9
-        assert abs(r["tau"] - joint2["tau"][k]) <= 1e-9 and abs(r["v_hat"] - joint2["v_hat"][k]) <= 1e-9
+        assert abs(r["q"][1] - joint2["q"][k]) <= 1e-9 and abs(r["q_d"][1] - joint2["q_d"][k]) <= 1e-9
+        assert abs(r["error"][1] - (joint2["q_d"][k] - joint2["q"][k])) <= 1e-9
+        assert abs(r["tau"][1] - joint2["tau"][k]) <= 1e-9
+        assert abs(r["v_hat"][1] - joint2["v_hat"][k]) <= 1e-9
+        assert r["deadline_misses"][1] == int(np.sum(joint2["fallback"][: k + 1] == 1.0))
         assert r["t"] == pytest.approx(SIM.tick_time(k))
 
     plant_by_time = {t: json.loads(p) for t, p in received("/plant")}
