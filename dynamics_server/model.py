@@ -73,17 +73,29 @@ class InverseDynamics:
         Returns (τ, inertial M̃u, velocity C̃v, gravity g̃), each a new (6,) array in N·m;
         for RCT the velocity part is zero and τ = M̃u + g̃.
         """
-        m, d = self.model, self.data
+        tau = self.torque(torque_law, q, v, u)
+        return (tau, *self.parts(torque_law, q, v, tau))
+
+    def torque(self, torque_law: str, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """τ alone (a new (6,) array, N·m), one pass of Pinocchio's RNEA: CT τ = M̃u + C̃v + g̃,
+        RCT τ = M̃u + g̃ (the velocity set to zero). What a tick waits for; `parts` after."""
         if torque_law == "CT":
-            tau = pin.rnea(m, d, q, v, u).copy()  # M̃u + C̃v + g̃ in one pass
-            gravity = pin.computeGeneralizedGravity(m, d, q).copy()
-            nle = pin.nonLinearEffects(m, d, q, v)  # C̃v + g̃ (pinocchio's data.nle)
-            return tau, tau - nle, nle - gravity, gravity
+            return pin.rnea(self.model, self.data, q, v, u).copy()
         if torque_law == "RCT":
-            tau = pin.rnea(m, d, q, self._zero, u).copy()  # M̃u + g̃
-            gravity = pin.computeGeneralizedGravity(m, d, q).copy()
-            return tau, tau - gravity, self._zero.copy(), gravity
+            return pin.rnea(self.model, self.data, q, self._zero, u).copy()
         raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
+
+    def parts(
+        self, torque_law: str, q: np.ndarray, v: np.ndarray, tau: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The parts of `torque`'s τ at (q, v) for telemetry: (inertial M̃u = τ − C̃v − g̃, velocity
+        C̃v, gravity g̃), each a new (6,) array in N·m (RCT: velocity zero, inertial τ − g̃)."""
+        m, d = self.model, self.data
+        gravity = pin.computeGeneralizedGravity(m, d, q).copy()
+        if torque_law == "RCT":
+            return tau - gravity, self._zero.copy(), gravity
+        nle = pin.nonLinearEffects(m, d, q, v)  # C̃v + g̃ (pinocchio's data.nle)
+        return tau - nle, nle - gravity, gravity
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M̃(q), symmetric (6, 6), kg·m²."""

@@ -56,9 +56,9 @@ MAX_TICKS_AHEAD = 1000
 class _Slot:
     __slots__ = ("q", "v", "u", "have", "sim_time", "sample_time")
 
-    def __init__(self) -> None:
-        self.q, self.v, self.u = np.zeros(6), np.zeros(6), np.zeros(6)
-        self.have = np.zeros(6, dtype=bool)
+    def __init__(self) -> None:  # (lists: six element writes a tick cost less than numpy's)
+        self.q, self.v, self.u = [0.0] * 6, [0.0] * 6, [0.0] * 6
+        self.have = [False] * 6
         self.sim_time = 0.0
         self.sample_time = 0.0
 
@@ -170,7 +170,7 @@ class DynamicsNode(RoleNode):
         slot.sample_time = sample_time
         if row is not None:
             self.rec["state_latency_ns"][row, j] = hop_latency_ns(recv_ns, send_ns)
-        if slot.have.all():
+        if all(slot.have):
             self._compute(k, slot, recv_ns, row)
 
     def _compute(self, k: int, slot: _Slot, complete_ns: int, row: int | None) -> None:
@@ -178,7 +178,8 @@ class DynamicsNode(RoleNode):
         and sent all the same, not recorded nor counted)."""
         assert self.rec is not None
         t0 = time.perf_counter_ns()
-        tau, inertial, velocity, gravity = self.model.compute(self.scheme.torque_law, slot.q, slot.v, slot.u)
+        q, v = np.array(slot.q), np.array(slot.v)
+        tau = self.model.torque(self.scheme.torque_law, q, v, np.array(slot.u))  # its parts after the send
         slow = self.runtime.dynamics_slow
         if slow and self.runtime.clock == "realtime":  # a slow Marinco (fault injection): busy
             end = t0 + round(slow * 1e9)
@@ -192,6 +193,7 @@ class DynamicsNode(RoleNode):
         publish_ns = time.monotonic_ns()
         if row is not None:
             rec = self.rec
+            inertial, velocity, gravity = self.model.parts(self.scheme.torque_law, q, v, tau)
             rec["tau"][row], rec["tau_inertial"][row] = tau, inertial
             rec["tau_velocity"][row], rec["tau_gravity"][row] = velocity, gravity
             rec["complete_ns"][row], rec["publish_ns"][row], rec["compute_ns"][row] = (
