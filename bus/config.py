@@ -510,13 +510,13 @@ class RealtimeKnobs:
     sched_fifo: SCHED_FIFO priority for every node (1-99), 0 = the normal scheduler. Note that
       on a 2-core host nine FIFO processes can starve the kernel's own threads.
     timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
-    cpu_latency_us: in realtime, every node holds this CPU wake-up latency limit (µs) for its
-      lifetime (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU
-      waits for the next wake-up in a polling idle state instead of halting: a halted vCPU here
-      comes back to cold caches, and the same Python tick then costs ~3× its CPU
-      (bench/joint_tick.py). The kernel takes the lowest limit of all holders and drops a
-      holder's when its process ends. The price: the CPUs spin while idle (the processes' CPU
-      time does not show it). None = leave the kernel's default; lockstep never holds one.
+    cpu_latency_us: every node holds this CPU wake-up latency limit (µs) for its lifetime
+      (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU waits for the
+      next wake-up in a polling idle state instead of halting: a halted vCPU here comes back to
+      cold caches, and the same Python tick then costs ~3× its CPU (bench/joint_tick.py); a
+      lockstep tick over mq takes ~0.8 ms with it, ~1.3 without. The kernel takes the lowest
+      limit of all holders and drops a holder's when its process ends. The price: the CPUs spin
+      while idle (the processes' CPU time does not show it). None = the kernel's default.
     """
 
     cpu_affinity: dict[str, list[int]] = field(default_factory=dict)

@@ -480,8 +480,8 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         dest="cpu_latency_us",
         type=_cpu_latency,
         metavar="US|off",
-        help="realtime: every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, "
-        "root), so idle CPUs poll instead of halting (default 0; off = the kernel's default)",
+        help="every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, root), so "
+        "idle CPUs poll instead of halting (default 0; off = the kernel's default)",
     )
     links = p.add_argument_group(
         "links",

@@ -73,13 +73,13 @@ def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
 
 
 def apply_knobs(knobs: Any, node: str, clock: str = "realtime") -> dict[str, str]:
-    """Apply CPU affinity, SCHED_FIFO, timer slack and (realtime) the CPU latency limit to this
-    process; say what took effect."""
+    """Apply CPU affinity, SCHED_FIFO, timer slack and the CPU latency limit to this process; say
+    what took effect (`clock`: the run's, for the knobs that depend on it)."""
     import ctypes
     import os
 
     applied = {}
-    if clock == "realtime" and knobs.cpu_latency_us is not None:
+    if knobs.cpu_latency_us is not None:
         applied["cpu_latency"] = hold_cpu_latency(knobs.cpu_latency_us)
     cpus = knobs.cpus_for(node)
     if cpus:

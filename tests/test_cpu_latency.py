@@ -1,4 +1,4 @@
-"""The realtime knob cpu_latency_us: the PM QoS request every realtime process holds
+"""The knob cpu_latency_us: the PM QoS request every process of a run holds
 (/dev/cpu_dma_latency), its flag, its config check, and what a process says when it cannot."""
 
 import os
@@ -15,13 +15,13 @@ from deploy.cli import build_parser, runtime_from_args
 DEVICE = roles.CPU_LATENCY_DEVICE
 
 
-def test_the_default_holds_zero_in_realtime_and_nothing_in_lockstep(monkeypatch):
+def test_the_default_holds_zero_in_either_clock_and_off_holds_nothing(monkeypatch):
     held = []
     monkeypatch.setattr(roles, "hold_cpu_latency", lambda us: held.append(us) or f"{us} us")
     assert roles.apply_knobs(RealtimeKnobs(), "joint1", "realtime") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(), "joint1", "lockstep") == {}
+    assert roles.apply_knobs(RealtimeKnobs(), "joint1", "lockstep") == {"cpu_latency": "0 us"}
     assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None), "plant", "realtime") == {}
-    assert held == [0]
+    assert held == [0, 0]
 
 
 @pytest.mark.parametrize(("flag", "expected"), [("off", None), ("0", 0), ("25", 25)])
