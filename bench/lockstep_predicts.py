@@ -49,8 +49,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"expected realtime runs of one trajectory and scheme, got {sorted(kinds)}", file=sys.stderr)
         return 2
     trajectory_name, scheme_name, _ = next(iter(kinds))
-    config = json.loads((args.run_dirs[0] / "config.json").read_text())
-    sim = SimConfig.from_dict(config["sim"])
+    sims = {
+        json.dumps(json.loads((d / "config.json").read_text())["sim"], sort_keys=True) for d in args.run_dirs
+    }
+    if len(sims) != 1:
+        print("expected runs of one configuration (period, model, noise …), got several", file=sys.stderr)
+        return 2
+    sim = SimConfig.from_dict(json.loads(next(iter(sims))))
     p50 = statistics.median(s["latency_us"]["sample_to_applied"]["p50"] for s in summaries) * 1e-6
     delay = min(round(p50 / sim.physics_substep), sim.substeps_per_tick - 1) * sim.physics_substep
     lockstep_sim = SimConfig.from_dict({**sim.to_dict(), "compute_delay": delay})
