@@ -334,18 +334,7 @@ class Subscribers:
             return [s.chunks for s in self._subs]
 
     def dispatch(self, key: str, payload: bytes) -> None:
-        subs = self._matches.get(key)
-        if subs is None:
-            chunks = tuple(key.split("/"))
-            with self._lock:
-                subs = tuple(s for s in self._subs if key_matches(s.chunks, chunks))
-                if len(self._matches) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
-                    self._matches[key] = subs
-        for sub in subs:
-            try:
-                sub.callback(key, payload)
-            except Exception:
-                log.exception("subscription %r callback failed", sub)
+        self._call(key, self._matching(key), payload)
 
     def dispatch_bytes(self, key_bytes: bytes, payload: bytes) -> None:
         """dispatch() for a key as it came off the wire (UTF-8; undecodable bytes replaced),
@@ -353,12 +342,24 @@ class Subscribers:
         hit = self._by_bytes.get(key_bytes)
         if hit is None:
             key = key_bytes.decode(errors="replace")
-            self.dispatch(key, payload)
-            subs = self._matches.get(key)
-            if subs is not None and len(self._by_bytes) < MAX_MATCH_CACHE:
-                self._by_bytes[key_bytes] = (key, subs)
-            return
-        key, subs = hit
+            hit = key, self._matching(key)
+            if len(self._by_bytes) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
+                self._by_bytes[key_bytes] = hit
+        self._call(hit[0], hit[1], payload)
+
+    def _matching(self, key: str) -> tuple[ListedSubscription, ...]:
+        """The subscriptions a concrete key matches (remembered, up to MAX_MATCH_CACHE keys)."""
+        subs = self._matches.get(key)
+        if subs is None:
+            chunks = tuple(key.split("/"))
+            with self._lock:
+                subs = tuple(s for s in self._subs if key_matches(s.chunks, chunks))
+                if len(self._matches) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
+                    self._matches[key] = subs
+        return subs
+
+    @staticmethod
+    def _call(key: str, subs: tuple[ListedSubscription, ...], payload: bytes) -> None:
         for sub in subs:
             try:
                 sub.callback(key, payload)
