@@ -255,7 +255,6 @@ class PlantNode(RoleNode):
         self.start_pub = transport.publisher(self.keys.start, reliable=True)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.lockstep = runtime.clock == "lockstep"
-        self._key_joint: dict[str, int] = {}  # command key → its joint (0-based)
         self.k = 0
         self.n_ticks = 0
         self.done = False
@@ -547,14 +546,10 @@ class PlantNode(RoleNode):
         h = msg.header
         j, k, corrupt = h.joint, h.k, False  # k: the wire tick until the end
         base = self.base
-        j_key = self._key_joint.get(key)
-        if j_key is None:
-            try:
-                j_key = int(key.rsplit("/", 1)[1]) - 1
-            except ValueError:
-                j_key = j
-            if len(self._key_joint) < 64:  # (six keys in a run; a hostile peer's are not kept)
-                self._key_joint[key] = j_key
+        try:
+            j_key = int(key.rsplit("/", 1)[1]) - 1
+        except ValueError:
+            j_key = j
         if j != j_key and 0 <= j_key < 6:
             j, corrupt = j_key, True
         period = self.sim.period
