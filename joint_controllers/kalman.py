@@ -154,6 +154,7 @@ class VelocityEstimator:
             kf.H = self._H_q.copy()
             kf.R = self._R_q.copy()
         kf.inv = _inverse  # filterpy's hook for S⁻¹
+        self._F01, self._F02 = float(kf.F[0, 1]), float(kf.F[0, 2])  # F's T and T²/2, for _steady_step
         self._kf = kf
         self._z1 = np.zeros((1, 1))
         self._z2 = np.zeros((2, 1))
@@ -172,15 +173,14 @@ class VelocityEstimator:
         """Restart at rest at angle q0 (rad): x = [q0, 0, 0], P = small. Safe in the loop."""
         self._kf.x = np.array([[float(q0)], [0.0], [0.0]])
         self._kf.P = self._P0.copy()
-        self._steady = False  # the gain K still changes from sample to sample
         self._K_prev: np.ndarray | None = None
-        self._x: list[float] | None = None  # x = [q, v, a] as floats while steady
+        self._x: list[float] | None = None  # x = [q, v, a] as floats while steady, else None
         self._gain: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the converged K, while steady
 
     @property
     def steady(self) -> bool:
         """The gain has converged (encoder only): updates take filterpy's steady-state path."""
-        return self._steady
+        return self._x is not None
 
     @property
     def state(self) -> tuple[float, float, float]:
@@ -213,7 +213,7 @@ class VelocityEstimator:
         kf.predict()
         if not math.isfinite(q_meas):
             kf.update(None)
-            self._steady, self._K_prev = False, None
+            self._K_prev = None
         elif self.velocity_sensor and v_meas is not None and math.isfinite(v_meas):
             self._z2[0, 0] = q_meas
             self._z2[1, 0] = v_meas
@@ -246,8 +246,6 @@ class VelocityEstimator:
     def _enter_steady(self) -> None:
         """K has converged: keep x and K as floats and run `_steady_step` from now on."""
         kf = self._kf
-        self._steady = True
-        self._F01, self._F02 = float(kf.F[0, 1]), float(kf.F[0, 2])
         self._gain = (float(kf.K[0, 0]), float(kf.K[1, 0]), float(kf.K[2, 0]))
         self._x = [float(kf.x[0, 0]), float(kf.x[1, 0]), float(kf.x[2, 0])]
 
@@ -256,8 +254,7 @@ class VelocityEstimator:
         converged P that the steady state kept."""
         assert self._x is not None
         self._kf.x = np.array([[self._x[0]], [self._x[1]], [self._x[2]]])
-        self._x = None
-        self._steady, self._K_prev = False, None
+        self._x, self._K_prev = None, None
 
     def _check_steady(self, K: np.ndarray) -> None:
         prev = self._K_prev
