@@ -499,6 +499,10 @@ class LiveConfig:
         return max(1, round(1.0 / (self.rate * period)))
 
 
+#: the largest CPU latency limit PM QoS takes (its "no limit", /dev/cpu_dma_latency reads it back), µs
+CPU_LATENCY_MAX_US = 2_000_000_000
+
+
 @dataclass(frozen=True)
 class RealtimeKnobs:
     """Operating-system knobs for the realtime clock, applied by each process at start.
@@ -530,8 +534,10 @@ class RealtimeKnobs:
             raise ConfigError(f"gc_mode must be default or freeze, not {self.gc_mode!r}")
         if not 0 <= self.sched_fifo <= 99:
             raise ConfigError("sched_fifo must be 0 (off) or a priority 1..99")
-        if self.cpu_latency_us is not None and not 0 <= self.cpu_latency_us <= 2_000_000_000:
-            raise ConfigError("cpu_latency_us must be None (the kernel's default) or 0..2000000000 µs")
+        if self.cpu_latency_us is not None and not 0 <= self.cpu_latency_us <= CPU_LATENCY_MAX_US:
+            raise ConfigError(
+                f"cpu_latency_us must be None (the kernel's default) or 0..{CPU_LATENCY_MAX_US} µs"
+            )
 
     def cpus_for(self, node: str) -> list[int] | None:
         if node in self.cpu_affinity:

@@ -15,7 +15,7 @@ import json
 import sys
 from typing import Any
 
-from bus.config import ALL_SCHEMES, ConfigError, Scheme, SimConfig
+from bus.config import ALL_SCHEMES, CPU_LATENCY_MAX_US, ConfigError, Scheme, SimConfig
 
 
 def parse_duration(text: str) -> float:
@@ -31,7 +31,7 @@ def parse_duration(text: str) -> float:
 
 def _cpu_latency(text: str) -> str:
     """--cpu-latency-us: "off" or a limit in µs (an int ≥ 0)."""
-    if text == "off" or (text.isdigit() and int(text) <= 2_000_000_000):
+    if text == "off" or (text.isdigit() and int(text) <= CPU_LATENCY_MAX_US):
         return text
     raise argparse.ArgumentTypeError(f"expected off or a latency in µs (0, 10, ...), not {text!r}")
 

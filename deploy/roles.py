@@ -72,9 +72,9 @@ def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
     return f"{limit_us} us"
 
 
-def apply_knobs(knobs: Any, node: str, clock: str = "realtime") -> dict[str, str]:
+def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
     """Apply CPU affinity, SCHED_FIFO, timer slack and the CPU latency limit to this process; say
-    what took effect (`clock`: the run's, for the knobs that depend on it)."""
+    what took effect."""
     import ctypes
     import os
 
@@ -128,7 +128,7 @@ def main(
 
         runtime = dataclasses.replace(runtime, links={**runtime.links, **links})
     node_name = f"joint{joint}" if role == "joint" else role
-    applied = apply_knobs(runtime.knobs, node_name, runtime.clock)
+    applied = apply_knobs(runtime.knobs, node_name)
     if applied:
         print(f"{node_name}: real-time knobs: {applied}", file=sys.stderr, flush=True)
     from bus.node import Node

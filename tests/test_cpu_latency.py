@@ -15,12 +15,13 @@ from deploy.cli import build_parser, runtime_from_args
 DEVICE = roles.CPU_LATENCY_DEVICE
 
 
-def test_the_default_holds_zero_in_either_clock_and_off_holds_nothing(monkeypatch):
+def test_the_default_holds_zero_in_every_node_and_off_holds_nothing(monkeypatch):
+    """(Whatever the clock: apply_knobs is not told it.)"""
     held = []
     monkeypatch.setattr(roles, "hold_cpu_latency", lambda us: held.append(us) or f"{us} us")
-    assert roles.apply_knobs(RealtimeKnobs(), "joint1", "realtime") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(), "joint1", "lockstep") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None), "plant", "realtime") == {}
+    assert roles.apply_knobs(RealtimeKnobs(), "joint1") == {"cpu_latency": "0 us"}
+    assert roles.apply_knobs(RealtimeKnobs(), "supervisor") == {"cpu_latency": "0 us"}
+    assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None), "plant") == {}
     assert held == [0, 0]
 
 
