@@ -201,10 +201,8 @@ class _Tick:
 
     sources: set[str] = field(default_factory=set)
     hops: dict[str, list[float | None]] = field(default_factory=lambda: {h: [None] * 6 for h in HOPS})
-    fallbacks: list[int] = field(default_factory=lambda: [0] * 6)
-    late_at_plant: int = 0
     dynamics_budget: int = 0
-    plant: LivePlant | None = None
+    plant: LivePlant | None = None  # its command hops, fallbacks and late commands
     v_hat: tuple[float, ...] | None = None  # the dynamics server's inputs of k
 
 
@@ -261,12 +259,9 @@ class LiveView:
             self._flush(None)
             self.scheme, self.label, self.n_ticks, self.uses_dynamics = scheme, label, n_ticks, uses_dynamics
             self.tables, self.joint_newest, self.run_k = tables, [None] * 6, 0
-            self._start_scheme()
-
-    def _start_scheme(self) -> None:
-        self.braked = (False,) * 6
-        self._log("/run", self._run_record(0), time.time_ns())
-        self._scene_due = 0.0
+            self.braked = (False,) * 6
+            self._log("/run", self._run_record(0), time.time_ns())
+            self._scene_due = 0.0
 
     def on_live(self, msg: LiveMsg) -> None:
         """One node's LIVE (decoded and checked: bus.messages): its channels now, its share of
@@ -276,12 +271,12 @@ class LiveView:
 
     def _on_live(self, msg: LiveMsg) -> None:
         self.received += 1
-        now = time.time_ns()
-        k = msg.header.k
-        t = self.sim.tick_time(k)
         if isinstance(msg, LiveJoint):  # not one of the tick's sources: its newest, for the hops
             self.joint_newest[msg.header.joint] = msg
             return
+        now = time.time_ns()
+        k = msg.header.k
+        t = self.sim.tick_time(k)
         tick = self.ticks.get(k)
         if tick is None:
             tick = self.ticks[k] = _Tick()
@@ -290,8 +285,6 @@ class LiveView:
             self._on_plant(msg, k, t, now)
             tick.plant = msg
             tick.hops["command"] = [_us(ns) for ns in msg.command_latency_ns]
-            tick.late_at_plant = msg.late_commands
-            tick.fallbacks = list(msg.fallbacks)
         elif isinstance(msg, LiveDynamics):
             tick.hops["state"] = [_us(ns) for ns in msg.state_latency_ns]
             tick.dynamics_budget = msg.budget_misses
@@ -404,16 +397,18 @@ class LiveView:
         self._log_if_watched(
             "/latency", lambda: {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now
         )
-        total = sum(tick.fallbacks) + tick.late_at_plant
+        plant = tick.plant  # (a partial tick without it: nothing counted yet)
+        fallbacks = list(plant.fallbacks) if plant is not None else [0] * 6
+        late = plant.late_commands if plant is not None else 0
         self._log_if_watched(
             "/deadline_misses",
             lambda: {
                 "k": k,
                 "t": t,
-                "joint_fallbacks": tick.fallbacks,
-                "late_at_plant": tick.late_at_plant,
+                "joint_fallbacks": fallbacks,
+                "late_at_plant": late,
                 "dynamics_budget": tick.dynamics_budget,
-                "total": total,
+                "total": sum(fallbacks) + late,
             },
             now,
         )

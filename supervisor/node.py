@@ -246,11 +246,8 @@ class SupervisorNode(RoleNode):
                 if key.startswith(f"{self.keys.prefix}/telemetry/"):  # a lost file is worth a line
                     print(f"supervisor: dropped telemetry on {key}: {e}", file=sys.stderr, flush=True)
                 continue
-            if isinstance(msg, LivePlant | LiveDynamics | LiveJoint):
-                if key != self.keys.live(msg.node):  # a node's stream comes on its own key
-                    self.count("misattributed")
-                elif self.live is not None:
-                    self.live.on_live(msg)
+            if isinstance(msg, LivePlant | LiveDynamics | LiveJoint):  # not on its live key (_on_live)
+                self.count("misattributed")
                 continue
             if isinstance(msg, Telemetry):
                 if key != self.keys.telemetry(msg.node):  # a node's file comes on its own key
