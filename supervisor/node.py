@@ -59,6 +59,7 @@ from bus.messages import (
     LiveDynamics,
     LiveJoint,
     LivePlant,
+    Message,
     MessageType,
     StatusMsg,
     Telemetry,
@@ -235,16 +236,8 @@ class SupervisorNode(RoleNode):
                 self._acknowledge_estop(control.id if control is not None else None, recv_ns)
                 self._trouble("estop", "operator", f"operator e-stop{': ' + why if why else ''}")
                 continue
-            try:
-                msg = decode(payload)
-            except ProtocolVersionError as e:  # dropped and counted, and named if a node stays silent
-                self.count_drop("wrong_version", key)
-                self.wrong_version_seen = f"{key}: {e}"
-                continue
-            except ProtocolError as e:
-                self.count_drop("malformed", key)
-                if key.startswith(f"{self.keys.prefix}/telemetry/"):  # a lost file is worth a line
-                    print(f"supervisor: dropped telemetry on {key}: {e}", file=sys.stderr, flush=True)
+            msg = self._decode_counted(key, payload)
+            if msg is None:
                 continue
             if isinstance(msg, LivePlant | LiveDynamics | LiveJoint):  # not on its live key (_on_live)
                 self.count("misattributed")
@@ -384,16 +377,25 @@ class SupervisorNode(RoleNode):
         with self._count_lock:
             super().count_drop(why, key)
 
+    def _decode_counted(self, key: str, payload: bytes) -> Message | None:
+        """The message, or None for one dropped and counted: of another protocol version (named
+        too, if a node stays silent), or malformed (a lost telemetry file is worth a line)."""
+        try:
+            return decode(payload)
+        except ProtocolVersionError as e:
+            self.count_drop("wrong_version", key)
+            self.wrong_version_seen = f"{key}: {e}"
+        except ProtocolError as e:
+            self.count_drop("malformed", key)
+            if key.startswith(f"{self.keys.prefix}/telemetry/"):
+                print(f"supervisor: dropped telemetry on {key}: {e}", file=sys.stderr, flush=True)
+        return None
+
     def _on_live(self, key: str, payload: bytes) -> None:
         """A LIVE (transport callback thread): checked, and handed to the live view; anything
         else on a live key is misattributed, a malformed one dropped: both counted."""
-        try:
-            msg = decode(payload)
-        except ProtocolVersionError:
-            self.count_drop("wrong_version", key)
-            return
-        except ProtocolError:
-            self.count_drop("malformed", key)
+        msg = self._decode_counted(key, payload)
+        if msg is None:
             return
         if not isinstance(msg, LivePlant | LiveDynamics | LiveJoint) or key != self.keys.live(msg.node):
             self.count("misattributed")  # a node's stream comes on its own key, and is LIVE
