@@ -22,8 +22,8 @@ to all of its channels for the run, as Foxglove would: the view's cost is then i
 late share (compare with runs without --live on the same day; the client's count of messages
 is reported as live_messages).
 
-The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default in realtime: idle
-CPUs poll instead of halting) is held by this process for the whole benchmark, so the floors run
+The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default: idle CPUs poll
+instead of halting) is held by this process for the whole benchmark, so the floors run
 under the same idle states as the runs (`--cpu-latency-us off`: neither holds it).
 
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
@@ -57,7 +57,7 @@ import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
 from bus.config import LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
-from deploy.cli import parse_duration  # noqa: E402
+from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
 
@@ -344,8 +344,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--cpu-latency-us",
+        type=cpu_latency_arg,
         default=str(RealtimeKnobs.cpu_latency_us),
-        help="the realtime knob cpu_latency_us for the runs, and held by this process for the "
+        help="the knob cpu_latency_us for the runs, and held by this process for the "
         "floors too (both under the same idle states); off: neither (default %(default)s, the "
         "runtime's default)",
     )

@@ -29,7 +29,7 @@ def parse_duration(text: str) -> float:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def _cpu_latency(text: str) -> str:
+def cpu_latency_arg(text: str) -> str:
     """--cpu-latency-us: "off" or a limit in µs (an int ≥ 0)."""
     if text == "off" or (text.isdigit() and int(text) <= CPU_LATENCY_MAX_US):
         return text
@@ -478,7 +478,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cpu-latency-us",
         dest="cpu_latency_us",
-        type=_cpu_latency,
+        type=cpu_latency_arg,
         metavar="US|off",
         help="every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, root), so "
         "idle CPUs poll instead of halting (default 0; off = the kernel's default)",
