@@ -426,7 +426,9 @@ class RoleNode(Node):
         # An orphan (its supervisor silent for ORPHAN_TIMEOUT) stops by itself: no host keeps
         # roles running when the launcher and the supervisor die.
         self.orphan_timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * runtime.watchdog_timeout)
-        self.supervisor_seen: float | None = None  # CLOCK_MONOTONIC s of its newest STATUS
+        # CLOCK_MONOTONIC s of the supervisor's newest STATUS, or of this role's start: a role that
+        # never heard its supervisor (killed before its first beat reached it) is an orphan too
+        self.supervisor_seen = time.monotonic()
         transport.subscribe(self.keys.status("supervisor"), self._supervisor_alive)
         # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
         # is declared and the tick path pays one test of live_pub (bus.config.LiveConfig).
@@ -439,12 +441,12 @@ class RoleNode(Node):
         self.supervisor_seen = time.monotonic()  # (no decode: any STATUS on its key will do)
 
     def check_orphaned(self) -> None:
-        """From the heartbeat thread: the supervisor, heard before, silent for orphan_timeout →
-        on_orphaned() (the plant brakes the arm), then FINALIZED: the process ends."""
-        seen = self.supervisor_seen
-        if seen is None or self.state == State.FINALIZED:
+        """From the heartbeat thread: the supervisor silent for orphan_timeout (since its last
+        STATUS, or since this role started if none came) → on_orphaned() (the plant brakes the
+        arm), then FINALIZED: the process ends."""
+        if self.state == State.FINALIZED:
             return
-        silence = time.monotonic() - seen
+        silence = time.monotonic() - self.supervisor_seen
         if silence <= self.orphan_timeout:
             return
         with self._lock:

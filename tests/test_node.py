@@ -112,3 +112,29 @@ def test_serve_heartbeats_and_stops_on_shutdown(bus):
     bus.publisher(KeySpace().control).put(encode_json(MessageType.CONTROL, {"command": "shutdown"}, 0))
     thread.join(timeout=5)
     assert not thread.is_alive() and node.state == State.FINALIZED
+
+
+def test_a_role_that_never_heard_its_supervisor_is_an_orphan_after_the_orphan_timeout(bus):
+    """The supervisor killed before its first heartbeat reached a role: its silence counts from
+    the role's start, so the role stops by itself (FINALIZED, counted); a role that heard a
+    STATUS of the supervisor meanwhile counts from that STATUS."""
+    from bus.config import RuntimeConfig, SimConfig
+    from bus.node import RoleNode
+
+    keys = KeySpace()
+    alone = TransportConfig(backend="inproc", hub=f"test-node-alone-{time.monotonic_ns()}")
+    with open_transport(alone) as other_bus:  # where no supervisor speaks
+        never = RoleNode("joint1", other_bus, SimConfig(), RuntimeConfig())
+        heard = RoleNode("joint2", bus, SimConfig(), RuntimeConfig())
+        never.orphan_timeout = heard.orphan_timeout = 0.2
+        never.check_orphaned()
+        assert never.state == State.UNCONFIGURED  # not silent long enough yet
+        time.sleep(0.15)
+        bus.publisher(keys.status("supervisor")).put(
+            encode_json(MessageType.STATUS, {"node": "supervisor"}, 0)
+        )
+        time.sleep(0.1)
+        never.check_orphaned()
+        heard.check_orphaned()
+        assert never.state == State.FINALIZED and never.counters["orphaned"] == 1
+        assert heard.state == State.UNCONFIGURED and "orphaned" not in heard.counters
