@@ -24,7 +24,9 @@ is reported as live_messages).
 
 The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default: idle CPUs poll
 instead of halting) is held by this process for the whole benchmark, so the floors run
-under the same idle states as the runs (`--cpu-latency-us off`: neither holds it).
+under the same idle states as the runs (`--cpu-latency-us off`: neither holds it); and the
+floor's eight processes run under the runs' scheduler (RealtimeKnobs.sched_fifo, SCHED_FIFO at
+one priority by default; `--sched-fifo 0`: the normal scheduler for both).
 
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
@@ -74,6 +76,16 @@ def _socket(port: int) -> socket.socket:
     return s
 
 
+def _set_fifo(priority: int) -> None:
+    """This process SCHED_FIFO at `priority`, or the normal scheduler for 0, where allowed (root;
+    as the runs' roles, deploy.roles.apply_knobs, which say so when it is not)."""
+    policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
+    except PermissionError:
+        pass
+
+
 def _floor_joint(base: int, j: int) -> None:
     s = _socket(base + j)
     while True:
@@ -109,14 +121,16 @@ def _cpu_of(pids: list[int]) -> float:
     return total
 
 
-def floor(period: float, seconds: float) -> dict[str, float]:
-    """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share."""
+def floor(period: float, seconds: float, sched_fifo: int = 0) -> dict[str, float]:
+    """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
+    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler)."""
     base = 30000 + os.getpid() % 20000
     kids = []
     for role in [("joint", j) for j in range(1, 7)] + [("dynamics", 0)]:
         pid = os.fork()
         if pid == 0:
             try:
+                _set_fifo(sched_fifo)
                 _floor_joint(base, role[1]) if role[0] == "joint" else _floor_dynamics(base)
             finally:
                 os._exit(1)
@@ -124,6 +138,7 @@ def floor(period: float, seconds: float) -> dict[str, float]:
     s = _socket(base)
     s.setblocking(False)
     try:
+        _set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
         time.sleep(0.3)
         n = int(seconds / period)
         period_ns = round(period * 1e9)
@@ -156,6 +171,7 @@ def floor(period: float, seconds: float) -> dict[str, float]:
         wall = time.perf_counter() - wall0
         cpu = _cpu_of(kids) + time.process_time() - cpu0
     finally:
+        _set_fifo(0)
         for p in range(1, 8):
             s.sendto(FRAME.pack(STOP, 0), ("127.0.0.1", base + p))
         s.close()
@@ -223,15 +239,16 @@ def ours(
     trajectory: str = "T1",
     live: bool = False,
     cpu_latency_us: int | None = RealtimeKnobs.cpu_latency_us,
+    sched_fifo: int = RealtimeKnobs.sched_fifo,
 ) -> dict:
     """`runs` realtime CT3 runs on `trajectory` at `period`, default options but both links on
     `link` (module docstring, 2); with `live`, each with the live view on and a client watching;
-    cpu_latency_us: the knob (bus.config.RealtimeKnobs), the default's unless told."""
+    cpu_latency_us, sched_fifo: the knobs (bus.config.RealtimeKnobs), the defaults unless told."""
     sim = SimConfig(period=period)
     runtime = RuntimeConfig(
         clock="realtime",
         links={"fieldbus": link, "wiring": link},
-        knobs=RealtimeKnobs(cpu_latency_us=cpu_latency_us),
+        knobs=RealtimeKnobs(cpu_latency_us=cpu_latency_us, sched_fifo=sched_fifo),
     )
     completed, outcomes = 0, []
     to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
@@ -350,7 +367,17 @@ def main(argv: list[str] | None = None) -> int:
         "floors too (both under the same idle states); off: neither (default %(default)s, the "
         "runtime's default)",
     )
+    p.add_argument(
+        "--sched-fifo",
+        type=int,
+        default=RealtimeKnobs.sched_fifo,
+        metavar="PRIO",
+        help="the knob sched_fifo for the runs, and the floor's processes' SCHED_FIFO priority "
+        "(0: the normal scheduler for both; default %(default)s, the runtime's default)",
+    )
     args = p.parse_args(argv)
+    if not 0 <= args.sched_fifo <= 99:
+        p.error(f"--sched-fifo {args.sched_fifo}: a priority 1..99, or 0 (off)")
     cpu_latency = None if args.cpu_latency_us == "off" else int(args.cpu_latency_us)
     held = hold_cpu_latency(cpu_latency) if cpu_latency is not None else "off"
     periods = [parse_duration(x) for x in args.periods.split(",")]
@@ -360,7 +387,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"shortest period, realtime CT3 on {args.trajectories}, {args.link} on every link"
         f"{', live view on, a client watching' if args.live else ''}; {when}; {os.cpu_count()} cores; "
-        f"CPU latency limit (floor and runs): {held}",
+        f"CPU latency limit (floor and runs): {held}; SCHED_FIFO (floor and runs): "
+        f"{args.sched_fifo or 'off'}",
         flush=True,
     )
     results = []
@@ -368,11 +396,18 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
-        fl = floor(period, args.floor_seconds)
+        fl = floor(period, args.floor_seconds, args.sched_fifo)
         for trajectory in args.trajectories.split(","):
             print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
             ran = ours(
-                period, args.runs, out, args.link, trajectory, live=args.live, cpu_latency_us=cpu_latency
+                period,
+                args.runs,
+                out,
+                args.link,
+                trajectory,
+                live=args.live,
+                cpu_latency_us=cpu_latency,
+                sched_fifo=args.sched_fifo,
             )
             results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
     print(format_table(results))
@@ -389,7 +424,16 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.json:
         Path(args.json).write_text(
-            json.dumps({"date": when, "live": args.live, "cpu_latency": held, "results": results}, indent=2)
+            json.dumps(
+                {
+                    "date": when,
+                    "live": args.live,
+                    "cpu_latency": held,
+                    "sched_fifo": args.sched_fifo,
+                    "results": results,
+                },
+                indent=2,
+            )
         )
     return 0
 

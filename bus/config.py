@@ -499,6 +499,10 @@ class LiveConfig:
         return max(1, round(1.0 / (self.rate * period)))
 
 
+#: the SCHED_FIFO priority of a realtime run's processes (RealtimeKnobs.sched_fifo): low among
+#: real-time priorities (the kernel's own threaded IRQs run at 50)
+DEFAULT_SCHED_FIFO = 10
+
 #: the largest CPU latency limit PM QoS takes (its "no limit", /dev/cpu_dma_latency reads it back), µs
 CPU_LATENCY_MAX_US = 2_000_000_000
 
@@ -511,8 +515,13 @@ class RealtimeKnobs:
       may run on; unnamed nodes keep the default (all CPUs).
     gc_mode: "default", or "freeze": gc.freeze() + gc.disable() while ACTIVE (a full collection
       here takes 4-150 ms), collected and re-enabled at deactivate.
-    sched_fifo: SCHED_FIFO priority for every node (1-99), 0 = the normal scheduler. Note that
-      on a 2-core host nine FIFO processes can starve the kernel's own threads.
+    sched_fifo: SCHED_FIFO priority (1-99) of every node in realtime (root only), 0 = the normal
+      scheduler. At one priority a process woken by a message waits for a free CPU instead of
+      preempting its sender, so a fan-out (the plant's six samples, the dynamics server's six
+      torques) goes out whole and each process runs its handler to the end: on 2 CPUs the
+      handlers run two at a time instead of interleaved. The kernel keeps 5 % of each CPU for
+      other tasks (kernel.sched_rt_runtime_us). Lockstep never uses it: its processes run flat
+      out one after another, and nine FIFO processes would then leave little to everything else.
     timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
     cpu_latency_us: every node holds this CPU wake-up latency limit (µs) for its lifetime
       (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU waits for the
@@ -525,7 +534,7 @@ class RealtimeKnobs:
 
     cpu_affinity: dict[str, list[int]] = field(default_factory=dict)
     gc_mode: str = "default"
-    sched_fifo: int = 0
+    sched_fifo: int = DEFAULT_SCHED_FIFO
     timer_slack_ns: int | None = None
     cpu_latency_us: int | None = 0
 

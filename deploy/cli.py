@@ -15,7 +15,7 @@ import json
 import sys
 from typing import Any
 
-from bus.config import ALL_SCHEMES, CPU_LATENCY_MAX_US, ConfigError, Scheme, SimConfig
+from bus.config import ALL_SCHEMES, CPU_LATENCY_MAX_US, DEFAULT_SCHED_FIFO, ConfigError, Scheme, SimConfig
 
 
 def parse_duration(text: str) -> float:
@@ -467,7 +467,8 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         dest="sched_fifo",
         type=int,
         metavar="PRIO",
-        help="run every process SCHED_FIFO at this priority (root; 0 = off)",
+        help="realtime: every process runs SCHED_FIFO at this priority (root only; default "
+        f"{DEFAULT_SCHED_FIFO}; 0 = the normal scheduler); lockstep never does",
     )
     p.add_argument(
         "--timer-slack-ns",

@@ -72,9 +72,9 @@ def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
     return f"{limit_us} us"
 
 
-def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
-    """Apply CPU affinity, SCHED_FIFO, timer slack and the CPU latency limit to this process; say
-    what took effect."""
+def apply_knobs(knobs: Any, node: str, clock: str) -> dict[str, str]:
+    """Apply CPU affinity, SCHED_FIFO (realtime only), timer slack and the CPU latency limit to
+    this process (before it starts threads: they inherit the policy); say what took effect."""
     import ctypes
     import os
 
@@ -88,7 +88,7 @@ def apply_knobs(knobs: Any, node: str) -> dict[str, str]:
             applied["cpus"] = ",".join(map(str, cpus))
         except OSError as e:
             applied["cpus"] = f"not applied: {e}"
-    if knobs.sched_fifo:
+    if knobs.sched_fifo and clock == "realtime":
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(knobs.sched_fifo))
             applied["sched_fifo"] = str(knobs.sched_fifo)
@@ -128,7 +128,7 @@ def main(
 
         runtime = dataclasses.replace(runtime, links={**runtime.links, **links})
     node_name = f"joint{joint}" if role == "joint" else role
-    applied = apply_knobs(runtime.knobs, node_name)
+    applied = apply_knobs(runtime.knobs, node_name, runtime.clock)
     if applied:
         print(f"{node_name}: real-time knobs: {applied}", file=sys.stderr, flush=True)
     from bus.node import Node

@@ -16,12 +16,12 @@ DEVICE = roles.CPU_LATENCY_DEVICE
 
 
 def test_the_default_holds_zero_in_every_node_and_off_holds_nothing(monkeypatch):
-    """(Whatever the clock: apply_knobs is not told it.)"""
+    """Whatever the clock (lockstep: SCHED_FIFO is never asked for, tests/test_sched_fifo.py)."""
     held = []
     monkeypatch.setattr(roles, "hold_cpu_latency", lambda us: held.append(us) or f"{us} us")
-    assert roles.apply_knobs(RealtimeKnobs(), "joint1") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(), "supervisor") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None), "plant") == {}
+    assert roles.apply_knobs(RealtimeKnobs(), "joint1", "lockstep") == {"cpu_latency": "0 us"}
+    assert roles.apply_knobs(RealtimeKnobs(), "supervisor", "lockstep") == {"cpu_latency": "0 us"}
+    assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None, sched_fifo=0), "plant", "realtime") == {}
     assert held == [0, 0]
 
 
