@@ -128,12 +128,6 @@ def quat_rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.asarray(v + 2.0 * np.cross(u, np.cross(u, v) + w * v), dtype=float)
 
 
-def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    """The unit quaternion (w, x, y, z) of a rotation by `angle` rad about the unit `axis`."""
-    half = 0.5 * angle
-    return np.array([math.cos(half), *(math.sin(half) * np.asarray(axis, dtype=float))])
-
-
 def _z_to(direction: np.ndarray) -> np.ndarray:
     """The unit quaternion turning +z onto `direction` (a unit vector)."""
     z = np.array([0.0, 0.0, 1.0])
@@ -207,6 +201,22 @@ def arm_links(path: str | Path = ROBOT_DESCRIPTION) -> tuple[Link, ...]:
     return tuple(links)
 
 
+def hinge_rotation(link: Link, angle: float) -> tuple[float, float, float, float]:
+    """The link's rotation relative to its parent at its hinge angle (rad): its body quaternion
+    turned by the hinge, quat · (cos(θ/2), sin(θ/2)·axis), as (w, x, y, z) floats (plain float
+    arithmetic: 50 times a second in the live view, where numpy's per-call cost would dominate)."""
+    aw, ax, ay, az = (float(c) for c in link.quat)
+    half = 0.5 * angle
+    s = math.sin(half)
+    bw, bx, by, bz = math.cos(half), s * float(link.axis[0]), s * float(link.axis[1]), s * float(link.axis[2])
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
 def link_frames(
     q: Any, links: tuple[Link, ...] | None = None
 ) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
@@ -214,7 +224,7 @@ def link_frames(
     translation (3, m), rotation (4, w x y z)) — the body's offset, then its hinge's turn."""
     chain = arm_links() if links is None else links
     return [
-        (link.parent, link.name, link.pos, quat_mul(link.quat, axis_angle(link.axis, float(q[i]))))
+        (link.parent, link.name, link.pos, np.array(hinge_rotation(link, float(q[i]))))
         for i, link in enumerate(chain)
     ]
 

@@ -50,9 +50,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
-from bus.arm import Link, arm_links, link_frames
+from bus.arm import Link, arm_links, hinge_rotation
 from bus.config import LiveConfig, SimConfig
 from bus.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
 from bus.segments import SegmentTable
@@ -192,7 +190,7 @@ def _us(ns: int) -> float | None:
 
 
 def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
+    return x if math.isfinite(x) else None
 
 
 @dataclass
@@ -228,6 +226,7 @@ class LiveView:
         self.transforms = FrameTransformsChannel(TRANSFORMS_TOPIC, context=self.context)
         self.scene = SceneUpdateChannel(SCENE_TOPIC, context=self.context)
         self.links: tuple[Link, ...] = arm_links()
+        self._offsets: list[Any] | None = None  # foxglove Vector3 per link, made once
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = "", "", 0, False
         self.ticks: dict[int, _Tick] = {}
         self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
@@ -321,21 +320,23 @@ class LiveView:
         if not self.transforms.has_sinks():
             return
         stamp = Timestamp(now // 1_000_000_000, now % 1_000_000_000)
-        self.transforms.log(
-            FrameTransforms(
-                transforms=[
-                    FrameTransform(
-                        timestamp=stamp,
-                        parent_frame_id=parent,
-                        child_frame_id=child,
-                        translation=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                        rotation=Quaternion(x=float(r[1]), y=float(r[2]), z=float(r[3]), w=float(r[0])),
-                    )
-                    for parent, child, p, r in link_frames(msg.q, self.links)
-                ]
-            ),
-            log_time=now,
-        )
+        if self._offsets is None:  # each link's fixed offset from its parent (the MJCF's)
+            self._offsets = [
+                Vector3(x=float(lk.pos[0]), y=float(lk.pos[1]), z=float(lk.pos[2])) for lk in self.links
+            ]
+        transforms = []
+        for link, offset, angle in zip(self.links, self._offsets, msg.q, strict=True):
+            w, x, y, z = hinge_rotation(link, angle)
+            transforms.append(
+                FrameTransform(
+                    timestamp=stamp,
+                    parent_frame_id=link.parent,
+                    child_frame_id=link.name,
+                    translation=offset,
+                    rotation=Quaternion(x=x, y=y, z=z, w=w),
+                )
+            )
+        self.transforms.log(FrameTransforms(transforms=transforms), log_time=now)
 
     def next_due(self) -> float:
         """CLOCK_MONOTONIC s of poll's next update (/health, /safe_stop or the scene)."""
