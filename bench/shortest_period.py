@@ -17,10 +17,13 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
     while the arm is active) as a share of the two cores. The ratio ours / floor of p50 sits beside it.
 
 With --live every run serves the live view (`ddarm run --live`, supervisor.live) and a Foxglove
-WebSocket client in this process (a thread, not one of the nine processes measured) subscribes
-to all of its channels for the run, as Foxglove would: the view's cost is then in the CPU and the
-late share (compare with runs without --live on the same day; the client's count of messages
-is reported as live_messages).
+WebSocket client (a process of its own, not one of the nine measured) subscribes to all of its
+channels for the run, as Foxglove would: the view's cost is then in the CPU and the late share
+(compare with runs without --live on the same day; the client's count of messages is reported
+as live_messages). The floor is then measured twice: as above, and with the live view's own
+floor beside it — bench/live_stream_floor.py, a Foxglove server streaming what the live view
+streams (no code of ours), and the same client subscribed — its CPU counted with the eight (as
+the supervisor's is with ours): what serving a client costs these two cores whatever the code.
 
 The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default: idle CPUs poll
 instead of halting) is held by this process for the whole benchmark, so the floors run
@@ -48,6 +51,7 @@ import os
 import select
 import socket
 import struct
+import subprocess
 import sys
 import threading
 import time
@@ -121,11 +125,59 @@ def _cpu_of(pids: list[int]) -> float:
     return total
 
 
-def floor(period: float, seconds: float, sched_fifo: int = 0) -> dict[str, float]:
+ROOT = Path(__file__).resolve().parent.parent
+#: a live-view client in a process of its own: LiveClient until its stdin closes, then its count
+CLIENT_CODE = (
+    "import sys; from bench.shortest_period import LiveClient; c = LiveClient(int(sys.argv[1])); "
+    "c.start(); sys.stdin.read(); c.stop.set(); c.join(5); print(c.messages)"
+)
+
+
+def start_client(port: int) -> subprocess.Popen:
+    """A LiveClient of the live view (or of its floor) on 127.0.0.1:`port`, in its own process."""
+    return subprocess.Popen(
+        [sys.executable, "-c", CLIENT_CODE, str(port)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+
+
+def stop_client(client: subprocess.Popen) -> int:
+    """Stop a start_client process; the messages it got."""
+    try:
+        out, _ = client.communicate("", timeout=15)
+    except subprocess.TimeoutExpired:
+        client.kill()
+        out, _ = client.communicate()
+    try:
+        return int(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return 0
+
+
+def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = False) -> dict[str, float]:
     """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
-    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler)."""
+    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler). With `stream`, the
+    live view's floor runs beside it (bench/live_stream_floor.py and a client subscribed to it);
+    its server's CPU is then counted with the eight, and `live_messages` is the client's count."""
     base = 30000 + os.getpid() % 20000
     kids = []
+    server = client = None
+    if stream:
+        port = free_port()
+        server = subprocess.Popen(
+            [sys.executable, str(ROOT / "bench" / "live_stream_floor.py"), "--port", str(port)]
+            + ["--sched-fifo", str(sched_fifo)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert server.stdout is not None
+        server.stdout.readline()  # "listening"
+        client = start_client(port)
+        time.sleep(1.0)  # connected and subscribed
     for role in [("joint", j) for j in range(1, 7)] + [("dynamics", 0)]:
         pid = os.fork()
         if pid == 0:
@@ -143,7 +195,8 @@ def floor(period: float, seconds: float, sched_fifo: int = 0) -> dict[str, float
         n = int(seconds / period)
         period_ns = round(period * 1e9)
         latencies, late = [], 0
-        cpu0, wall0 = _cpu_of(kids) + time.process_time(), time.perf_counter()
+        measured = kids + ([server.pid] if server is not None else [])
+        cpu0, wall0 = _cpu_of(measured) + time.process_time(), time.perf_counter()
         due = time.perf_counter_ns()
         for k in range(n):
             due += period_ns
@@ -169,7 +222,7 @@ def floor(period: float, seconds: float, sched_fifo: int = 0) -> dict[str, float
             else:
                 latencies.append((time.perf_counter_ns() - t0) / 1e3)
         wall = time.perf_counter() - wall0
-        cpu = _cpu_of(kids) + time.process_time() - cpu0
+        cpu = _cpu_of(measured) + time.process_time() - cpu0
     finally:
         _set_fifo(0)
         for p in range(1, 8):
@@ -177,13 +230,19 @@ def floor(period: float, seconds: float, sched_fifo: int = 0) -> dict[str, float
         s.close()
         for pid in kids:
             os.waitpid(pid, 0)
+        live_messages = stop_client(client) if client is not None else 0
+        if server is not None:
+            server.communicate("", timeout=15)
     lat = np.asarray(latencies) if latencies else np.full(1, np.nan)
-    return {
+    result = {
         "p50_us": round(float(np.percentile(lat, 50)), 1),
         "p99_us": round(float(np.percentile(lat, 99)), 1),
         "late_share": round(late / max(n, 1), 4),
         "cpu_share": round(cpu / wall / 2, 3),
     }
+    if stream:
+        result["live_messages"] = live_messages
+    return result
 
 
 # -- ours ---------------------------------------------------------------------------------------
@@ -258,8 +317,7 @@ def ours(
         if live:
             port = free_port()
             runtime = dataclasses.replace(runtime, live=LiveConfig(enabled=True, port=port))
-            client = LiveClient(port)
-            client.start()
+            client = start_client(port)
         try:
             _, summary = run_distributed(
                 trajectory,
@@ -277,9 +335,7 @@ def ours(
             continue
         finally:
             if client is not None:
-                client.stop.set()
-                client.join(timeout=5)
-                live_messages += client.messages
+                live_messages += stop_client(client)
         outcome = summary["outcome"]
         completed += outcome == "completed"
         reason = summary.get("safe_stop", {}).get("reason", "")
@@ -397,6 +453,12 @@ def main(argv: list[str] | None = None) -> int:
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
         fl = floor(period, args.floor_seconds, args.sched_fifo)
+        if args.live:
+            print(
+                f"  T = {period * 1e3:g} ms: the floor with the live view's floor beside it …",
+                file=sys.stderr,
+            )
+            fl["with_stream"] = floor(period, args.floor_seconds, args.sched_fifo, stream=True)
         for trajectory in args.trajectories.split(","):
             print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
             ran = ours(
@@ -411,6 +473,20 @@ def main(argv: list[str] | None = None) -> int:
             )
             results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
     print(format_table(results))
+    if args.live:
+        print(
+            "\nthe floor alone → with the live view's floor beside it (a Foxglove server, no code "
+            "of ours, and a client):"
+        )
+        print("| T (ms) | floor p50 (µs) | floor late share | floor CPU of 2 cores | client's messages |")
+        print("| ---: | ---: | ---: | ---: | ---: |")
+        for r in results[:: len(args.trajectories.split(","))]:
+            f, w = r["floor"], r["floor"]["with_stream"]
+            print(
+                f"| {r['period_ms']:g} | {f['p50_us']:.0f} → {w['p50_us']:.0f} | {f['late_share']:.3f} → "
+                f"{w['late_share']:.3f} | {100 * f['cpu_share']:.0f} % → {100 * w['cpu_share']:.0f} % "
+                f"| {w['live_messages']} |"
+            )
     for trajectory in args.trajectories.split(","):
         sustained = [
             r["period_ms"]
