@@ -15,7 +15,25 @@ import json
 import sys
 from typing import Any
 
-from bus.config import ALL_SCHEMES, CPU_LATENCY_MAX_US, DEFAULT_SCHED_FIFO, ConfigError, Scheme, SimConfig
+from bus.config import (
+    ALL_SCHEMES,
+    APPLY_DEADLINE_FRACTION,
+    CPU_LATENCY_MAX_US,
+    DEFAULT_SCHED_FIFO,
+    DYNAMICS_BUDGET_FRACTION,
+    TORQUE_WAIT_FRACTION,
+    ConfigError,
+    LiveConfig,
+    RealtimeKnobs,
+    RuntimeConfig,
+    Scheme,
+    SimConfig,
+)
+
+
+def _ms(seconds: float) -> str:
+    """A duration as the flags write it, e.g. 0.15 → "150ms"."""
+    return f"{seconds * 1e3:g}ms"
 
 
 def parse_duration(text: str) -> float:
@@ -49,8 +67,9 @@ def parse_schemes(text: str) -> list[Scheme]:
     return schemes
 
 
-def add_sim_arguments(p: argparse.ArgumentParser) -> None:
-    """Options that fix the simulation's result, shared by every command that runs the arm."""
+def add_sim_arguments(p: argparse.ArgumentParser, schemes: str = "all") -> None:
+    """Options that fix the simulation's result, shared by every command that runs the arm;
+    `schemes`: this command's default --scheme."""
     p.add_argument(
         "--trajectory",
         default="T1",
@@ -58,20 +77,34 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scheme",
-        default="all",
-        help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default all",
+        default=schemes,
+        help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default {schemes}",
     )
     p.add_argument("--config", help="TOML file of SimConfig fields (see bus/config.py); flags override it")
-    p.add_argument("--period", type=parse_duration, help="control period, e.g. 2ms (default) or 1ms")
+    p.add_argument(
+        "--period", type=parse_duration, help=f"control period, e.g. 1ms (default {_ms(SimConfig.period)})"
+    )
     p.add_argument(
         "--exact-model",
         action="store_true",
         help="the dynamics server uses the true parameters (no mismatch)",
     )
-    p.add_argument("--mismatch", type=float, help="max relative per-link mass/inertia error (default 0.10)")
-    p.add_argument("--mismatch-seed", type=int, help="seed of the model errors (default 0)")
-    p.add_argument("--noise-seed", type=int, help="seed of the sensor-noise streams (default 0)")
-    p.add_argument("--no-quantization", action="store_true", help="ideal encoders (no 16-bit quantization)")
+    p.add_argument(
+        "--mismatch",
+        type=float,
+        help=f"max relative per-link mass/inertia error (default {SimConfig.mismatch:.2f})",
+    )
+    p.add_argument(
+        "--mismatch-seed", type=int, help=f"seed of the model errors (default {SimConfig.mismatch_seed})"
+    )
+    p.add_argument(
+        "--noise-seed", type=int, help=f"seed of the sensor-noise streams (default {SimConfig.noise_seed})"
+    )
+    p.add_argument(
+        "--no-quantization",
+        action="store_true",
+        help=f"ideal encoders (no {SimConfig.encoder_bits}-bit quantization)",
+    )
     p.add_argument(
         "--velocity-sensor",
         action="store_true",
@@ -443,19 +476,22 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "--torque-wait",
         dest="torque_wait",
         type=parse_duration,
-        help="how long a joint waits for τ(k) after its sample before the IJC fallback (default 0.75 T)",
+        help="how long a joint waits for τ(k) after its sample before the IJC fallback "
+        f"(default {TORQUE_WAIT_FRACTION:g} T)",
     )
     p.add_argument(
         "--apply-deadline",
         dest="apply_deadline",
         type=parse_duration,
-        help="a command later than this after the sample is a miss at the plant (default 0.9 T)",
+        help="a command later than this after the sample is a miss at the plant "
+        f"(default {APPLY_DEADLINE_FRACTION:g} T)",
     )
     p.add_argument(
         "--dynamics-budget",
         dest="dynamics_budget",
         type=parse_duration,
-        help="the dynamics server's budget from inputs complete to τ published (default 0.5 T)",
+        help="the dynamics server's budget from inputs complete to τ published "
+        f"(default {DYNAMICS_BUDGET_FRACTION:g} T)",
     )
     p.add_argument(
         "--gc",
@@ -482,7 +518,8 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         type=cpu_latency_arg,
         metavar="US|off",
         help="every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, root), so "
-        "idle CPUs poll instead of halting (default 0; off = the kernel's default)",
+        f"idle CPUs poll instead of halting (default {RealtimeKnobs.cpu_latency_us}; off = the "
+        "kernel's default)",
     )
     links = p.add_argument_group(
         "links",
@@ -505,25 +542,31 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     )
     faults.add_argument("--fault", action="append", default=[], metavar="SPEC", help="a fault, see above")
     faults.add_argument(
-        "--fault-seed", type=int, default=None, help="seed of the fault decisions (default 0)"
+        "--fault-seed",
+        type=int,
+        default=None,
+        help=f"seed of the fault decisions (default {RuntimeConfig.fault_seed})",
     )
     faults.add_argument(
         "--max-misses",
         dest="max_consecutive_misses",
         type=int,
-        help="N deadline misses in a row at a joint → safe stop (default 20)",
+        help="N deadline misses in a row at a joint → safe stop "
+        f"(default {RuntimeConfig.max_consecutive_misses})",
     )
     faults.add_argument(
         "--heartbeat-timeout",
         dest="heartbeat_timeout",
         type=parse_duration,
-        help="a node silent this long with the arm active → safe stop (default 150ms realtime, 2s lockstep)",
+        help="a node silent this long with the arm active → safe stop (default "
+        f"{_ms(RuntimeConfig(clock='realtime').watchdog_timeout)} realtime, "
+        f"{RuntimeConfig(clock='lockstep').watchdog_timeout:g}s lockstep)",
     )
     faults.add_argument(
         "--tracking-limit",
         dest="tracking_error_limit",
         type=float,
-        help="|q_d − q| beyond this (rad) → safe stop (default 0.5)",
+        help=f"|q_d − q| beyond this (rad) → safe stop (default {RuntimeConfig.tracking_error_limit:g})",
     )
     links.add_argument(
         "--fieldbus",
@@ -546,10 +589,14 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "--live-host",
         dest="live_host",
         metavar="HOST",
-        help="the address it listens on, on the supervisor's host (default 127.0.0.1)",
+        help=f"the address it listens on, on the supervisor's host (default {LiveConfig.host})",
     )
     live.add_argument(
-        "--live-port", dest="live_port", type=int, metavar="PORT", help="its TCP port (default 8765)"
+        "--live-port",
+        dest="live_port",
+        type=int,
+        metavar="PORT",
+        help=f"its TCP port (default {LiveConfig.port})",
     )
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
@@ -593,9 +640,9 @@ def build_parser() -> argparse.ArgumentParser:
         "telemetry into a run directory (as `ddarm reference`, plus per-hop "
         "latency and deadline statistics), and stop everything.",
     )
-    add_sim_arguments(p)
+    add_sim_arguments(p, schemes="CT3,RCT3,IJC3")
     add_distributed_arguments(p)
-    p.set_defaults(func=cmd_run, scheme="CT3,RCT3,IJC3")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
         "deploy",
@@ -607,9 +654,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("action", choices=("up", "down", "status"))
     p.add_argument("--topology", required=True, help="topology TOML: hosts, how to reach them, roles → hosts")
-    add_sim_arguments(p)
+    add_sim_arguments(p, schemes="CT3")
     add_distributed_arguments(p)
-    p.set_defaults(func=cmd_deploy, scheme="CT3")
+    p.set_defaults(func=cmd_deploy)
 
     p = sub.add_parser(
         "faults",
@@ -620,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
         "campaign.md (a table of tracking error, deadline misses and safety outcome) and "
         "campaign.png under a new folder of --out. Every point is reproducible (seeded faults).",
     )
-    add_sim_arguments(p)
+    add_sim_arguments(p, schemes="CT3,RCT3,IJC3")
     add_distributed_arguments(p)
     p.add_argument(
         "--latency", default="0,0.2ms,0.4ms,0.6ms,0.8ms", help="fieldbus latencies (comma-separated)"
@@ -629,7 +676,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--loss", default="0,5%", help="fieldbus loss probabilities (comma-separated, %% or fraction)"
     )
     p.add_argument("--noise", default="0,0.0002", help="encoder noise std devs, rad (comma-separated)")
-    p.set_defaults(func=cmd_faults, scheme="CT3,RCT3,IJC3")
+    p.set_defaults(func=cmd_faults)
 
     p = sub.add_parser(
         "estop",
