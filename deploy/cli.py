@@ -29,6 +29,7 @@ from bus.config import (
     Scheme,
     SimConfig,
 )
+from deploy.exit_codes import ExitCode
 
 
 def _ms(seconds: float) -> str:
@@ -166,7 +167,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
             )
     except SaturationError as e:
         print(f"ddarm reference: {e}", file=sys.stderr)
-        return 3
+        return ExitCode.NEEDS_SATURATION
     for w in summary["saturation_warnings"]:
         print(f"warning: {w}", file=sys.stderr)
     if args.json:
@@ -183,7 +184,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
         )
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
-    return 0
+    return ExitCode.OK
 
 
 def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> Any:
@@ -252,7 +253,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_feasible(trajectory, config, args.allow_saturation)
     except SaturationError as e:
         print(f"ddarm run: {e}", file=sys.stderr)
-        return 3
+        return ExitCode.NEEDS_SATURATION
     try:
         run_dir, summary = run_distributed(
             args.trajectory,
@@ -267,10 +268,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     except LaunchFailed as e:
         print(f"ddarm run: {e}", file=sys.stderr)
-        return 1
+        return ExitCode.RUN_FAILED
     if args.json:
         print(json.dumps(summary, indent=2))
-        return 0
+        return ExitCode.OK
     print(
         f"\nTrajectory {trajectory.name}, {len(schemes)} scheme(s), nine processes over zenoh, "
         f"clock {runtime.clock}, T = {config.period * 1e3:g} ms\n"
@@ -296,7 +297,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         print("\n" + format_run_load(summary["can_bus_load"], config.period))
     print(f"\nrun directory: {run_dir}")
-    return 4 if summary.get("outcome") == "safe_stop" else 0
+    return ExitCode.SAFE_STOP if summary.get("outcome") == "safe_stop" else ExitCode.OK
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
@@ -312,19 +313,19 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         for line in stop_recorded(state, topology=topology):
             print(line)
         print(f"ddarm deploy down: nothing of {topology.name} is running")
-        return 0
+        return ExitCode.OK
     if args.action == "status":
         rows = recorded_status(state)
         if not rows:
             print(f"{topology.name}: not running (no {state})")
         for node, host, pid, alive in rows:
             print(f"{node:10s} {host:12s} pid {pid:7d} {'running' if alive else 'gone'}")
-        return 0
+        return ExitCode.OK
     if state.exists() and any(alive for *_, alive in recorded_status(state)):
         print(
             f"ddarm deploy up: {topology.name} is already running (ddarm deploy down first)", file=sys.stderr
         )
-        return 1
+        return ExitCode.RUN_FAILED
     from supervisor.trajectory import load_trajectory
 
     config, runtime = config_from_args(args), runtime_from_args(args)
@@ -346,7 +347,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     except LaunchFailed as e:
         stop_recorded(state)
         print(f"ddarm deploy up: {e}", file=sys.stderr)
-        return 1
+        return ExitCode.RUN_FAILED
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -354,7 +355,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
-    return 0
+    return ExitCode.SAFE_STOP if summary.get("outcome") == "safe_stop" else ExitCode.OK
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
@@ -389,7 +390,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
     else:
         print(format_campaign(points, [s.name for s in schemes]))
         print(f"\ncampaign: {out} (campaign.md, campaign.json, campaign.png)")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -401,28 +402,28 @@ def cmd_estop(args: argparse.Namespace) -> int:
     pids = Path(args.run_dir) / "pids.json"
     if not pids.exists():
         print(f"ddarm estop: {pids} not found: is {args.run_dir} a running run's directory?", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     try:
         record = json.loads(pids.read_text())
     except (OSError, ValueError) as e:
         print(f"ddarm estop: {pids}: unreadable ({e})", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     hub = record.get("hub")
     if not hub:
         print(f"ddarm estop: {pids} names no supervisor endpoint", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     tls_dir = args.tls_dir or record.get("tls_dir")
     transport = TransportConfig(tls_dir=tls_dir, access_control=bool(record.get("access_control")))
     try:
         ack = send_estop(hub, args.reason, transport)
     except EstopFailed as e:
         print(f"ddarm estop: {e}", file=sys.stderr)
-        return 1
+        return ExitCode.RUN_FAILED
     except FileNotFoundError as e:  # the operator certificate is missing
         print(f"ddarm estop: {e}", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     print(f"ddarm estop: {describe_estop(ack)}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_bus_load(args: argparse.Namespace) -> int:
@@ -432,9 +433,9 @@ def cmd_bus_load(args: argparse.Namespace) -> int:
         periods = tuple(parse_duration(p) for p in args.periods.split(","))
     except argparse.ArgumentTypeError as e:
         print(f"ddarm bus-load: {e}", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     print(budget_table(periods))
-    return 0
+    return ExitCode.OK
 
 
 def cmd_role(args: argparse.Namespace) -> int:
@@ -744,10 +745,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except (TrajectoryError, ConfigError, FaultSpecError) as e:
         print(f"ddarm {args.command}: {e}", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     except KeyboardInterrupt:
         print(f"ddarm {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":

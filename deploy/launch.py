@@ -30,11 +30,16 @@ from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
 from bus.security import identity_of
 from bus.transport import TransportConfig, TransportUnavailable
+from deploy.exit_codes import ExitCode
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.progress import RunProgress, SupervisorLog
 from deploy.staging import RunStaging, StagingError
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir, write_atomic
+
+#: the supervisor's exits that end a run normally: done, or the arm stopped safely (the run
+#: directory says why)
+ENDED = (ExitCode.OK, ExitCode.SAFE_STOP)
 
 
 class LaunchFailed(RuntimeError):
@@ -446,14 +451,14 @@ def run_distributed(
                     f"process {first['node']} (pid {first['pid']}) {first['exit']} "
                     f"during the run; see {run_dir / 'logs' / (first['node'] + '.log')}"
                 )
-        if rc not in (0, 4) and exits:  # 4: the supervisor stopped the arm safely (the run dir says why)
+        if rc not in ENDED and exits:
             first = exits[0]
             said = supervisor_said(run_dir)
             raise LaunchFailed(
                 f"process {first['node']} (pid {first['pid']}) {first['exit']} during the run, "
                 f"and the supervisor {describe_exit(rc)}{': ' + said if said else ''}; see {run_dir / 'logs'}"
             )
-        if rc not in (0, 4):
+        if rc not in ENDED:
             said = supervisor_said(run_dir)
             reason = f": {said}" if said else ""
             raise LaunchFailed(f"the supervisor {describe_exit(rc)}{reason}; run directory {run_dir}")

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 from bus.can_transport import open_bus
 from bus.config import RuntimeConfig, Scheme, SimConfig
 from bus.transport import Transport, TransportConfig
+from deploy.exit_codes import ExitCode
 
 if TYPE_CHECKING:
     from supervisor.live import LiveView
@@ -143,7 +144,7 @@ def main(
         if role == "supervisor":
             if run_dir is None:
                 print("ddarm role supervisor: --run-dir D is required", file=sys.stderr)
-                return 2
+                return ExitCode.BAD_INPUT
             return run_supervisor(
                 transport,
                 sim,
@@ -168,13 +169,13 @@ def main(
 
             if joint is None or not 1 <= joint <= 6:
                 print("ddarm role joint: --joint N with N in 1..6 is required", file=sys.stderr)
-                return 2
+                return ExitCode.BAD_INPUT
             node = JointNode(joint - 1, transport, sim, runtime)
         else:
             print(f"ddarm role: unknown role {role!r}", file=sys.stderr)
-            return 2
+            return ExitCode.BAD_INPUT
         _serve_profiled(node, node_name)
-    return 0
+    return ExitCode.OK
 
 
 PROFILE_ENV = "DDARM_PROFILE"
@@ -373,7 +374,7 @@ def _supervise(
         print(f"ddarm run failed: {e}", file=sys.stderr, flush=True)
         node.shutdown()
         node.close()
-        return 1
+        return ExitCode.RUN_FAILED
     node.shutdown()
     import numpy as np
 
@@ -418,7 +419,7 @@ def _supervise(
         figures=figures,
     )
     node.close()
-    return 4 if stops else 0
+    return ExitCode.SAFE_STOP if stops else ExitCode.OK
 
 
 def ends_the_run(stop: dict[str, Any], lost: set[str]) -> str | None:
