@@ -583,7 +583,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "watch the run in Foxglove while it runs (off by default: then no node sends anything for it):\n"
         "the supervisor serves the joints' q, q_d, error, v̂, τ, the hops' latencies, the deadline\n"
         "misses, each node's health, the safe stop and the arm in 3-D over a Foxglove WebSocket;\n"
-        "in Foxglove: Open connection → Foxglove WebSocket → ws://HOST:PORT (README: Live view)",
+        "in Foxglove: Open connection → Foxglove WebSocket → ws://HOST:PORT (docs/live-view.md)",
     )
     live.add_argument("--live", action="store_true", help="serve the live view (supervisor.live)")
     live.add_argument(

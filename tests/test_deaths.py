@@ -4,7 +4,7 @@ itself dies there is nothing left to command, and the summary says so), ends wit
 naming the role, and leaves no process behind. Lockstep for both phases, realtime for the
 active one.
 
-`python tests/test_deaths.py` prints the table of the README (kill → safe-stop decision → end).
+`python tests/test_deaths.py` prints the table of docs/runtime.md (kill → safe-stop decision → end).
 """
 
 import json
@@ -115,7 +115,7 @@ def test_a_killed_role_ends_the_run_promptly_and_safely(tmp_path, role, phase, c
         assert "nothing left to command" in r["summary"]["schemes"][0]["not_scored"]
 
 
-if __name__ == "__main__":  # the README's table
+if __name__ == "__main__":  # the table of docs/runtime.md
     import tempfile
 
     print("| role killed | phase | clock | exit | detected by | kill → safe-stop decision (ms) ", end="")

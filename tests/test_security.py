@@ -113,10 +113,11 @@ def test_every_key_is_delivered_only_from_the_identities_the_key_table_allows(ce
     assert got[("ddarm/fieldbus/state/5", "joint1")] == 0 and got[("ddarm/fieldbus/state/5", "joint5")] > 0
 
 
-def test_the_readme_key_table_is_the_code_s():
-    """README's "Keys and who may publish them" table lists bus.messages.key_publishers."""
-    text = (ROOT / "README.md").read_text()
-    section = text.split("### Keys and who may publish them", 1)[1].split("\n#", 1)[0]
+def test_the_documented_key_table_is_the_code_s():
+    """The table "Keys and who may publish them" (docs/deploy-and-security.md) lists
+    bus.messages.key_publishers."""
+    text = (ROOT / "docs" / "deploy-and-security.md").read_text()
+    section = text.split("## Keys and who may publish them", 1)[1].split("\n#", 1)[0]
     rows = {}
     for line in section.splitlines():
         cells = [c.strip().strip("`") for c in line.strip().strip("|").split("|")]
