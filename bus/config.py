@@ -306,9 +306,8 @@ class RuntimeConfig:
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
       50 ms and 150 ms in realtime; 100 ms and 2 s in lockstep, whose hosts may be slow — an
       emulated VM chokes on 800 heartbeats a second: see `beat_period`, `watchdog_timeout`).
-      150 ms, not the 40 ms a 50 ms detection bound needs: on the 2-core VM this was built on,
-      healthy nodes' heartbeats arrive up to 60–150 ms apart in realtime runs (measured,
-      summary.json: schemes[].heartbeats), and 40 ms stopped every run within a second.
+      The realtime timeout is three periods so that one late heartbeat is not a loss (the gaps
+      seen per node are in summary.json: schemes[].heartbeats; docs/faults-and-safety.md).
     timeout_scale: multiplies every wall-clock timeout of the supervisor (start-up, each step,
       lockstep progress, the lockstep heartbeat watchdog): for slow hosts, such as the emulated VM
       of the vcan tests (≈ 50× slower). The realtime watchdog is not scaled.
@@ -525,9 +524,9 @@ class RealtimeKnobs:
     timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
     cpu_latency_us: every node holds this CPU wake-up latency limit (µs) for its lifetime
       (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU waits for the
-      next wake-up in a polling idle state instead of halting: a halted vCPU here comes back to
-      cold caches, and the same Python tick then costs ~3× its CPU (bench/joint_tick.py); a
-      lockstep tick over mq takes ~0.8 ms with it, ~1.3 without. The kernel takes the lowest
+      next wake-up in a polling idle state instead of halting: a halted vCPU comes back to cold
+      caches, and a Python tick then costs several times its CPU (bench/joint_tick.py measures
+      it; docs/realtime.md has the figures). The kernel takes the lowest
       limit of all holders and drops a holder's when its process ends. The price: the CPUs spin
       while idle (the processes' CPU time does not show it). None = the kernel's default.
     """

@@ -86,8 +86,8 @@ class Node:
 
     heartbeat_period = 0.05  # s
     #: Below this many seconds to a deadline, serve() polls the inbox instead of a timed lock
-    #: wait (coarser by ~100 µs). Only the clock owner (the realtime plant) should spin: six
-    #: joints spinning would eat a 2-core host.
+    #: wait (coarser by ~100 µs). Only the clock owner (the realtime plant) may spin: every
+    #: spinning process takes a CPU from the others.
     spin_below = 0.0
     #: Queue messages for the node's own loop instead of handling them in callback threads.
     use_inbox = False
@@ -122,7 +122,7 @@ class Node:
 
         Direct dispatch (the default): the handler runs at once in the transport's callback
         thread, under the node's lock: no hand-off to another thread on the tick path (each
-        costs a wake-up, ~40 µs of CPU and more of latency on a loaded 2-core host). Nodes with
+        costs a wake-up: CPU and latency per message). Nodes with
         `use_inbox` (the supervisor) get the messages queued for their own loop instead.
         """
         if self.use_inbox:

@@ -25,12 +25,11 @@ Topology on one machine, no router, multicast scouting off (checked on zenoh 1.1
   `TransportUnavailable` naming the endpoint. (zenoh's ``connect/exit_on_failure: true`` in peer
   mode without a ``connect/timeout_ms`` blocks `open` forever: do not set it without a timeout.)
 - With ``low_latency`` (every process must use it) and zenoh's default gossip dial strategy
-  (``always``: both peers of a pair dial each other at once), some pairs were left without a
-  direct link for good: 3 of 15 trials of 8 peers in one process, 1 of 4 trials of 8 processes,
-  and then those two roles cannot talk at all. With ``autoconnect_strategy`` ``to_peer:
-  "greater-zid"`` (only the peer with the greater id dials) the mesh was complete in 15 of 15 and
-  8 of 8 trials, so this backend sets it whenever ``low_latency`` is on. It needs every peer to
-  listen, as this topology has them do. Without ``low_latency`` the default always meshed.
+  (``always``: both peers of a pair dial each other at once), a pair can be left without a
+  direct link for good, and then those two roles cannot talk at all; so this backend sets
+  ``autoconnect_strategy`` ``to_peer: "greater-zid"`` (only the peer with the greater id dials)
+  whenever ``low_latency`` is on. It needs every peer to listen, as this topology has them do.
+  (The trials that showed it: docs/runtime.md.)
 - Subscriber callbacks: zenoh-python runs each subscription's callback on a thread of its own
   (``pyo3-closure``), so one subscription's samples arrive in order, but the callbacks of two
   subscriptions (even on the same key, even for a local put) run concurrently, in any order.

@@ -33,8 +33,8 @@ Safe stop = CONTROL safe_stop to the plant, which then ignores the joints, damps
 engages the holding brakes (plant_sim.node). The watchdog tells its own stall from a peer's
 silence: it waits on its inbox until the first instant a peer could pass the timeout (the oldest
 heartbeat + the timeout), at most a quarter of the timeout (`watch_wait`); a check that comes
-more than half the timeout after the previous one means this process stalled (this VM pauses
-whole, up to ~120 ms), so that round
+more than half the timeout after the previous one means this process stalled (a virtual
+machine can pause whole), so that round
 declares nobody lost, the stall is counted and reported, and every peer's silence is counted
 from the end of the stall (their heartbeats were held up by the same pause). A detection
 reports the silence, the detection latency (silence − heartbeat_period: past the heartbeat that
