@@ -278,10 +278,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     print(format_table2(summary["schemes"]))
     print("\nPer scheme: ticks, deadline misses (joint fallbacks + late at plant), latency p50/p99 (µs)")
-    for e in summary["schemes"]:
-        lat = e.get("latency_us", {})
+    for entry in summary["schemes"]:
+        lat = entry.get("latency_us", {})
         hops = ", ".join(f"{h} {v['p50']:.0f}/{v['p99']:.0f}" for h, v in lat.items() if v["n"])
-        print(f"  {e['scheme']:5s} {e['ticks']} ticks, {e['deadline_misses']['total']} misses; {hops}")
+        misses = entry["deadline_misses"]["total"]
+        print(f"  {entry['scheme']:5s} {entry['ticks']} ticks, {misses} misses; {hops}")
     if summary.get("outcome") == "safe_stop":
         for stop in summary.get("safe_stops", [summary["safe_stop"]]):
             print(f"\nSAFE STOP ({stop.get('scheme', '')}) at tick {stop.get('tick')}: {stop['reason']}")
@@ -290,8 +291,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print(f"  the arm was at rest and braked after {plant['duration_s']:.3f} s (simulated)")
     for skipped in summary.get("not_run", []):
         print(f"  not run: {skipped['scheme']} ({skipped['reason']})")
-        for e in summary.get("process_exits", []):
-            print(f"  process {e['node']} (pid {e['pid']}) {e['exit']} {e['after_s']:.1f} s after start")
+    for gone in summary.get("process_exits", []):
+        print(
+            f"  process {gone['node']} (pid {gone['pid']}) {gone['exit']} {gone['after_s']:.1f} s after start"
+        )
     if "can_bus_load" in summary:
         from bus.can_load import format_run_load
 

@@ -58,7 +58,7 @@ def run_reference_experiment(
     names = "all" if len(schemes) == 9 else "-".join(s.name for s in schemes)
     label = f"reference-{trajectory.name}-{names}"
     run_dir = new_run_dir(out_base, label)
-    summary = {
+    summary: dict[str, Any] = {
         "kind": "reference",
         "trajectory": trajectory.name,
         "schemes": [tracking_accuracy(r) for r in runs],

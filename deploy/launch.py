@@ -60,6 +60,11 @@ def ddarm_command() -> list[str]:
     return [sys.executable, "-m", "deploy.cli"]
 
 
+def _join_all(threads: list[threading.Thread], timeout: float) -> None:
+    for t in threads:
+        t.join(timeout=timeout)
+
+
 def describe_exit(rc: int) -> str:
     if rc < 0:
         try:
@@ -94,8 +99,9 @@ class ProcessGroup:
 
     def first_dead(self, ignore: tuple[str, ...] = ()) -> tuple[str, int] | None:
         for name, p in self.procs.items():
-            if name not in ignore and p.poll() is not None:
-                return name, int(p.returncode)
+            code = p.poll() if name not in ignore else None
+            if code is not None:
+                return name, int(code)
         return None
 
     def stop(self, grace: float = 3.0) -> None:
@@ -381,7 +387,7 @@ def run_distributed(
         # the death reporters' zenoh sessions must be closed before this process may exit (an
         # interpreter finalized under zenoh's native threads aborts: SIGABRT)
         reporters: list[threading.Thread] = []
-        leaving.callback(lambda: [t.join(timeout=ESTOP_CONNECT_S + 2.0) for t in reporters])
+        leaving.callback(_join_all, reporters, ESTOP_CONNECT_S + 2.0)
 
         def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
             nonlocal terminated

@@ -882,10 +882,10 @@ class PlantNode(RoleNode):
                 warm = self.warm_in_a_row >= WARM_ON_TIME
                 if warm or self.warm_k * period >= WARM_MAX_S - 1e-9:
                     lead = max(WARM_LEAD_TICKS, math.ceil(WARM_LEAD_S / period - 1e-9))
-                    s = self.warm_start_tick = self.warm_k + lead
+                    start = self.warm_start_tick = self.warm_k + lead
                     self.warm_status = {
-                        "start_tick": s,
-                        "seconds": round(s * period, 6),
+                        "start_tick": start,
+                        "seconds": round(start * period, 6),
                         "ended_by": "on_time" if warm else "limit",
                         "on_time_in_a_row": self.warm_in_a_row,
                     }

@@ -47,7 +47,7 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -512,7 +512,7 @@ class SupervisorNode(RoleNode):
     def all_acked(self, command: str, run_index: int) -> Callable[[], bool]:
         return lambda: all(self.acks.get(n) == (command, run_index) for n in NODES)
 
-    def deactivated(self, nodes: list[str], run_index: int, label: str) -> Callable[[], bool]:
+    def deactivated(self, nodes: Sequence[str], run_index: int, label: str) -> Callable[[], bool]:
         """Every node in `nodes` acknowledged deactivate, and each telemetry file its ack lists
         has arrived (and is written under telemetry_dir/label)."""
 
@@ -649,7 +649,7 @@ class SupervisorNode(RoleNode):
         raise stop
 
     def collect_telemetry(
-        self, nodes: list[str], run_index: int, label: str, timeout: float, what: str
+        self, nodes: Sequence[str], run_index: int, label: str, timeout: float, what: str
     ) -> None:
         """Wait for the deactivate ack of every node in `nodes` and the telemetry files it lists.
         A node puts its files before its ack, so a file listed but still not in TELEMETRY_REASK_S
@@ -690,7 +690,7 @@ class SupervisorNode(RoleNode):
                     self.send("resend_telemetry", nodes=[node], label=label, files=files)
                     asked[node] = now
 
-    def _missing_telemetry(self, nodes: list[str], run_index: int, label: str) -> str:
+    def _missing_telemetry(self, nodes: Sequence[str], run_index: int, label: str) -> str:
         out = []
         for node in nodes:
             if self.acks.get(node) != ("deactivate", run_index):

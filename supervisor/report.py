@@ -279,16 +279,16 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
             ts = np.asarray(r.t, dtype=np.float64).tolist()
             payloads.append((ks, ts, cols))
 
-        order = sorted((int(ns), ri, i) for ri, st in enumerate(stamps) for i, ns in enumerate(st))
-        for ns, ri, i in order:
+        order = sorted((int(stamp), ri, i) for ri, st in enumerate(stamps) for i, stamp in enumerate(st))
+        for log_ns, ri, i in order:
             ks, ts, cols = payloads[ri]
             msg = {"k": int(ks[i]), "t": ts[i]}
             for n, rows in cols.items():
                 msg[n] = rows[i]
             writer.add_message(
                 channel_id=channel_ids[ri],
-                log_time=ns,
-                publish_time=ns,
+                log_time=log_ns,
+                publish_time=log_ns,
                 sequence=i,
                 data=json.dumps(msg, allow_nan=False).encode(),
             )
@@ -463,7 +463,7 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
     plan = figure_plan(runs)
     by_name = {r.scheme: r for r in runs}
 
-    spare = iter(plt.get_cmap("tab10").colors[4:])
+    spare = iter([tuple(rgba) for rgba in plt.get_cmap("tab10")(range(4, 10))])  # after the laws' four
     color = {r.scheme: _LAW_COLOR.get(_laws(r.scheme)[0]) or next(spare, "k") for r in runs}
     one_traj = len({r.trajectory for r in runs}) == 1
     traj = f" ({runs[0].trajectory})" if one_traj and runs[0].trajectory else ""
@@ -500,7 +500,7 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
     save(fig, "fig02_desired_joint2.png")
 
     # Figures 3-8: position and velocity tracking, joints 1-3, per scheme.
-    for kind, des, act, unit, figno, word in (
+    for kind, des, act, unit, numbers_of, word in (
         ("position", "q_d", "q", "rad", _POS_FIG, "Position"),
         ("velocity", "v_d", "v", "rad/s", _VEL_FIG, "Velocity"),
     ):
@@ -516,7 +516,7 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
                 ax.grid(alpha=0.3)
             axes[0].legend(loc="best", fontsize=8)
             axes[-1].set_xlabel("time (s)")
-            n = figno.get(r.scheme)
+            n = numbers_of.get(r.scheme)
             prefix = f"Figure {n}: " if n else ""
             fig.suptitle(f"{prefix}{word} tracking in {r.scheme}{traj}")
             save(fig, fname)
@@ -575,7 +575,7 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
         ct3 = by_name["CT3"]
         t = scored(ct3)
         comps = [(n, scored(ct3, n)) for n in ("tau_inertial", "tau_velocity", "tau_gravity")]
-        total = sum(c for _, c in comps)
+        component_sum = np.sum([c for _, c in comps], axis=0)
         tau = scored(ct3, "tau")
         names = {
             "tau_inertial": "inertial M̃(q)u",
@@ -585,9 +585,9 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
         for j in range(3):
             fig, ax = plt.subplots(figsize=(9, 4), layout="constrained")
             ax.plot(t, tau[:, j], color="tab:red", lw=3.0, alpha=0.35, label="applied τ")
-            ax.plot(t, total[:, j], color="k", lw=0.9, ls="--", label="sum of components")
-            for (n, c), col in zip(comps, ("tab:blue", "tab:orange", "tab:green"), strict=True):
-                ax.plot(t, c[:, j], color=col, lw=1.1, label=names[n])
+            ax.plot(t, component_sum[:, j], color="k", lw=0.9, ls="--", label="sum of components")
+            for (part, c), shade in zip(comps, ("tab:blue", "tab:orange", "tab:green"), strict=True):
+                ax.plot(t, c[:, j], color=shade, lw=1.1, label=names[part])
             ax.set_xlabel("time (s)")
             ax.set_ylabel(f"joint {j + 1} torque (N·m)")
             ax.grid(alpha=0.3)
@@ -601,10 +601,10 @@ def write_figures(out_dir, runs: list[SchemeRun]) -> list[Path]:
         law = fname.split("_", 1)[0]
         fig, axes = plt.subplots(3, 3, sharex=True, figsize=(13, 8.5), layout="constrained")
         for j in range(3):
-            for col, (des, act, unit, word) in enumerate(
+            for column, (des, act, unit, word) in enumerate(
                 [(d, a, u, w) for _, d, a, u, w in _ERRORS] + [("tau", "", "N·m", "Applied torque")]
             ):
-                ax = axes[j, col]
+                ax = axes[j, column]
                 for r in group:
                     y = scored(r, des)[:, j] - scored(r, act)[:, j] if act else scored(r, des)[:, j]
                     ax.plot(scored(r), y, color=color[r.scheme], lw=1.0, label=label(r))

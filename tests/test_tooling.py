@@ -1,5 +1,5 @@
-"""The project's static checks, run as part of the test command (ruff lint, mypy on bus/ and
-dynamics_server/), and the CLI's help as a subprocess."""
+"""The project's static checks, run as part of the test command (ruff lint, mypy on every
+package: pyproject.toml [tool.mypy] files), and the CLI's help as a subprocess."""
 
 import subprocess
 import sys
@@ -18,7 +18,7 @@ def test_ruff_lint_is_clean():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_mypy_on_bus_and_dynamics_server():
+def test_mypy_on_every_package():
     out = run(sys.executable, "-m", "mypy")
     assert out.returncode == 0, out.stdout + out.stderr
 
