@@ -39,8 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import baseline, message_cost  # noqa: E402
-from bus.config import RealtimeKnobs, RuntimeConfig, SafetyConfig, Scheme, SimConfig  # noqa: E402
-from bus.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
+from bus.model.config import RealtimeKnobs, RuntimeConfig, SafetyConfig, Scheme, SimConfig  # noqa: E402
+from bus.wire.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import run_distributed  # noqa: E402
 from dynamics_server.model import InverseDynamics  # noqa: E402
@@ -188,7 +188,7 @@ def bench_period(
 def print_report(r: dict) -> None:
     print(f"\n## CT3 realtime, T = {r['period_ms']:g} ms, {r['ticks']} ticks, links {r['links']}\n")
     if r.get("can_bus_load"):
-        from bus.can_load import format_run_load
+        from bus.can.load import format_run_load
 
         print(format_run_load(r["can_bus_load"], r["period_ms"] / 1e3) + "\n")
     print("| hop | p50 | p90 | p99 | p99.9 | max (µs) |")

@@ -27,8 +27,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus import messages as m  # noqa: E402
-from bus.config import Scheme, SimConfig  # noqa: E402
+from bus.model.config import Scheme, SimConfig  # noqa: E402
+from bus.wire import messages as m  # noqa: E402
 from dynamics_server.model import InverseDynamics  # noqa: E402
 
 

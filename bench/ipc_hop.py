@@ -4,7 +4,7 @@ A ping-pong between two Python processes, paced at the control period (a round e
 sides asleep between rounds, as a joint and the plant are in a tick): the initiator sends a
 64-byte message, the echo process wakes on it and sends it back. For each primitive, the round
 trip's p50 / p99 (µs) and the CPU of both processes per round trip (µs, from /proc), under the
-runs' knobs (SCHED_FIFO at --sched-fifo, the CPU latency limit held: bus.config.RealtimeKnobs):
+runs' knobs (SCHED_FIFO at --sched-fifo, the CPU latency limit held: bus.model.config.RealtimeKnobs):
 
 * mq        POSIX message queues (posix-ipc, the runtime's same-host transport): a blocking
             receive on one's own inbox, a non-blocking send into the other's;
@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from bus.config import RealtimeKnobs  # noqa: E402
+from bus.model.config import RealtimeKnobs  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
 

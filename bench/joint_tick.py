@@ -9,7 +9,7 @@ syscall of a link — and measures the thread CPU (time.thread_time_ns) of the t
 * as in the loop: a sleep of one period T before the sample and of 0.3 ms before τ(k), as the
   process waits on its inbox in a realtime run: on this VM a CPU that has halted comes back to
   cold caches, and the same code costs several times its warm CPU;
-* as in the loop, with the CPU latency limit held (bus.config.RealtimeKnobs.cpu_latency_us = 0,
+* as in the loop, with the CPU latency limit held (bus.model.config.RealtimeKnobs.cpu_latency_us = 0,
   /dev/cpu_dma_latency: idle CPUs poll instead of halting; root only).
 
 Each figure is the median of --rounds rounds of --ticks ticks. Figures are of this machine on
@@ -31,11 +31,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus import messages as m  # noqa: E402
-from bus.config import RuntimeConfig, SimConfig  # noqa: E402
-from bus.inproc import InProcTransport  # noqa: E402
-from bus.segments import Segment  # noqa: E402
-from bus.transport import TransportConfig  # noqa: E402
+from bus.model.config import RuntimeConfig, SimConfig  # noqa: E402
+from bus.model.segments import Segment  # noqa: E402
+from bus.transports.inproc import InProcTransport  # noqa: E402
+from bus.transports.transport import TransportConfig  # noqa: E402
+from bus.wire import messages as m  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
 from joint_controllers.node import JointNode  # noqa: E402

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bus.config import Scheme, SimConfig  # noqa: E402
+from bus.model.config import Scheme, SimConfig  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.reference import run_scheme  # noqa: E402
 from supervisor.trajectory import load_trajectory  # noqa: E402

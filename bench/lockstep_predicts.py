@@ -25,7 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.config import Scheme, SimConfig  # noqa: E402
+from bus.model.config import Scheme, SimConfig  # noqa: E402
 
 RATIO = 3.0
 COUNTS = 2  # encoder counts under which two errors are both "nothing"

@@ -25,7 +25,7 @@ floor beside it — bench/live_stream_floor.py, a Foxglove server streaming what
 streams (no code of ours), and the same client subscribed — its CPU counted with the eight (as
 the supervisor's is with ours): what serving a client costs these two cores whatever the code.
 
-The CPU latency knob (bus.config.RealtimeKnobs.cpu_latency_us, on by default: idle CPUs poll
+The CPU latency knob (bus.model.config.RealtimeKnobs.cpu_latency_us, on by default: idle CPUs poll
 instead of halting) is held by this process for the whole benchmark, so the floors run
 under the same idle states as the runs (`--cpu-latency-us off`: neither holds it); and the
 floor's eight processes run under the runs' scheduler (RealtimeKnobs.sched_fifo, SCHED_FIFO at
@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.config import LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.model.config import LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
 from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
@@ -302,7 +302,7 @@ def ours(
 ) -> dict:
     """`runs` realtime CT3 runs on `trajectory` at `period`, default options but both links on
     `link` (module docstring, 2); with `live`, each with the live view on and a client watching;
-    cpu_latency_us, sched_fifo: the knobs (bus.config.RealtimeKnobs), the defaults unless told."""
+    cpu_latency_us, sched_fifo: the knobs (bus.model.config.RealtimeKnobs), the defaults unless told."""
     sim = SimConfig(period=period)
     runtime = RuntimeConfig(
         clock="realtime",

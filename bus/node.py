@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from bus.config import RuntimeConfig, SimConfig
-from bus.control_plane import Control
-from bus.messages import (
+from bus.model.config import RuntimeConfig, SimConfig
+from bus.transports.transport import ProtocolError, ProtocolVersionError, Publisher, Transport
+from bus.wire.control_plane import Control
+from bus.wire.messages import (
     ControlMsg,
     KeySpace,
     Message,
@@ -45,7 +46,6 @@ from bus.messages import (
     encode_telemetry,
     key_kind,
 )
-from bus.transport import ProtocolError, ProtocolVersionError, Publisher, Transport
 
 #: serve() on a claimed inbox wakes at least this often (s), to notice a shutdown
 INBOX_POLL_S = 0.05
@@ -271,7 +271,7 @@ class Node:
 
     def count_drop(self, why: str, key: str) -> None:
         """Count a dropped message: `why` (malformed, wrong_version, stale_…) in all and per kind
-        of key (`why.kind`, e.g. malformed.status, malformed.sample: bus.messages.key_kind)."""
+        of key (`why.kind`, e.g. malformed.status, malformed.sample: bus.wire.messages.key_kind)."""
         per_kind = f"{why}.{key_kind(key)}"
         self.counters[why] = self.counters.get(why, 0) + 1
         self.counters[per_kind] = self.counters.get(per_kind, 0) + 1
@@ -431,7 +431,7 @@ class RoleNode(Node):
         self.supervisor_seen = time.monotonic()
         transport.subscribe(self.keys.status("supervisor"), self._supervisor_alive)
         # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
-        # is declared and the tick path pays one test of live_pub (bus.config.LiveConfig).
+        # is declared and the tick path pays one test of live_pub (bus.model.config.LiveConfig).
         self.live_every = runtime.live.every(sim.period)
         self.live_pub: Publisher | None = None
         if runtime.live.enabled and name != "supervisor":

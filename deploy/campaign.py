@@ -1,6 +1,6 @@
 """`ddarm faults`: a fault campaign. Sweeps fieldbus latency × fieldbus loss × encoder noise over
 schemes (default CT3, RCT3, IJC3) on a trajectory (default T1), each point a lockstep run of the
-nine processes with the faults injected (bus/faults.py), and writes:
+nine processes with the faults injected (bus/transports/faults.py), and writes:
 
     campaign.json   every point: faults, per scheme max |q_d − q| of joints 1-3, deadline misses,
                     outcome (completed | safe stop and why)
@@ -23,8 +23,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.faults import LinkFaults
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.transports.faults import LinkFaults
 from deploy.launch import LaunchFailed, run_distributed
 from deploy.progress import RunProgress
 from supervisor.rundir import new_run_dir, write_atomic

@@ -3,7 +3,7 @@
 # (CN = supervisor, plant, dynamics, joint1 … joint6, and operator: the e-stop's, which may
 # publish nothing but the e-stop), each valid for the given IP addresses (and 127.0.0.1,
 # localhost), for both TLS server and client use (zenoh peers are both). The identities are
-# bus/security.py's IDENTITIES.
+# bus/wire/security.py's IDENTITIES.
 #   usage: deploy/certs.sh DIR [IP ...]
 # DIR/ca.key stays with the operator; hosts need ca.pem and their role's .pem and .key.
 set -euo pipefail

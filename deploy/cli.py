@@ -15,7 +15,7 @@ import json
 import sys
 from typing import Any
 
-from bus.config import (
+from bus.model.config import (
     ALL_SCHEMES,
     APPLY_DEADLINE_FRACTION,
     CPU_LATENCY_MAX_US,
@@ -39,8 +39,8 @@ def _ms(seconds: float) -> str:
 
 def parse_duration(text: str) -> float:
     """'2ms', '500us', '0.002s' or '0.002' (seconds) → seconds (for argparse)."""
-    from bus.faults import FaultSpecError
-    from bus.faults import parse_duration as duration
+    from bus.transports.faults import FaultSpecError
+    from bus.transports.faults import parse_duration as duration
 
     try:
         return duration(text)
@@ -81,7 +81,9 @@ def add_sim_arguments(p: argparse.ArgumentParser, schemes: str = "all") -> None:
         default=schemes,
         help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default {schemes}",
     )
-    p.add_argument("--config", help="TOML file of SimConfig fields (see bus/config.py); flags override it")
+    p.add_argument(
+        "--config", help="TOML file of SimConfig fields (see bus/model/config.py); flags override it"
+    )
     p.add_argument(
         "--period", type=parse_duration, help=f"control period, e.g. 1ms (default {_ms(SimConfig.period)})"
     )
@@ -137,7 +139,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     if args.velocity_sensor:
         data["velocity_sensor"] = True
     if getattr(args, "fault", None):  # sensor faults belong to the plant's sensors: SimConfig
-        from bus.faults import parse_faults
+        from bus.transports.faults import parse_faults
 
         data.update(parse_faults(args.fault).sensor)
     return SimConfig.from_dict(data)
@@ -188,7 +190,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
 
 
 def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> Any:
-    from bus.config import RuntimeConfig
+    from bus.model.config import RuntimeConfig
 
     data = dict(base or {})
     data["clock"] = args.clock
@@ -209,7 +211,7 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
     if links:
         data["links"] = links
     if getattr(args, "fault", None):
-        from bus.faults import parse_faults
+        from bus.transports.faults import parse_faults
 
         plan = parse_faults(args.fault)
         data["faults"] = {link: lf.to_dict() for link, lf in plan.links.items()}
@@ -238,7 +240,7 @@ def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = No
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bus.transport import transport_config_from_args
+    from bus.transports.transport import transport_config_from_args
     from deploy.launch import LaunchFailed, run_distributed
     from supervisor.report import format_table2
     from supervisor.trajectory import load_trajectory
@@ -296,7 +298,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"  process {gone['node']} (pid {gone['pid']}) {gone['exit']} {gone['after_s']:.1f} s after start"
         )
     if "can_bus_load" in summary:
-        from bus.can_load import format_run_load
+        from bus.can.load import format_run_load
 
         print("\n" + format_run_load(summary["can_bus_load"], config.period))
     print(f"\nrun directory: {run_dir}")
@@ -306,7 +308,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_deploy(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bus.transport import transport_config_from_args
+    from bus.transports.transport import transport_config_from_args
     from deploy.launch import LaunchFailed, recorded_status, run_distributed, stop_recorded
     from deploy.topology import load_topology
 
@@ -362,8 +364,8 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
-    from bus.faults import FaultSpecError, parse_probability
-    from bus.faults import parse_duration as fault_duration
+    from bus.transports.faults import FaultSpecError, parse_probability
+    from bus.transports.faults import parse_duration as fault_duration
     from deploy.campaign import format_campaign, run_campaign
     from supervisor.trajectory import load_trajectory
 
@@ -399,7 +401,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 def cmd_estop(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bus.transport import TransportConfig
+    from bus.transports.transport import TransportConfig
     from deploy.launch import EstopFailed, describe_estop, send_estop
 
     pids = Path(args.run_dir) / "pids.json"
@@ -430,7 +432,7 @@ def cmd_estop(args: argparse.Namespace) -> int:
 
 
 def cmd_bus_load(args: argparse.Namespace) -> int:
-    from bus.can_load import budget_table
+    from bus.can.load import budget_table
 
     try:
         periods = tuple(parse_duration(p) for p in args.periods.split(","))
@@ -448,7 +450,7 @@ def cmd_role(args: argparse.Namespace) -> int:
     CI saw it once in a supervisor after an e-stop), which the launcher reads as a crash."""
     import os
 
-    from bus.transport import transport_config_from_args
+    from bus.transports.transport import transport_config_from_args
     from deploy.roles import main as role_main
 
     rc = role_main(
@@ -468,7 +470,7 @@ def cmd_role(args: argparse.Namespace) -> int:
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """Options of every command that runs the nine processes (ddarm run, ddarm deploy up)."""
-    from bus.transport import add_bus_arguments
+    from bus.transports.transport import add_bus_arguments
 
     p.add_argument(
         "--clock",
@@ -533,11 +535,11 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
         "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
     )
-    from bus.faults import FAULT_HELP
+    from bus.transports.faults import FAULT_HELP
 
     faults = p.add_argument_group(
         "faults",
-        "inject faults, seeded and recorded in summary.json (repeat --fault; bus/faults.py):\n"
+        "inject faults, seeded and recorded in summary.json (repeat --fault; bus/transports/faults.py):\n"
         "  --fault LINK:KIND=VALUE,...   LINK fieldbus or wiring; KIND:\n"
         + "\n".join("    " + line for line in FAULT_HELP.splitlines()[3:] if line.strip())
         + "\n  --fault sensor:encoder_noise=1e-4,velocity_noise=0.05,stuck=3@0.5s"
@@ -615,7 +617,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bus.transport import add_bus_arguments
+    from bus.transports.transport import add_bus_arguments
 
     parser = argparse.ArgumentParser(
         prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -733,7 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from bus.faults import FaultSpecError
+    from bus.transports.faults import FaultSpecError
     from supervisor.trajectory import TrajectoryError
 
     args = build_parser().parse_args(argv)

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from bus.config import Scheme, SimConfig
+from bus.model.config import Scheme, SimConfig
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics
 from supervisor.evaluation import SchemeRun, tracking_accuracy

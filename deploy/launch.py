@@ -26,10 +26,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
-from bus.security import identity_of
-from bus.transport import TransportConfig, TransportUnavailable
+from bus.transports.transport import TransportConfig, TransportUnavailable
+from bus.wire.security import identity_of
 from deploy.exit_codes import ExitCode
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.progress import RunProgress, SupervisorLog
@@ -163,7 +163,7 @@ def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -
     """Resolve the links: "auto" is "mq" in realtime when every node is on one host, else
     "zenoh"; "mq" gets this run's own queues (mq:NAMESPACE, from the launcher's pid and the run
     directory: two runs never cross), and the queues a killed run left are removed first
-    (bus.mq_transport.clean_stale). LaunchFailed for mq when the nodes are not all on one host."""
+    (bus.transports.mq_transport.clean_stale). LaunchFailed for mq when the nodes are not all on one host."""
     import os
 
     hosts = {topology.placement[n] for n in NODE_NAMES}
@@ -178,7 +178,7 @@ def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -
         raise LaunchFailed(
             f"links {', '.join(mq)} are mq (same-host queues), but the run spans hosts {sorted(hosts)}"
         )
-    from bus.mq_transport import clean_stale
+    from bus.transports.mq_transport import clean_stale
 
     removed = clean_stale()
     if removed:
@@ -525,7 +525,7 @@ class CanMonitor:
     def __enter__(self) -> CanMonitor:
         import can
 
-        from bus.can_transport import CanLink
+        from bus.transports.can_transport import CanLink
 
         for name, spec in self.links.items():
             link = CanLink.parse(spec)
@@ -556,8 +556,8 @@ def can_bus_load(
     logs: dict[str, tuple[Path, bool]], sim: SimConfig, summary: dict[str, Any], schemes: list[Scheme]
 ) -> dict[str, Any]:
     """Per CAN link: the DBC's worst-case budget per scheme and the load measured from its log."""
-    from bus.can_frames import FrameCodec
-    from bus.can_load import budget, measured
+    from bus.can.frames import FrameCodec
+    from bus.can.load import budget, measured
 
     out: dict[str, Any] = {}
     for name, (path, fd) in logs.items():
@@ -614,8 +614,8 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
     import queue
     import uuid
 
-    from bus.messages import KeySpace, MessageType, StatusMsg, decode, encode_json
-    from bus.transport import ProtocolError, open_transport
+    from bus.transports.transport import ProtocolError, open_transport
+    from bus.wire.messages import KeySpace, MessageType, StatusMsg, decode, encode_json
 
     base = transport or TransportConfig()
     config = operator_session(hub, base)
@@ -671,8 +671,8 @@ def report_death(
     instead of waiting for its heartbeat watchdog. Best effort (a dead supervisor cannot hear
     it); True when a peer was reached and the word was put."""
 
-    from bus.messages import KeySpace, MessageType, encode_json
-    from bus.transport import open_transport
+    from bus.transports.transport import open_transport
+    from bus.wire.messages import KeySpace, MessageType, encode_json
 
     base = transport or TransportConfig()
     config = operator_session(hub, base)

@@ -36,7 +36,7 @@ WARM_MODULES = (
     "mujoco",
     "pinocchio",
     "filterpy.kalman",
-    "bus.can_transport",
+    "bus.transports.can_transport",
     "deploy.cli",
     "deploy.roles",
     "plant_sim.node",

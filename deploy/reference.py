@@ -17,9 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bus.can_frames import Quantizer
-from bus.config import Scheme, SimConfig
-from bus.segments import SegmentTable
+from bus.can.frames import Quantizer
+from bus.model.config import Scheme, SimConfig
+from bus.model.segments import SegmentTable
 from dynamics_server.model import InverseDynamics
 from joint_controllers.controller import JointController
 from plant_sim.plant import Plant
@@ -43,7 +43,7 @@ def run_scheme(
     The arm starts at rest at the trajectory's first point and settles there under the scheme's
     own controller for config.settle_time before t = 0. `dynamics` may be shared between schemes
     (it holds no state between ticks); by default it is built from the config's mismatch.
-    quantizer: what CAN links do to the numbers (bus.can_frames.Quantizer, e.g. for_links of a
+    quantizer: what CAN links do to the numbers (bus.can.frames.Quantizer, e.g. for_links of a
     run's links): segments, joint states, torques and commands pass through the DBC's encode →
     decode where a CAN run sends them, so a lockstep CAN run can be compared to this one.
     fallbacks: (n, 6), non-zero where joint j applied its declared fallback τ_j = J_j u_j at

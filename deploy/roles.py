@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bus.can_transport import open_bus
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.transport import Transport, TransportConfig
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.transports.can_transport import open_bus
+from bus.transports.transport import Transport, TransportConfig
 from deploy.exit_codes import ExitCode
 
 if TYPE_CHECKING:
@@ -136,7 +136,7 @@ def main(
 
     Node.gc_mode = runtime.knobs.gc_mode
     runtime.check_links(sim)
-    from bus.faults import with_faults
+    from bus.transports.faults import with_faults
 
     bus = open_bus(transport_config, runtime.links, sim.period, node=node_name)
     faulty = with_faults(bus, runtime.faults, runtime.fault_seed, node_name, runtime.clock, sim.period)

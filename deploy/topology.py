@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.config import ConfigError
+from bus.model.config import ConfigError
 from bus.node import NODE_NAMES
 
 #: What a host's workdir (and every path derived from it) may contain: no spaces, no shell syntax.
@@ -171,7 +171,7 @@ def load_topology(path: str | Path) -> Topology:
 
 
 def _links(path: str | Path, where: str, table: Any) -> dict[str, str]:
-    from bus.can_transport import check_link_spec
+    from bus.transports.can_transport import check_link_spec
 
     if not isinstance(table, dict) or set(table) - {"fieldbus", "wiring"}:
         raise ConfigError(f"{path}: [{where}] may set only fieldbus and wiring")

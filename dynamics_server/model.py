@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from bus.arm import ROBOT_DESCRIPTION
+from bus.model.arm import ROBOT_DESCRIPTION
 
 
 class InverseDynamics:

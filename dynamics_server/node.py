@@ -21,9 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.control_plane import Control
-from bus.messages import (
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.node import Recorder, RoleNode, State, warm_start_tick
+from bus.transports.transport import Transport
+from bus.wire.control_plane import Control
+from bus.wire.messages import (
     KeySpace,
     Lost,
     Message,
@@ -33,8 +35,6 @@ from bus.messages import (
     encode_torque,
     hop_latency_ns,
 )
-from bus.node import Recorder, RoleNode, State, warm_start_tick
-from bus.transport import Transport
 from dynamics_server.model import InverseDynamics
 
 DYNAMICS_FIELDS: dict[str, tuple[int, ...]] = {

@@ -26,9 +26,9 @@ import math
 from dataclasses import replace
 from typing import NamedTuple
 
-from bus.arm import N_JOINTS, TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
-from bus.config import KalmanConfig, Scheme, SimConfig
-from bus.segments import SegmentTable
+from bus.model.arm import N_JOINTS, TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
+from bus.model.config import KalmanConfig, Scheme, SimConfig
+from bus.model.segments import SegmentTable
 from joint_controllers.control_law import clamp_torque, commanded_acceleration, ijc_torque
 from joint_controllers.kalman import VelocityEstimator, encoder_measurement_std, jerk_psd_for_bandwidth
 

@@ -66,7 +66,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from bus.config import KalmanConfig
+from bus.model.config import KalmanConfig
 
 #: Measurement noise used without quantisation (encoder_bits = 0), rad.
 UNQUANTIZED_ENCODER_STD = 1e-7

@@ -40,9 +40,12 @@ import math
 import time
 from typing import Any
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.control_plane import Control
-from bus.messages import (
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.segments import Segment, SegmentTable
+from bus.node import Recorder, RoleNode, State, warm_start_tick
+from bus.transports.transport import Transport
+from bus.wire.control_plane import Control
+from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     JOINT_LIVE_DECIMATION,
@@ -58,9 +61,6 @@ from bus.messages import (
     encode_live_joint,
     hop_latency_ns,
 )
-from bus.node import Recorder, RoleNode, State, warm_start_tick
-from bus.segments import Segment, SegmentTable
-from bus.transport import Transport
 from joint_controllers.controller import JointController
 
 JOINT_FIELDS: dict[str, tuple[int, ...]] = {
@@ -103,7 +103,7 @@ class JointNode(RoleNode):
     ):
         super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
         self.joint = joint
-        self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.messages: LIVE)
+        self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.wire.messages: LIVE)
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
         self.listen(self.keys.sample)
@@ -389,7 +389,7 @@ class JointNode(RoleNode):
             self._publish_live(k, sample_time, saturated, bool(flags & FLAG_FALLBACK))
 
     def _publish_live(self, k: int, sample_time: float, saturated: bool, fallback: bool) -> None:
-        """LIVE of row k (the live view, bus.messages): its q, q_d, v̂, the τ sent, its flags,
+        """LIVE of row k (the live view, bus.wire.messages): its q, q_d, v̂, the τ sent, its flags,
         the sample and torque hops it measured, its deadline misses so far."""
         assert self.rec is not None and self.live_pub is not None
         rec = self.rec

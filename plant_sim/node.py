@@ -117,9 +117,11 @@ from typing import Any
 
 import numpy as np
 
-from bus.config import RuntimeConfig, SimConfig
-from bus.control_plane import Control
-from bus.messages import (
+from bus.model.config import RuntimeConfig, SimConfig
+from bus.node import Recorder, RoleNode, State
+from bus.transports.transport import Transport
+from bus.wire.control_plane import Control
+from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     LATENCY_NOT_MEASURED,
@@ -133,8 +135,6 @@ from bus.messages import (
     encode_sample,
     hop_latency_ns,
 )
-from bus.node import Recorder, RoleNode, State
-from bus.transport import Transport
 from plant_sim.plant import Plant
 
 PLANT_FIELDS: dict[str, tuple[int, ...]] = {
@@ -537,7 +537,7 @@ class PlantNode(RoleNode):
     def _addressee(self, key: str, msg: Command | Lost) -> tuple[int, int, bool]:
         """(joint, tick, corrupt) of a COMMAND or LOST that arrived on `key`.
 
-        A damaged message can still decode (bus.faults: one bit flipped). The key names the
+        A damaged message can still decode (bus.transports.faults: one bit flipped). The key names the
         joint; the header must agree, carry sample_time = k·T, and (a COMMAND) a sim_time in
         [k·T, k·T + MAX_COMMAND_LATENCY]. One flipped field is then found and the message is
         "corrupt" (held like a non-finite τ): a wrong joint → the key's; a wrong k → the tick of

@@ -50,8 +50,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from bus.arm import ROBOT_DESCRIPTION, TABLE1_J, arm_limits
-from bus.config import SimConfig
+from bus.model.arm import ROBOT_DESCRIPTION, TABLE1_J, arm_limits
+from bus.model.config import SimConfig
 
 # Noise source ids: each (source, joint) pair has its own random stream.
 NOISE_ENCODER = 1

@@ -1,6 +1,6 @@
 """Can the arm's amplifiers produce the torque a trajectory needs? Inverse dynamics along it.
 
-With the nominal model (the robot description `bus.arm.ROBOT_DESCRIPTION`, loaded by
+With the nominal model (the robot description `bus.model.arm.ROBOT_DESCRIPTION`, loaded by
 Pinocchio's MJCF parser), the torque that makes the arm follow (q_d, v_d, a_d) exactly is
 
     τ = M(q) a + C(q, v) v + g(q)        N·m
@@ -8,7 +8,7 @@ Pinocchio's MJCF parser), the torque that makes the arm follow (q_d, v_d, a_d) e
 (Pinocchio's `rnea`), where M is the joint-space inertia matrix (kg·m²), C(q, v) v the
 Coriolis and centrifugal torques and g(q) the gravity torque (the torque that holds the arm
 still against gravity). Compared with the amplifier limits |τ_j| ≤ tau_max_j of
-`bus.arm.arm_limits()`.
+`bus.model.arm.arm_limits()`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from bus.arm import ROBOT_DESCRIPTION, arm_limits
+from bus.model.arm import ROBOT_DESCRIPTION, arm_limits
 from supervisor.trajectory import Trajectory, sample
 
 

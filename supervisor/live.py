@@ -1,7 +1,7 @@
 """The live view (`ddarm run --live`): a Foxglove WebSocket server in the supervisor's process.
 
 The plant and the dynamics server put one LIVE message every N-th tick (N = round(1 / (50 Hz ·
-T)), bus.config.LiveConfig) on `live/{node}` (bus.messages), each joint one every 10·N-th (its
+T)), bus.model.config.LiveConfig) on `live/{node}` (bus.wire.messages), each joint one every 10·N-th (its
 sample and torque hops, and v̂ where no dynamics server computes); the supervisor hands each to
 `LiveView.on_live` as it arrives, adds what it knows itself (each joint's q_d from the run's
 trajectory, each node's health, the safe stop) from `poll`, and the server sends every channel
@@ -50,10 +50,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from bus.arm import Link, arm_links, hinge_rotation
-from bus.config import LiveConfig, SimConfig
-from bus.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
-from bus.segments import SegmentTable
+from bus.model.arm import Link, arm_links, hinge_rotation
+from bus.model.config import LiveConfig, SimConfig
+from bus.model.segments import SegmentTable
+from bus.wire.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
 
 HEALTH_PERIOD_S = 0.1  # /health and /safe_stop
 SCENE_PERIOD_S = 1.0  # /arm/scene again (for clients that connected since)
@@ -263,7 +263,7 @@ class LiveView:
             self._scene_due = 0.0
 
     def on_live(self, msg: LiveMsg) -> None:
-        """One node's LIVE (decoded and checked: bus.messages): its channels now, its share of
+        """One node's LIVE (decoded and checked: bus.wire.messages): its channels now, its share of
         its tick's /latency and /deadline_misses."""
         with self._lock:
             self._on_live(msg)
@@ -483,7 +483,7 @@ class LiveView:
         }
 
     def _scene_update(self) -> Any:
-        """Each link's shapes (bus.arm: from the MJCF) as a frame-locked entity in its frame."""
+        """Each link's shapes (bus.model.arm: from the MJCF) as a frame-locked entity in its frame."""
         from foxglove.messages import (
             Color,
             CubePrimitive,

@@ -51,9 +51,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.control_plane import Death, EstopAck, Status
-from bus.messages import (
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.wire.control_plane import Death, EstopAck, Status
+from bus.wire.messages import (
     ControlMsg,
     KeySpace,
     LiveDynamics,
@@ -70,7 +70,7 @@ from bus.messages import (
 
 __all__ = ["NODES", "RunFailed", "SafetyStop", "StepTimeout", "SupervisorNode"]
 from bus.node import NODE_NAMES, RoleNode
-from bus.transport import ProtocolError, ProtocolVersionError, Transport
+from bus.transports.transport import ProtocolError, ProtocolVersionError, Transport
 from supervisor.telemetry import store_telemetry
 from supervisor.trajectory import Trajectory
 

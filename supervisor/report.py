@@ -378,7 +378,7 @@ ZOOM_BELOW = 0.1
 
 def _laws(name: str) -> tuple[str, int]:
     """(torque law, acceleration law) of a scheme name; ("", 0) for a name that is no scheme."""
-    from bus.config import ConfigError, Scheme
+    from bus.model.config import ConfigError, Scheme
 
     try:
         scheme = Scheme.parse(name)

@@ -26,15 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import LATENCY_NOT_MEASURED, Telemetry
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.wire.messages import LATENCY_NOT_MEASURED, Telemetry
 from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
 
 
 def store_telemetry(msg: Telemetry, telemetry_dir: str | Path) -> Path:
     """Write a received TELEMETRY file to telemetry_dir/label/file (atomically: a reader never
-    sees half a file); returns its path. Names are plain (bus.messages.decode checks them)."""
+    sees half a file); returns its path. Names are plain (bus.wire.messages.decode checks them)."""
     folder = Path(telemetry_dir) / msg.label
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / msg.file
@@ -81,7 +81,7 @@ def histogram(ns: np.ndarray) -> dict[str, list[float]]:
 
 
 def can_counters(files: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, int]]:
-    """Per node, its CAN links' frame counters (meta_can_<link>_<counter>; see bus.can_frames),
+    """Per node, its CAN links' frame counters (meta_can_<link>_<counter>; see bus.can.frames),
     as counted by the end of this scheme's run (cumulative over a process's life)."""
     out: dict[str, dict[str, int]] = {}
     for node, f in files.items():

@@ -39,8 +39,8 @@ at both ends, which the feedback takes up). Its use: a short test trajectory tha
 field of the segment frames (the vcan lane's `V1`). Rule: 0 ≤ t_from < t_to ≤ the path's end.
 
 Every trajectory is checked against the arm: waypoint angles inside the joint ranges of
-`bus.arm.arm_limits()` (these paths never overshoot their waypoints) and peak |acceleration|
-≤ `bus.arm.MAX_JOINT_ACCELERATION` (10 rad/s²). Problems raise `TrajectoryError`, whose
+`bus.model.arm.arm_limits()` (these paths never overshoot their waypoints) and peak |acceleration|
+≤ `bus.model.arm.MAX_JOINT_ACCELERATION` (10 rad/s²). Problems raise `TrajectoryError`, whose
 message is one line naming the file and, where relevant, the waypoint (numbered from 1) and
 the joint (numbered from 1).
 """
@@ -56,8 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from bus.arm import MAX_JOINT_ACCELERATION, N_JOINTS, arm_limits
-from bus.segments import Segment, SegmentTable
+from bus.model.arm import MAX_JOINT_ACCELERATION, N_JOINTS, arm_limits
+from bus.model.segments import Segment, SegmentTable
 
 #: The shipped trajectories, by name ("T1", "T2").
 TRAJECTORY_DIR = Path(__file__).resolve().parent / "trajectories"

@@ -36,8 +36,8 @@ import numpy as np
 if __name__ == "__main__":  # run as a script from the repo root: the packages are beside tests/
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bus.can_frames import DBC_CLASSIC, Quantizer
-from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.can.frames import DBC_CLASSIC, Quantizer
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from supervisor.trajectory import load_trajectory
 
 TRAJECTORY = "V1"

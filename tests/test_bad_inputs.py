@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from bus.config import ConfigError, RuntimeConfig, SimConfig
+from bus.model.config import ConfigError, RuntimeConfig, SimConfig
 
 BAD_CONFIG = {  # TOML line → what the one-line error must name
     "period = inf": ["period = inf", "[0.0001, 1]"],

@@ -5,7 +5,7 @@ import json
 import pytest
 from processes import ddarm_processes_with
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from deploy.campaign import run_campaign
 
 

@@ -9,10 +9,11 @@ import can
 import numpy as np
 import pytest
 
-from bus import messages as m
-from bus.can_frames import DBC_CLASSIC, DBC_FD, ENCODER_RESOLUTION, FrameAssembler, FrameCodec, Quantizer
-from bus.can_load import budget, classic_frame_bits, frame_time_s
-from bus.can_transport import (
+from bus.can.frames import DBC_CLASSIC, DBC_FD, ENCODER_RESOLUTION, FrameAssembler, FrameCodec, Quantizer
+from bus.can.load import budget, classic_frame_bits, frame_time_s
+from bus.model.config import ConfigError, RuntimeConfig, SimConfig
+from bus.model.segments import Segment
+from bus.transports.can_transport import (
     ACCEPT_NOTHING,
     CAN_ERR_BUSOFF,
     CanLink,
@@ -21,9 +22,8 @@ from bus.can_transport import (
     acceptance_filters,
     open_bus,
 )
-from bus.config import ConfigError, RuntimeConfig, SimConfig
-from bus.segments import Segment
-from bus.transport import TransportConfig
+from bus.transports.transport import TransportConfig
+from bus.wire import messages as m
 
 KEYS = m.KeySpace()
 

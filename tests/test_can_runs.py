@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
-from bus.can_frames import DBC_CLASSIC, Quantizer
-from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme
+from bus.can.frames import DBC_CLASSIC, Quantizer
+from bus.model.config import ALL_SCHEMES, RuntimeConfig, Scheme
 from deploy.launch import run_distributed
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics

@@ -1,13 +1,13 @@
 """Every CLI default is its configuration's default: the configurations built from flags left
 out equal the dataclasses' own, and every default a --help text names is the value the run
-takes (a default is written once, in bus/config.py; the help is made from it)."""
+takes (a default is written once, in bus/model/config.py; the help is made from it)."""
 
 import argparse
 import re
 
 import pytest
 
-from bus.config import (
+from bus.model.config import (
     APPLY_DEADLINE_FRACTION,
     DYNAMICS_BUDGET_FRACTION,
     TORQUE_WAIT_FRACTION,

@@ -1,13 +1,13 @@
-"""The control plane's typed records (bus.control_plane): built field by field on decode, every
+"""The control plane's typed records (bus.wire.control_plane): built field by field on decode, every
 bad field named, a drop counted per kind of key."""
 
 import pytest
 
-from bus import messages as m
-from bus.control_plane import Control, Death, EstopAck, Fault, SafeStopReport, Status, WarmStartReport
-from bus.messages import MessageType, decode, encode_json
 from bus.node import Node
-from bus.transport import ProtocolError, TransportConfig, open_transport
+from bus.transports.transport import ProtocolError, TransportConfig, open_transport
+from bus.wire import messages as m
+from bus.wire.control_plane import Control, Death, EstopAck, Fault, SafeStopReport, Status, WarmStartReport
+from bus.wire.messages import MessageType, decode, encode_json
 
 PLANT_STATUS = {
     "node": "plant",

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from bus.config import ConfigError, RealtimeKnobs
+from bus.model.config import ConfigError, RealtimeKnobs
 from deploy import roles
 from deploy.cli import build_parser, runtime_from_args
 

@@ -5,10 +5,10 @@ import math
 
 import pytest
 
-from bus.config import ConfigError, Deadlines, RuntimeConfig, SimConfig
-from bus.inproc import InProcTransport
+from bus.model.config import ConfigError, Deadlines, RuntimeConfig, SimConfig
 from bus.node import RoleNode
-from bus.transport import TransportConfig
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
 
 
 @pytest.mark.parametrize("period", [0.001, 0.002, 0.005, 0.01])

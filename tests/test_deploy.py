@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
-from bus.config import ConfigError, RuntimeConfig, Scheme, SimConfig
+from bus.model.config import ConfigError, RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
-from bus.transport import TransportConfig
+from bus.transports.transport import TransportConfig
 from deploy.launch import run_distributed
 from deploy.netns import create_hosts, delete_hosts, host_exec
 from deploy.reference import run_scheme

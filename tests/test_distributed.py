@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
-from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from bus.model.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
 from deploy.launch import LaunchFailed, run_distributed
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics

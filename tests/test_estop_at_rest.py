@@ -6,10 +6,10 @@ import time
 
 import pytest
 
-from bus import messages as m
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.inproc import InProcTransport
-from bus.transport import TransportConfig
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
+from bus.wire import messages as m
 from supervisor.node import SafetyStop, SupervisorNode
 from supervisor.trajectory import load_trajectory
 

@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bus.arm import MAX_JOINT_ACCELERATION
-from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.arm import MAX_JOINT_ACCELERATION
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
-from bus.transport import TransportConfig
+from bus.transports.transport import TransportConfig
 from deploy.cli import build_parser
 from deploy.launch import secured_links
 from deploy.topology import is_safe_path, load_topology
@@ -157,7 +157,7 @@ def test_config_example_lists_every_field_with_its_default():
     path = EXAMPLES / "config.toml"
     text = path.read_text()
     problems = compare_with_defaults(SimConfig, tomllib.loads(text), text)
-    assert not problems, "examples/config.toml and bus/config.py disagree:\n" + "\n".join(problems)
+    assert not problems, "examples/config.toml and bus/model/config.py disagree:\n" + "\n".join(problems)
     assert SimConfig.from_toml(path) == SimConfig()
     parse_ddarm_usage(path)
 

@@ -1,4 +1,4 @@
-"""The fault layer (bus/faults.py): spec parsing, seeded and deterministic decisions, lockstep
+"""The fault layer (bus/transports/faults.py): spec parsing, seeded and deterministic decisions, lockstep
 LOST notices and simulated delays, realtime delays, and the CLI's errors for bad specs."""
 
 import math
@@ -8,11 +8,11 @@ import time
 
 import pytest
 
-from bus import messages as m
-from bus.config import ConfigError, RuntimeConfig
-from bus.faults import FaultSpecError, LinkFaults, LinkInjector, parse_faults, with_faults
-from bus.segments import Segment
-from bus.transport import TransportConfig, open_transport
+from bus.model.config import ConfigError, RuntimeConfig
+from bus.model.segments import Segment
+from bus.transports.faults import FaultSpecError, LinkFaults, LinkInjector, parse_faults, with_faults
+from bus.transports.transport import TransportConfig, open_transport
+from bus.wire import messages as m
 
 KEYS = m.KeySpace()
 

@@ -20,11 +20,11 @@ import time
 import numpy as np
 import pytest
 
-from bus import messages as m
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.messages import MessageType, key_publishers
-from bus.segments import Segment
-from bus.transport import ProtocolError, TransportConfig, open_transport
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.segments import Segment
+from bus.transports.transport import ProtocolError, TransportConfig, open_transport
+from bus.wire import messages as m
+from bus.wire.messages import MessageType, key_publishers
 from deploy.launch import run_distributed
 from deploy.reference import run_scheme
 from supervisor.report import read_mcap

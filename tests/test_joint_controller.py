@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from bus.arm import TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
-from bus.config import KalmanConfig, Scheme, SimConfig
-from bus.segments import Segment, SegmentTable
+from bus.model.arm import TABLE1_J, TABLE1_KP, TABLE1_KV, arm_limits
+from bus.model.config import KalmanConfig, Scheme, SimConfig
+from bus.model.segments import Segment, SegmentTable
 from joint_controllers.control_law import clamp_torque, commanded_acceleration, ijc_torque
 from joint_controllers.controller import JointController, JointState
 from joint_controllers.kalman import VelocityEstimator, filter_bandwidth, quantization_std

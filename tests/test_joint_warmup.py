@@ -6,11 +6,11 @@ import fake_clock
 import numpy as np
 import pytest
 
-from bus import messages as m
-from bus.config import RuntimeConfig, SimConfig
-from bus.inproc import InProcTransport
-from bus.segments import Segment
-from bus.transport import TransportConfig
+from bus.model.config import RuntimeConfig, SimConfig
+from bus.model.segments import Segment
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
+from bus.wire import messages as m
 from joint_controllers import node as joint_node
 from joint_controllers.node import WARM_MAX_S, WARM_ON_TIME, JointNode
 

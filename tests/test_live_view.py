@@ -17,12 +17,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from bus import messages as m
-from bus.arm import ROBOT_DESCRIPTION, arm_links, world_frames
-from bus.config import ConfigError, LiveConfig, RuntimeConfig, SimConfig
-from bus.messages import KeySpace, MessageType, decode, encode_json, encode_segment
+from bus.model.arm import ROBOT_DESCRIPTION, arm_links, world_frames
+from bus.model.config import ConfigError, LiveConfig, RuntimeConfig, SimConfig
 from bus.node import State
-from bus.transport import ProtocolError, Publisher, Transport, TransportConfig, open_transport
+from bus.transports.transport import ProtocolError, Publisher, Transport, TransportConfig, open_transport
+from bus.wire import messages as m
+from bus.wire.messages import KeySpace, MessageType, decode, encode_json, encode_segment
 from deploy.launch import free_port
 from dynamics_server.node import DynamicsNode
 from joint_controllers.node import JointNode
@@ -228,7 +228,7 @@ def test_the_shapes_are_the_mjcf_s_geoms():
 
 
 def m_rotate(quat, v):
-    from bus.arm import quat_rotate
+    from bus.model.arm import quat_rotate
 
     return quat_rotate(np.asarray(quat, dtype=float), np.asarray(v, dtype=float))
 
@@ -595,7 +595,7 @@ def test_a_lockstep_run_watched_live_in_foxglove(tmp_path):
 
 
 def quat_product(a, b):
-    from bus.arm import quat_mul
+    from bus.model.arm import quat_mul
 
     return quat_mul(a, b)
 
@@ -616,7 +616,7 @@ def test_the_safe_stop_and_the_brakes_as_the_live_view_shows_them():
     /safe_stop goes stopping → stopped, /health names the lost node, the scene draws link 3 red."""
     from types import SimpleNamespace
 
-    from bus.control_plane import SafeStopReport, Status
+    from bus.wire.control_plane import SafeStopReport, Status
     from supervisor.live import HEALTH_PERIOD_S, LiveView
 
     port = free_port()

@@ -5,9 +5,9 @@ import struct
 
 import pytest
 
-from bus import messages as m
-from bus.segments import Segment
-from bus.transport import ProtocolError, ProtocolVersionError
+from bus.model.segments import Segment
+from bus.transports.transport import ProtocolError, ProtocolVersionError
+from bus.wire import messages as m
 
 
 def test_every_message_round_trips_exactly():

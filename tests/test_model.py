@@ -4,8 +4,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from bus.arm import ROBOT_DESCRIPTION, TABLE1_J, arm_limits
-from bus.config import SimConfig
+from bus.model.arm import ROBOT_DESCRIPTION, TABLE1_J, arm_limits
+from bus.model.config import SimConfig
 from dynamics_server.model import InverseDynamics
 from plant_sim.plant import Plant
 

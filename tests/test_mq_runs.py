@@ -1,4 +1,4 @@
-"""Runs with the fieldbus and the wiring on same-host POSIX message queues (bus.mq_transport):
+"""Runs with the fieldbus and the wiring on same-host POSIX message queues (bus.transports.mq_transport):
 lockstep over them ≡ the in-process reference (nine schemes), two runs at once never cross,
 and a run killed with SIGKILL leaves nothing that survives the next run's start."""
 
@@ -13,8 +13,8 @@ import posix_ipc
 import pytest
 from processes import ddarm_processes_with
 
-from bus import mq_transport
-from bus.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from bus.model.config import ALL_SCHEMES, RuntimeConfig, Scheme, SimConfig
+from bus.transports import mq_transport
 from deploy.launch import run_distributed
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics

@@ -1,4 +1,4 @@
-"""The same-host link over POSIX message queues (bus.mq_transport): routing by the key table,
+"""The same-host link over POSIX message queues (bus.transports.mq_transport): routing by the key table,
 wildcard subscriptions, a full inbox counted as a drop (never a blocked send), namespaces that
 never cross, and the queues of a dead run removed before the next."""
 
@@ -10,10 +10,10 @@ import time
 import posix_ipc
 import pytest
 
-from bus import mq_transport
-from bus.messages import KeySpace
-from bus.mq_transport import MqTransport, clean_stale, queue_name, receivers
-from bus.transport import TransportConfig
+from bus.transports import mq_transport
+from bus.transports.mq_transport import MqTransport, clean_stale, queue_name, receivers
+from bus.transports.transport import TransportConfig
+from bus.wire.messages import KeySpace
 
 KEYS = KeySpace()
 
@@ -113,9 +113,9 @@ def test_the_queues_of_a_killed_process_are_removed_before_the_next_run(tmp_path
     """A process with an inbox is killed (-9): its queue survives it, until clean_stale()."""
     ns = f"t{os.getpid()}e"
     code = (
-        "import sys, time; from pathlib import Path; from bus import mq_transport as mq; "
+        "import sys, time; from pathlib import Path; from bus.transports import mq_transport as mq; "
         f"mq.REGISTRY_DIR = Path({str(mq_transport.REGISTRY_DIR)!r}); "
-        "from bus.transport import TransportConfig; "
+        "from bus.transports.transport import TransportConfig; "
         f"t = mq.MqTransport(TransportConfig(mq_link='mq:{ns}', mq_node='plant'), 'wiring'); "
         "print('up', flush=True); time.sleep(60)"
     )

@@ -5,12 +5,12 @@ import time
 
 import pytest
 
-from bus.messages import KeySpace, MessageType, decode, encode_command, encode_json
 from bus.node import TRANSITIONS, Node, State
-from bus.transport import TransportConfig, open_transport
+from bus.transports.transport import TransportConfig, open_transport
+from bus.wire.messages import KeySpace, MessageType, decode, encode_command, encode_json
 
 COMMANDS = ("configure", "activate", "deactivate", "cleanup", "shutdown")
-#: what a command must carry besides its name (bus.control_plane.CONTROL_NEEDS)
+#: what a command must carry besides its name (bus.wire.control_plane.CONTROL_NEEDS)
 NEEDS = {"configure": {"label": "r", "scheme": "CT3", "n_ticks": 10, "q0": [0.0] * 6, "segments": [1] * 6}}
 
 
@@ -118,7 +118,7 @@ def test_a_role_that_never_heard_its_supervisor_is_an_orphan_after_the_orphan_ti
     """The supervisor killed before its first heartbeat reached a role: its silence counts from
     the role's start, so the role stops by itself (FINALIZED, counted); a role that heard a
     STATUS of the supervisor meanwhile counts from that STATUS."""
-    from bus.config import RuntimeConfig, SimConfig
+    from bus.model.config import RuntimeConfig, SimConfig
     from bus.node import RoleNode
 
     keys = KeySpace()

@@ -7,12 +7,12 @@ import fake_clock
 import numpy as np
 import pytest
 
-from bus.config import RuntimeConfig, SimConfig
-from bus.control_plane import Control
-from bus.inproc import InProcTransport
-from bus.messages import KeySpace, Sample, decode, encode_command
+from bus.model.config import RuntimeConfig, SimConfig
 from bus.node import State
-from bus.transport import TransportConfig
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
+from bus.wire.control_plane import Control
+from bus.wire.messages import KeySpace, Sample, decode, encode_command
 from plant_sim import node as plant_node
 from plant_sim.node import PlantNode
 

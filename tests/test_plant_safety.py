@@ -12,10 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from bus.arm import TABLE1_J, TABLE1_KP, TABLE1_KV
-from bus.config import RuntimeConfig, SafetyConfig, Scheme, SimConfig
-from bus.control_plane import Control
-from bus.messages import (
+from bus.model.arm import TABLE1_J, TABLE1_KP, TABLE1_KV
+from bus.model.config import RuntimeConfig, SafetyConfig, Scheme, SimConfig
+from bus.node import State
+from bus.transports.transport import ProtocolError, TransportConfig, open_transport
+from bus.wire.control_plane import Control
+from bus.wire.messages import (
     Header,
     KeySpace,
     MessageType,
@@ -27,8 +29,6 @@ from bus.messages import (
     encode_json,
     encode_lost,
 )
-from bus.node import State
-from bus.transport import ProtocolError, TransportConfig, open_transport
 from joint_controllers.controller import JointController
 from plant_sim.node import PlantNode
 from plant_sim.plant import Plant
@@ -500,7 +500,7 @@ def test_a_pitch_axis_falling_at_the_stop_is_braked_as_driven_instead_of_sagging
 
 
 def test_a_command_damaged_in_any_bit_never_stalls_the_lockstep_plant_nor_exceeds_a_limit(rig):
-    """What bus.faults' corrupt= does: one bit flipped after the version byte. A message that no
+    """What bus.transports.faults' corrupt= does: one bit flipped after the version byte. A message that no
     longer decodes becomes a LOST (lockstep); one that still decodes must be filed right."""
     bits = 8 * len(encode_command(0, 0, 0.0, 0.0, 0, 0.0, 0))
     r = rig(n_ticks=bits + 10)

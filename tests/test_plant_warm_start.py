@@ -10,12 +10,12 @@ import fake_clock
 import numpy as np
 import pytest
 
-from bus.config import RuntimeConfig, SimConfig
-from bus.control_plane import Control
-from bus.inproc import InProcTransport
-from bus.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
+from bus.model.config import RuntimeConfig, SimConfig
 from bus.node import State, warm_start_tick
-from bus.transport import TransportConfig
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
+from bus.wire.control_plane import Control
+from bus.wire.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
 from plant_sim import node as plant_node
 from plant_sim.node import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, PlantNode
 

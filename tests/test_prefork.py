@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
-from bus.config import Scheme, SimConfig
+from bus.model.config import Scheme, SimConfig
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics
 from supervisor.report import read_mcap

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bus.arm import TABLE1_KP, TABLE1_KV
-from bus.config import Scheme, SimConfig
+from bus.model.arm import TABLE1_KP, TABLE1_KV
+from bus.model.config import Scheme, SimConfig
 from deploy.reference import run_scheme
 from dynamics_server.model import InverseDynamics
 from supervisor.evaluation import tracking_accuracy

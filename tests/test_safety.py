@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from processes import ddarm_processes_with
 
-from bus.arm import arm_limits
-from bus.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.arm import arm_limits
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from deploy.launch import run_distributed
 from supervisor.report import read_mcap
 
@@ -350,7 +350,7 @@ def test_a_lost_node_leaves_the_schemes_after_it_out_saying_why(tmp_path):
 
 
 def test_a_scheme_named_twice_is_refused():
-    from bus.config import ConfigError
+    from bus.model.config import ConfigError
     from deploy.cli import parse_schemes
 
     with pytest.raises(ConfigError, match="CT3 named twice"):

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from bus.config import DEFAULT_SCHED_FIFO, ConfigError, RealtimeKnobs
+from bus.model.config import DEFAULT_SCHED_FIFO, ConfigError, RealtimeKnobs
 from deploy import roles
 from deploy.cli import build_parser, runtime_from_args
 
@@ -18,7 +18,7 @@ def _policy_after(knobs: RealtimeKnobs, clock: str) -> tuple[dict[str, str], int
     """apply_knobs in a child process (its policy must not leak into the test runner): what it
     said, the child's policy and priority afterwards."""
     code = (
-        "import os, sys; from bus.config import RealtimeKnobs; from deploy.roles import apply_knobs; "
+        "import os, sys; from bus.model.config import RealtimeKnobs; from deploy.roles import apply_knobs; "
         f"said = apply_knobs(RealtimeKnobs(sched_fifo={knobs.sched_fifo}, cpu_latency_us=None), "
         f"'joint1', {clock!r}); "
         "print(repr(said), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"

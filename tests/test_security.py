@@ -1,4 +1,4 @@
-"""Secured runs: mutual TLS between all peers, and access control by role (bus/security.py)."""
+"""Secured runs: mutual TLS between all peers, and access control by role (bus/wire/security.py)."""
 
 import collections
 import json
@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus.config import RuntimeConfig, Scheme, SimConfig
-from bus.security import IDENTITIES, PUBLISHERS
-from bus.transport import TransportConfig, TransportUnavailable, open_transport
+from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.transports.transport import TransportConfig, TransportUnavailable, open_transport
+from bus.wire.security import IDENTITIES, PUBLISHERS
 from deploy.launch import free_port, run_distributed
 from deploy.reference import run_scheme
 from supervisor.report import read_mcap
@@ -115,7 +115,7 @@ def test_every_key_is_delivered_only_from_the_identities_the_key_table_allows(ce
 
 def test_the_documented_key_table_is_the_code_s():
     """The table "Keys and who may publish them" (docs/deploy-and-security.md) lists
-    bus.messages.key_publishers."""
+    bus.wire.messages.key_publishers."""
     text = (ROOT / "docs" / "deploy-and-security.md").read_text()
     section = text.split("## Keys and who may publish them", 1)[1].split("\n#", 1)[0]
     rows = {}

@@ -1,11 +1,11 @@
 """A role node keeps the telemetry it sent for the run and puts it again when the supervisor
 asks (CONTROL resend_telemetry, addressed to it): a file lost in flight is not lost."""
 
-from bus import messages as m
-from bus.config import RuntimeConfig, SimConfig
-from bus.inproc import InProcTransport
+from bus.model.config import RuntimeConfig, SimConfig
 from bus.node import Recorder, RoleNode
-from bus.transport import TransportConfig
+from bus.transports.inproc import InProcTransport
+from bus.transports.transport import TransportConfig
+from bus.wire import messages as m
 
 
 def test_a_role_node_resends_the_files_it_is_asked_for_and_only_this_runs():

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bus.arm import MAX_JOINT_ACCELERATION, arm_limits
+from bus.model.arm import MAX_JOINT_ACCELERATION, arm_limits
 from supervisor.feasibility import required_torques, saturation_report
 from supervisor.trajectory import TRAJECTORY_DIR as TRAJECTORY_FILES
 from supervisor.trajectory import Trajectory, TrajectoryError, load_trajectory, sample

@@ -1,4 +1,4 @@
-"""bus.transport: the interface, the registry, the inproc hub and the zenoh backend on loopback."""
+"""bus.transports.transport: the interface, the registry, the inproc hub and the zenoh backend on loopback."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from bus import inproc, transport
-from bus.inproc import InProcTransport, key_matches
-from bus.transport import (
+from bus.transports import inproc, transport
+from bus.transports.inproc import InProcTransport, key_matches
+from bus.transports.transport import (
     BusError,
     ProtocolError,
     ProtocolVersionError,
@@ -54,8 +54,8 @@ def no_leaks() -> Iterator[None]:
     hubs_before = set(inproc._HUBS)
     yield
     assert set(inproc._HUBS) == hubs_before, "an InProcTransport was left open"
-    if "bus.zenoh_transport" in sys.modules:
-        open_sessions = list(sys.modules["bus.zenoh_transport"]._OPEN)
+    if "bus.transports.zenoh_transport" in sys.modules:
+        open_sessions = list(sys.modules["bus.transports.zenoh_transport"]._OPEN)
         for t in open_sessions:
             t.close()
         assert not open_sessions, f"zenoh sessions left open: {open_sessions}"
@@ -143,7 +143,7 @@ def test_backend_whose_module_fails_to_import(monkeypatch):
     config = TransportConfig(backend="broken")
     with pytest.raises(TransportUnavailable, match="'broken'.*bus._no_such_backend_module"):
         open_transport(config)
-    monkeypatch.setitem(transport.BACKENDS, "noclass", ("bus.inproc", "NoSuchTransport"))
+    monkeypatch.setitem(transport.BACKENDS, "noclass", ("bus.transports.inproc", "NoSuchTransport"))
     with pytest.raises(TransportUnavailable, match="'noclass'.*NoSuchTransport"):
         open_transport(TransportConfig(backend="noclass"))
     with open_transport(inproc_config()) as bus:  # the other backends are unaffected
@@ -323,8 +323,8 @@ def test_inproc_thread_safety():
 # ----------------------------------------------------------------------------------------- zenoh
 
 try:
-    from bus import zenoh_transport
-    from bus.zenoh_transport import ZenohTransport
+    from bus.transports import zenoh_transport
+    from bus.transports.zenoh_transport import ZenohTransport
 except ImportError:  # eclipse-zenoh missing: the inproc tests above still run
     zenoh_transport = None  # type: ignore[assignment]
 
@@ -476,7 +476,7 @@ def test_zenoh_without_gossip_peers_do_not_route_through_the_hub(tmp_path):
 
 ECHO = """
 import sys
-from bus.transport import TransportConfig, open_transport
+from bus.transports.transport import TransportConfig, open_transport
 
 with open_transport(TransportConfig(backend="zenoh", connect=(sys.argv[1],))) as bus:
     pong = bus.publisher("test/pong")

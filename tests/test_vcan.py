@@ -36,10 +36,10 @@ def test_vcan_the_kernel_hands_a_node_only_the_frames_it_subscribes_to(vcan):
     decodes the good one and counts the short one."""
     import can
 
-    from bus import messages as m
-    from bus.can_frames import FrameCodec
-    from bus.can_transport import CanTransport
-    from bus.transport import TransportConfig
+    from bus.can.frames import FrameCodec
+    from bus.transports.can_transport import CanTransport
+    from bus.transports.transport import TransportConfig
+    from bus.wire import messages as m
 
     keys = m.KeySpace()
     codec = FrameCodec(False)

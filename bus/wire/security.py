@@ -4,7 +4,7 @@ With mutual TLS every peer proves its identity by a certificate from the run's C
 name (CN) is its identity: supervisor, plant, dynamics, joint1 … joint6 (one per board), and
 operator (the e-stop: `ddarm estop`, the launcher's Ctrl-C and SIGTERM). Every peer applies the
 same policy to what it receives (zenoh `access_control`, ingress, default deny): a put on a key
-is let in only from the identities the key table gives it (bus.messages.key_publishers, the
+is let in only from the identities the key table gives it (bus.wire.messages.key_publishers, the
 one table of keys; egress is left to the receiver: zenoh judges an egress by the receiving
 peer's identity). Declarations (subscribers, liveliness) are allowed between known identities
 so that allowed puts can flow at all. A peer whose certificate does not chain to the CA cannot
@@ -23,7 +23,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from bus.messages import key_publishers
+from bus.wire.messages import key_publishers
 
 IDENTITIES = (
     "supervisor",
@@ -33,7 +33,7 @@ IDENTITIES = (
     "operator",
 )
 
-#: {key below the prefix: identities that may put it}: bus.messages' key table
+#: {key below the prefix: identities that may put it}: bus.wire.messages' key table
 PUBLISHERS: dict[str, tuple[str, ...]] = key_publishers()
 
 

@@ -22,7 +22,7 @@ decision draws from its own random stream, seeded by (fault seed, link, key, tic
 a lockstep run is the same on any host however its messages interleave.
 
 Lockstep: a delay adds to the message's simulated arrival (header sim_time); a lost message is
-replaced by a LOST notice (bus.messages.Lost) arriving when its receiver's timeout would notice
+replaced by a LOST notice (bus.wire.messages.Lost) arriving when its receiver's timeout would notice
 (the same sim_time): the plant then holds the last torque, a joint falls back, the dynamics
 server reuses that joint's last input. A corrupted message carries its wrong numbers on (what the
 receivers must survive: a non-finite torque is a miss, a wild one is clamped).
@@ -47,8 +47,8 @@ import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
-from bus import messages as m
-from bus.transport import Callback, InboxClaim, ProtocolError, Publisher, Subscription, Transport
+from bus.transports.transport import Callback, InboxClaim, ProtocolError, Publisher, Subscription, Transport
+from bus.wire import messages as m
 
 LINK_FAULTS = ("delay", "jitter", "jitter_dist", "drop", "burst", "dup", "reorder", "corrupt")
 JITTER_DISTRIBUTIONS = ("uniform", "exponential")

@@ -23,10 +23,10 @@ in-process reference bit for bit.
 | TORQUE | fieldbus/torque | dynamics → joints | τ 6 f64 N·m, compute_ns i64 (its inverse dynamics) |
 | COMMAND | wiring/command/{j} | joint j → plant | τ f64 N·m, flags u8 (FLAG_*) |
 | SEGMENT | fieldbus/segment/{j} | supervisor → joint j | index, count u16; t_start, duration, c0..c5 f64 |
-| CONTROL | control | supervisor → all | UTF-8 JSON object: bus.control_plane.Control |
-| STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: bus.control_plane.Status |
+| CONTROL | control | supervisor → all | UTF-8 JSON object: bus.wire.control_plane.Control |
+| STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: bus.wire.control_plane.Status |
 | STATUS | start | plant → joints, dynamics | JSON: node, warm_start {start_tick, ...}; once (realtime) |
-| LOST | the lost message's key | fault layer → its receiver (lockstep) | lost type u8 (bus.faults) |
+| LOST | the lost message's key | fault layer → receiver (lockstep) | lost type u8 (bus.transports.faults) |
 | TELEMETRY | telemetry/{node} | plant, dynamics, joints → supervisor | u32 n, n bytes JSON meta, a file |
 | LIVE | live/{node} | plant, dynamics, joints → supervisor | source u8, then its fields (below) |
 
@@ -42,7 +42,7 @@ to the supervisor, which writes it into the run directory (so hosts need not sha
 system): sent once at deactivate (reliable, off the tick path). `decode` refuses a file name or
 label that is not a plain name (no path) and a file whose SHA-256 does not match.
 
-LIVE is the live view's stream (`ddarm run --live`, bus.config.LiveConfig; off by default, and
+LIVE is the live view's stream (`ddarm run --live`, bus.model.config.LiveConfig; off by default, and
 then never sent): every N-th tick (trajectory row k, N = LiveConfig.every(T)) the plant and the
 dynamics server each put one on their own key, from their tick path, over the control plane,
 and each joint every JOINT_LIVE_DECIMATION·N-th (its hops and v̂: the joints' other fields reach
@@ -78,9 +78,9 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, NamedTuple
 
-from bus.control_plane import PLAIN_NAME, Control, Status
-from bus.segments import Segment
-from bus.transport import ProtocolError, ProtocolVersionError
+from bus.model.segments import Segment
+from bus.transports.transport import ProtocolError, ProtocolVersionError
+from bus.wire.control_plane import PLAIN_NAME, Control, Status
 
 PROTOCOL_VERSION = 1
 ALL_JOINTS = 0xFFFF
@@ -186,7 +186,7 @@ class SegmentMsg:
 
 @dataclass(frozen=True)
 class StatusMsg:
-    """A STATUS: a node's record (bus.control_plane.Status), checked on decode."""
+    """A STATUS: a node's record (bus.wire.control_plane.Status), checked on decode."""
 
     header: Header
     status: Status
@@ -194,7 +194,7 @@ class StatusMsg:
 
 @dataclass(frozen=True)
 class ControlMsg:
-    """A CONTROL: the supervisor's (or the operator's) command (bus.control_plane.Control)."""
+    """A CONTROL: the supervisor's (or the operator's) command (bus.wire.control_plane.Control)."""
 
     header: Header
     control: Control
@@ -202,7 +202,7 @@ class ControlMsg:
 
 @dataclass(frozen=True)
 class Lost:
-    """In lockstep, the fault layer's stand-in for a message it dropped (bus.faults): delivered on
+    """In lockstep, the fault layer's stand-in for a message it dropped (bus.transports.faults): delivered on
     the lost message's key with its type, joint and tick, at the simulated time its receiver's
     timeout would notice the loss. A realtime receiver never gets one (a loss is just silence)."""
 
@@ -598,7 +598,7 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
     )
 
 
-# -- the control plane's bodies: typed records (bus.control_plane), checked on decode -----------
+# -- the control plane's bodies: typed records (bus.wire.control_plane), checked on decode -----------
 
 MAX_JSON_BYTES = 1 << 20  # a control-plane body larger than this is refused unparsed
 
@@ -736,7 +736,7 @@ class KeySpace:
         return f"{self.prefix}/telemetry/*"
 
     def live(self, node: str) -> str:
-        """The live view's stream of `node` (LIVE; only with --live, bus.config.LiveConfig)."""
+        """The live view's stream of `node` (LIVE; only with --live, bus.model.config.LiveConfig)."""
         return f"{self.prefix}/live/{node}"
 
     @property
@@ -754,10 +754,10 @@ def key_kind(key: str) -> str:
 
 
 #: The one table of keys: each key (below the prefix) and the identities that may publish it.
-#: The access-control rules of a secured run are generated from it (bus.security), and the
-#: same-host link's routing reads the tick keys' receivers from bus.mq_transport.receivers.
+#: The access-control rules of a secured run are generated from it (bus.wire.security), and the
+#: same-host link's routing reads the tick keys' receivers from bus.transports.mq_transport.receivers.
 def key_publishers() -> dict[str, tuple[str, ...]]:
-    """{key below the prefix: identities that may put it} (identities: bus.security.IDENTITIES).
+    """{key below the prefix: identities that may put it} (identities: bus.wire.security.IDENTITIES).
 
     Joint j (1-based) publishes only its own state, command, status, telemetry and live stream; the
     supervisor the lifecycle, the trajectory's segments and its own status (no command rights);

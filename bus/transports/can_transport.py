@@ -9,7 +9,7 @@ A CAN link is written ``can:INTERFACE:CHANNEL[:PORT]`` (classic frames, bus/can/
     can:virtual:NAME                    python-can's in-process bus (unit tests)
 
 Each process opens one python-can bus per CAN link; a receive thread turns frames into ddarm
-messages (bus.can_frames.FrameAssembler) and calls the subscriptions whose key expression
+messages (bus.can.frames.FrameAssembler) and calls the subscriptions whose key expression
 matches. On SocketCAN the bus only hands the process the frames it subscribes to: the ids its
 subscriptions want are set as the socket's acceptance filters (CAN_RAW_FILTER, as a CAN
 controller's acceptance masks), so the kernel drops the rest without waking the process (a CT
@@ -18,7 +18,7 @@ counted from the subscriptions).
 Error frames still reach every node (python-can's error mask). Elsewhere (udp_multicast,
 virtual) every frame is received and the unwanted ones are skipped before decoding.
 
-Every message a node puts is cut into frames by the DBC (bus.can_frames.FrameCodec). Nothing it
+Every message a node puts is cut into frames by the DBC (bus.can.frames.FrameCodec). Nothing it
 receives can raise into the node: bad frames (unknown id, wrong length, a payload that does not
 decode, a wild tick, error frames) are dropped and counted (`stats()`); a bus-off error frame
 makes the transport reopen its bus (recovery), counted too. (On SocketCAN an unknown id never
@@ -40,8 +40,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from bus.can_frames import FrameAssembler, FrameCodec
-from bus.transport import (
+from bus.can.frames import FrameAssembler, FrameCodec
+from bus.transports.transport import (
     BusError,
     Callback,
     InboxClaim,
@@ -123,7 +123,7 @@ def check_link_spec(spec: str) -> None:
     """ValueError unless `spec` is "auto", "zenoh", "mq" (the launcher names its queues),
     mq:NAMESPACE or a CAN link."""
     if spec.startswith("mq:"):
-        from bus.mq_transport import parse_link
+        from bus.transports.mq_transport import parse_link
 
         parse_link(spec)
     elif spec not in ("zenoh", "mq", "auto"):
@@ -304,7 +304,7 @@ class LinkRouter(Transport):
         return {name: t.stats() for name, t in self.links.items() if isinstance(t, CanTransport)}
 
     def mq_stats(self) -> dict[str, Any]:
-        from bus.mq_transport import MqTransport
+        from bus.transports.mq_transport import MqTransport
 
         return {name: t.stats(name) for name, t in self.links.items() if isinstance(t, MqTransport)}
 
@@ -336,8 +336,8 @@ def open_bus(
     """The transport a role uses: `config`'s own backend, with every link in `links` that is not
     "zenoh" bound to its CAN link or its same-host message queues (mq:NAMESPACE; `node` names
     the inbox this process reads) instead. Closing it closes them all."""
-    from bus.mq_transport import MqTransport
-    from bus.transport import open_transport
+    from bus.transports.mq_transport import MqTransport
+    from bus.transports.transport import open_transport
 
     control = open_transport(config)
     # "auto" the launcher resolves; a role started by hand with it rides zenoh

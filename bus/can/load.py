@@ -26,8 +26,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from bus.can_frames import FrameCodec
-from bus.transport import ProtocolError
+from bus.can.frames import FrameCodec
+from bus.transports.transport import ProtocolError
 
 NOMINAL_BITRATE = 1_000_000
 DATA_BITRATE = 5_000_000

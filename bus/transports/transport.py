@@ -75,9 +75,12 @@ class ProtocolVersionError(ProtocolError):
 # -------------------------------------------------------------------------------------- registry
 
 BACKENDS: dict[str, tuple[str, str]] = {
-    "zenoh": ("bus.zenoh_transport", "ZenohTransport"),
-    "inproc": ("bus.inproc", "InProcTransport"),
-    "can": ("bus.can_transport", "CanTransport"),  # one CAN link (can_link); see bus.can_transport
+    "zenoh": ("bus.transports.zenoh_transport", "ZenohTransport"),
+    "inproc": ("bus.transports.inproc", "InProcTransport"),
+    "can": (
+        "bus.transports.can_transport",
+        "CanTransport",
+    ),  # one CAN link (can_link); see bus.transports.can_transport
 }
 """Backend name -> (module, class), imported lazily by `open_transport`."""
 
@@ -106,10 +109,10 @@ class TransportConfig:
     hub: inproc backend only: transports with the same hub name in one process see each other.
     tls_dir, tls_identity: mutual TLS with the certificates in tls_dir (deploy/certs.sh), as
       identity (its CN: plant, dynamics, supervisor, joint); endpoints must then be tls/...
-    access_control: apply bus.security's policy to what this peer receives (needs TLS).
-    can_link, can_period: can backend only: the link spec (bus.can_transport.CanLink) and the
+    access_control: apply bus.wire.security's policy to what this peer receives (needs TLS).
+    can_link, can_period: can backend only: the link spec (bus.transports.can_transport.CanLink) and the
       tick period T, s (frames carry the tick; sample time is k·T).
-    mq_link, mq_node: a same-host link over POSIX message queues (bus.mq_transport): its spec
+    mq_link, mq_node: a same-host link over POSIX message queues (bus.transports.mq_transport): its spec
       "mq:NAMESPACE" and the node this transport belongs to (whose inbox it reads).
     config_file: a zenoh JSON5 configuration to start from; the fields above are written over it
         (connect and listen only when non-empty).
@@ -434,7 +437,7 @@ class Transport(ABC):
 
     def claim_receive(self) -> InboxClaim | None:
         """(receive_one, wake) when this transport lets the caller's own loop wait for its tick
-        messages (bus.mq_transport: a node's single same-host inbox): receive_one(timeout) waits
+        messages (bus.transports.mq_transport: a node's single same-host inbox): receive_one(timeout) waits
         up to timeout s for one message and runs its callbacks in the calling thread (True: one
         came, False: none, None: closed); wake() makes a waiting receive_one return, from any
         thread. None (the default): callbacks run in the transport's own threads."""
@@ -569,7 +572,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         dest="access_control",
         action="store_true",
         default=None,
-        help="accept puts only from the roles bus/security.py allows (needs --tls-dir)",
+        help="accept puts only from the roles bus/wire/security.py allows (needs --tls-dir)",
     )
     group.add_argument(
         "--reliable",

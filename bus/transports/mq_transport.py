@@ -3,8 +3,8 @@
 Link spec ``mq:NAMESPACE`` (``ddarm run --fieldbus mq --wiring mq``: the launcher adds a
 namespace of its own run, so two runs on one host never cross). A node has one inbox per
 namespace, ``/ddarm.NAMESPACE.NODE``, whatever links of that namespace it reads (the fieldbus and
-the wiring on the same namespace are one MqTransport: bus.can_transport.open_bus). Who receives
-what is the key table's (`receivers`, from bus.messages' table): a publisher sends each message
+the wiring on the same namespace are one MqTransport: bus.transports.can_transport.open_bus). Who receives
+what is the key table's (`receivers`, from bus.wire.messages' table): a publisher sends each message
 to the inbox of every node that reads its key, a node's subscriptions (wildcards too) filter what
 comes into its own inbox.
 
@@ -36,7 +36,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from bus.transport import (
+from bus.transports.transport import (
     BusError,
     Callback,
     InboxClaim,
@@ -60,7 +60,7 @@ NAMESPACE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 def receivers(key: str) -> tuple[str, ...]:
-    """The nodes that read `key` (bus.messages' key table; prefix and link chunks first)."""
+    """The nodes that read `key` (bus.wire.messages' key table; prefix and link chunks first)."""
     chunks = key.split("/")[1:]
     match chunks:
         case ["wiring", "sample"] | ["fieldbus", "torque"]:

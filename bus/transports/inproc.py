@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from bus.transport import (
+from bus.transports.transport import (
     BusError,
     Callback,
     Publisher,

@@ -37,11 +37,11 @@ from typing import Any
 import cantools
 import numpy as np
 
-from bus import messages as m
-from bus.segments import Segment
-from bus.transport import ProtocolError
+from bus.model.segments import Segment
+from bus.transports.transport import ProtocolError
+from bus.wire import messages as m
 
-DBC_DIR = Path(__file__).parent / "can"
+DBC_DIR = Path(__file__).parent  # ddarm.dbc, ddarm_fd.dbc beside this module
 DBC_CLASSIC = DBC_DIR / "ddarm.dbc"
 DBC_FD = DBC_DIR / "ddarm_fd.dbc"
 TICK_MODULUS = 1 << 16

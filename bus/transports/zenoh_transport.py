@@ -52,7 +52,7 @@ import weakref
 
 import zenoh
 
-from bus.transport import (
+from bus.transports.transport import (
     BusError,
     Callback,
     Publisher,
@@ -104,7 +104,7 @@ def build_zenoh_config(config: TransportConfig) -> zenoh.Config:
         settings["transport/unicast/qos/enabled"] = False
         settings["scouting/gossip/autoconnect_strategy"] = LOW_LATENCY_GOSSIP_STRATEGY
     if config.tls_dir:
-        from bus.security import access_control, tls_settings
+        from bus.wire.security import access_control, tls_settings
 
         try:
             settings["transport/link/tls"] = tls_settings(config.tls_dir, config.tls_identity)

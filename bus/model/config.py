@@ -285,12 +285,12 @@ class RuntimeConfig:
     links: what each link rides, by name: "fieldbus" (supervisor, dynamics server, joints) and
       "wiring" (joints ↔ plant), each "auto" (the default: the launcher picks "mq" in realtime
       when every node is on one host, else "zenoh"), "zenoh", "mq" (same-host POSIX message
-      queues, bus.mq_transport; the launcher names them "mq:NAMESPACE"), or a CAN link such as
+      queues, bus.transports.mq_transport; the launcher names them "mq:NAMESPACE"), or a CAN link such as
       "can:socketcan:vcan0",
-      "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.can_transport). CAN frames
+      "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.transports.can_transport). CAN frames
       carry no time, so a CAN link refuses sim_latency; classic CAN wiring carries no
       tachometer and CAN carries 16 bit/rev encoders only (check_links).
-    faults: injected link faults, by link name → bus.faults.LinkFaults fields (delay, jitter,
+    faults: injected link faults, by link name → bus.transports.faults.LinkFaults fields (delay, jitter,
       jitter_dist, drop, burst, dup, reorder, corrupt), applied where messages are received.
     fault_seed: seed of every fault decision (one stream per link, key, tick and receiver).
     dynamics_slow: compute time added to every tick in the dynamics server, s (a slow Marinco;
@@ -355,7 +355,7 @@ class RuntimeConfig:
         for name, spec in self.links.items():
             if spec in ("zenoh", "auto", "mq"):
                 continue
-            from bus.can_transport import check_link_spec
+            from bus.transports.can_transport import check_link_spec
 
             try:
                 check_link_spec(spec)
@@ -367,7 +367,7 @@ class RuntimeConfig:
                 raise ConfigError(
                     f"links.{name} rides CAN, whose frames carry no time: sim_latency needs zenoh links"
                 )
-        from bus.faults import FaultSpecError, LinkFaults
+        from bus.transports.faults import FaultSpecError, LinkFaults
 
         for name, fault_fields in self.faults.items():
             if name not in ("fieldbus", "wiring"):

@@ -1,7 +1,7 @@
 """The control plane's messages as typed records: what a STATUS, a CONTROL, an e-stop and a
 death report carry, checked field by field when they are decoded.
 
-On the wire each is a JSON object after the 32-byte header (bus.messages: CONTROL, STATUS; the
+On the wire each is a JSON object after the 32-byte header (bus.wire.messages: CONTROL, STATUS; the
 operator's e-stop is a CONTROL `estop` on its own key, the death report a STATUS on its own). `from_json(obj)`
 builds the record or raises ProtocolError naming the first bad field ("fault.tick: outside
 [0, 4294967296]"); a node receiving one drops it and counts it (bus.node: `malformed.<kind>`),
@@ -33,8 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
-from bus.config import ALL_SCHEMES
-from bus.transport import ProtocolError
+from bus.model.config import ALL_SCHEMES
+from bus.transports.transport import ProtocolError
 
 MAX_INT = 2**63 - 1
 MAX_TICK = 2**32
