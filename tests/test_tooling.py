@@ -49,3 +49,42 @@ def test_roles_share_only_bus():
                 for name in names:
                     top = name.split(".")[0]
                     assert top not in (set(ROLES) - {role}) | {"deploy"}, f"{path}: imports {name}"
+
+
+#: what each room of bus/ may import of bus/ besides itself: only the rooms below it
+BUS_ROOMS = {
+    "errors": set(),
+    "model": {"errors"},
+    "wire": {"errors", "model"},
+    "can": {"errors", "model", "wire"},
+    "transports": {"errors", "model", "wire", "can"},
+    "node": {"errors", "model", "wire", "transports"},
+}
+#: known inversions, to undo (issue #17): the configuration checks its link and fault specs with
+#: the transports' own parsers (imported lazily inside RuntimeConfig's checks)
+ROOM_EXCEPTIONS = {
+    ("model/config.py", "bus.transports.can_transport"),
+    ("model/config.py", "bus.transports.faults"),
+}
+
+
+def test_bus_rooms_import_only_the_rooms_below_them():
+    import ast
+
+    for path in (ROOT / "bus").rglob("*.py"):
+        first = path.relative_to(ROOT / "bus").parts[0]
+        if first == "__init__.py":
+            continue
+        room = first.removesuffix(".py")
+        assert room in BUS_ROOMS, f"{path}: a room of bus/ not in BUS_ROOMS"
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] if node.module != "bus" else [f"bus.{a.name}" for a in node.names]
+            for name in names:
+                parts = name.split(".")
+                known = (str(path.relative_to(ROOT / "bus")), name) in ROOM_EXCEPTIONS
+                if parts[0] == "bus" and len(parts) > 1 and parts[1] != room and not known:
+                    assert parts[1] in BUS_ROOMS[room], f"{path}: bus.{room} imports {name}"

@@ -37,8 +37,8 @@ from typing import Any
 import cantools
 import numpy as np
 
+from bus.errors import ProtocolError
 from bus.model.segments import Segment
-from bus.transports.transport import ProtocolError
 from bus.wire import messages as m
 
 DBC_DIR = Path(__file__).parent  # ddarm.dbc, ddarm_fd.dbc beside this module

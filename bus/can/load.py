@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.can.frames import FrameCodec
-from bus.transports.transport import ProtocolError
+from bus.errors import ProtocolError
 
 NOMINAL_BITRATE = 1_000_000
 DATA_BITRATE = 5_000_000

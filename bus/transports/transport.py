@@ -43,6 +43,10 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, TypeVar
 
+from bus.errors import BusError as BusError  # (the transports raise them; re-exported)
+from bus.errors import ProtocolError as ProtocolError
+from bus.errors import ProtocolVersionError as ProtocolVersionError
+
 log = logging.getLogger(__name__)
 
 Callback = Callable[[str, bytes], None]
@@ -56,20 +60,8 @@ _C = TypeVar("_C", bound="_Closeable")
 # ---------------------------------------------------------------------------------------- errors
 
 
-class BusError(Exception):
-    """Base of every error this package raises on purpose."""
-
-
 class TransportUnavailable(BusError):
     """A backend cannot be imported or opened; the message names the backend and the endpoint."""
-
-
-class ProtocolError(BusError):
-    """A message that cannot be decoded (raised by the codec)."""
-
-
-class ProtocolVersionError(ProtocolError):
-    """A message written by another version of the protocol (raised by the codec)."""
 
 
 # -------------------------------------------------------------------------------------- registry

@@ -33,8 +33,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
+from bus.errors import ProtocolError
 from bus.model.config import ALL_SCHEMES
-from bus.transports.transport import ProtocolError
 
 MAX_INT = 2**63 - 1
 MAX_TICK = 2**32

@@ -78,8 +78,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, NamedTuple
 
+from bus.errors import ProtocolError, ProtocolVersionError
 from bus.model.segments import Segment
-from bus.transports.transport import ProtocolError, ProtocolVersionError
 from bus.wire.control_plane import PLAIN_NAME, Control, Status
 
 PROTOCOL_VERSION = 1
