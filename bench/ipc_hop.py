@@ -33,26 +33,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from bench.shortest_period import cpu_of, set_fifo  # noqa: E402
 from bus.model.config import RealtimeKnobs  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
 
 PAYLOAD = bytes(64)
 STOP = b"\xff" * 64
-
-
-def _fifo(priority: int) -> None:
-    if priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except PermissionError:
-            pass
-
-
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- each primitive: (open for side 0 or 1) → (send, receive) ------------------------------------
@@ -152,7 +139,7 @@ def measure(what: str, period: float, rounds: int, sched_fifo: int) -> dict[str,
     pid = os.fork()
     if pid == 0:  # the echo side
         try:
-            _fifo(sched_fifo)
+            set_fifo(sched_fifo)
             send, receive, close = PRIMITIVES[what](tag, 1)
             while True:
                 b = receive()
@@ -162,14 +149,14 @@ def measure(what: str, period: float, rounds: int, sched_fifo: int) -> dict[str,
             close()
         finally:
             os._exit(0)
-    _fifo(sched_fifo)
+    set_fifo(sched_fifo)
     send, receive, close = PRIMITIVES[what](tag, 0)
     try:
         for _ in range(100):  # both sides up, the code loaded
             send(PAYLOAD)
             receive()
         rtt = np.empty(rounds)
-        cpu0 = _cpu_s(pid) + time.process_time()
+        cpu0 = cpu_of([pid]) + time.process_time()
         due = time.perf_counter_ns()
         for i in range(rounds):
             due += round(period * 1e9)
@@ -178,7 +165,7 @@ def measure(what: str, period: float, rounds: int, sched_fifo: int) -> dict[str,
             send(PAYLOAD)
             receive()
             rtt[i] = (time.perf_counter_ns() - t0) / 1e3
-        cpu = _cpu_s(pid) + time.process_time() - cpu0
+        cpu = cpu_of([pid]) + time.process_time() - cpu0
         send(STOP)
     finally:
         os.waitpid(pid, 0)
@@ -205,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     period = parse_duration(args.period)
-    held = hold_cpu_latency(0) if RealtimeKnobs.cpu_latency_us == 0 else "off"
+    knob = RealtimeKnobs.cpu_latency_us
+    held = hold_cpu_latency(knob) if knob is not None else "off"
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
         f"one same-host hop, a ping-pong paced at {args.period}; {when}; "

@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.model.config import LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.model.config import ConfigError, LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
 from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
@@ -80,7 +80,7 @@ def _socket(port: int) -> socket.socket:
     return s
 
 
-def _set_fifo(priority: int) -> None:
+def set_fifo(priority: int) -> None:
     """This process SCHED_FIFO at `priority`, or the normal scheduler for 0, where allowed (root;
     as the runs' roles, deploy.roles.apply_knobs, which say so when it is not)."""
     policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
@@ -114,7 +114,7 @@ def _floor_dynamics(base: int) -> None:
                 s.sendto(FRAME.pack(k, 1), ("127.0.0.1", base + j))
 
 
-def _cpu_of(pids: list[int]) -> float:
+def cpu_of(pids: list[int]) -> float:
     """CPU so far (user + system, s) of processes `pids`, from /proc."""
     tick = os.sysconf("SC_CLK_TCK")
     total = 0.0
@@ -182,7 +182,7 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
         pid = os.fork()
         if pid == 0:
             try:
-                _set_fifo(sched_fifo)
+                set_fifo(sched_fifo)
                 _floor_joint(base, role[1]) if role[0] == "joint" else _floor_dynamics(base)
             finally:
                 os._exit(1)
@@ -190,13 +190,13 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
     s = _socket(base)
     s.setblocking(False)
     try:
-        _set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
+        set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
         time.sleep(0.3)
         n = int(seconds / period)
         period_ns = round(period * 1e9)
         latencies, late = [], 0
         measured = kids + ([server.pid] if server is not None else [])
-        cpu0, wall0 = _cpu_of(measured) + time.process_time(), time.perf_counter()
+        cpu0, wall0 = cpu_of(measured) + time.process_time(), time.perf_counter()
         due = time.perf_counter_ns()
         for k in range(n):
             due += period_ns
@@ -222,9 +222,9 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
             else:
                 latencies.append((time.perf_counter_ns() - t0) / 1e3)
         wall = time.perf_counter() - wall0
-        cpu = _cpu_of(measured) + time.process_time() - cpu0
+        cpu = cpu_of(measured) + time.process_time() - cpu0
     finally:
-        _set_fifo(0)
+        set_fifo(0)
         for p in range(1, 8):
             s.sendto(FRAME.pack(STOP, 0), ("127.0.0.1", base + p))
         s.close()
@@ -432,8 +432,10 @@ def main(argv: list[str] | None = None) -> int:
         "(0: the normal scheduler for both; default %(default)s, the runtime's default)",
     )
     args = p.parse_args(argv)
-    if not 0 <= args.sched_fifo <= 99:
-        p.error(f"--sched-fifo {args.sched_fifo}: a priority 1..99, or 0 (off)")
+    try:
+        RealtimeKnobs(sched_fifo=args.sched_fifo)
+    except ConfigError as e:
+        p.error(f"--sched-fifo {args.sched_fifo}: {e}")
     cpu_latency = None if args.cpu_latency_us == "off" else int(args.cpu_latency_us)
     held = hold_cpu_latency(cpu_latency) if cpu_latency is not None else "off"
     periods = [parse_duration(x) for x in args.periods.split(",")]

@@ -302,7 +302,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         print("\n" + format_run_load(summary["can_bus_load"], config.period))
     print(f"\nrun directory: {run_dir}")
-    return ExitCode.SAFE_STOP if summary.get("outcome") == "safe_stop" else ExitCode.OK
+    return ExitCode.of_run(summary)
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
@@ -360,7 +360,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
         print(format_table2(summary["schemes"]))
         print(f"\nrun directory: {run_dir}")
-    return ExitCode.SAFE_STOP if summary.get("outcome") == "safe_stop" else ExitCode.OK
+    return ExitCode.of_run(summary)
 
 
 def cmd_faults(args: argparse.Namespace) -> int:

@@ -14,3 +14,8 @@ class ExitCode(IntEnum):
     NEEDS_SATURATION = 3  #: the trajectory needs more torque than the limits (see --allow-saturation)
     SAFE_STOP = 4  #: the supervisor stopped the arm safely (summary.json says why)
     INTERRUPTED = 130  #: Ctrl-C (128 + SIGINT), the run stopped and its processes reaped
+
+    @classmethod
+    def of_run(cls, summary: dict) -> ExitCode:
+        """A finished run's code, from its summary.json: SAFE_STOP if the arm was stopped safely."""
+        return cls.SAFE_STOP if summary.get("outcome") == "safe_stop" else cls.OK

@@ -212,6 +212,7 @@ class LiveView:
     def __init__(self, config: LiveConfig, sim: SimConfig, clock: str):
         import foxglove
         from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
+        from foxglove.messages import Vector3
 
         self.config, self.sim, self.clock = config, sim, clock
         self.every = config.every(sim.period)
@@ -226,7 +227,10 @@ class LiveView:
         self.transforms = FrameTransformsChannel(TRANSFORMS_TOPIC, context=self.context)
         self.scene = SceneUpdateChannel(SCENE_TOPIC, context=self.context)
         self.links: tuple[Link, ...] = arm_links()
-        self._offsets: list[Any] | None = None  # foxglove Vector3 per link, made once
+        #: each link's fixed offset from its parent (the MJCF's), for its transform
+        self.offsets = [
+            Vector3(x=float(lk.pos[0]), y=float(lk.pos[1]), z=float(lk.pos[2])) for lk in self.links
+        ]
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = "", "", 0, False
         self.ticks: dict[int, _Tick] = {}
         self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
@@ -295,7 +299,7 @@ class LiveView:
         self._flush(k - 2 * self.every)
 
     def _on_plant(self, msg: LivePlant, k: int, t: float, now: int) -> None:
-        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
+        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp
 
         self._log_if_watched(
             "/plant",
@@ -320,12 +324,8 @@ class LiveView:
         if not self.transforms.has_sinks():
             return
         stamp = Timestamp(now // 1_000_000_000, now % 1_000_000_000)
-        if self._offsets is None:  # each link's fixed offset from its parent (the MJCF's)
-            self._offsets = [
-                Vector3(x=float(lk.pos[0]), y=float(lk.pos[1]), z=float(lk.pos[2])) for lk in self.links
-            ]
         transforms = []
-        for link, offset, angle in zip(self.links, self._offsets, msg.q, strict=True):
+        for link, offset, angle in zip(self.links, self.offsets, msg.q, strict=True):
             w, x, y, z = hinge_rotation(link, angle)
             transforms.append(
                 FrameTransform(

@@ -108,18 +108,21 @@ def _vector(text: str | None, default: tuple[float, ...]) -> np.ndarray:
     return np.array([float(x) for x in text.split()] if text else default, dtype=float)
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a·b of quaternions (w, x, y, z)."""
+def _hamilton(a: Any, b: Any) -> tuple[float, float, float, float]:
+    """Hamilton product a·b of quaternions (w, x, y, z), element by element (any sequences)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
     )
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a·b of quaternions (w, x, y, z)."""
+    return np.array(_hamilton(a, b))
 
 
 def quat_rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -205,16 +208,10 @@ def hinge_rotation(link: Link, angle: float) -> tuple[float, float, float, float
     """The link's rotation relative to its parent at its hinge angle (rad): its body quaternion
     turned by the hinge, quat · (cos(θ/2), sin(θ/2)·axis), as (w, x, y, z) floats (plain float
     arithmetic: 50 times a second in the live view, where numpy's per-call cost would dominate)."""
-    aw, ax, ay, az = (float(c) for c in link.quat)
     half = 0.5 * angle
     s = math.sin(half)
-    bw, bx, by, bz = math.cos(half), s * float(link.axis[0]), s * float(link.axis[1]), s * float(link.axis[2])
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
+    turn = (math.cos(half), s * float(link.axis[0]), s * float(link.axis[1]), s * float(link.axis[2]))
+    return _hamilton([float(c) for c in link.quat], turn)
 
 
 def link_frames(
