@@ -6,7 +6,11 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
  1. the floor: a CT tick with no code of ours — eight Python processes on raw loopback UDP
     sockets (plant → 6 joints → dynamics, which waits for all six → 6 joints → plant), paced at
     the period for --floor-seconds; sample → all six commands back, p50 / p99 (µs), the share of
-    rounds not back within 0.9 T, and the eight processes' CPU as a share of the two cores;
+    rounds not back within 0.9 T, and the eight processes' CPU as a share of the two cores; then the same
+    chain with our critical path's compute in it and nothing else of ours (each joint's
+    JointController.update on its sample and the clamp on its τ, the dynamics server's
+    InverseDynamics.torque once the six states are in): "floor + our compute"; what a run costs
+    beyond it is the runtime's (links, codecs, nodes, records, the plant's physics, the supervisor);
  2. `--runs` (default 10) runs of `ddarm run --clock realtime --period T --trajectory T1
     --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
     the warm start), all links on zenoh as between hosts: how many complete (outcome
@@ -47,6 +51,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import math
 import os
 import select
 import socket
@@ -56,6 +61,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -93,7 +99,7 @@ def set_fifo(priority: int) -> None:
 def _floor_joint(base: int, j: int) -> None:
     s = _socket(base + j)
     while True:
-        k, tag = FRAME.unpack(s.recv(64))
+        k, tag = FRAME.unpack_from(s.recv(64))
         if k == STOP:
             os._exit(0)
         # tag 0: the sample → a state to the dynamics; tag 1: its τ → a command to the plant
@@ -104,7 +110,7 @@ def _floor_dynamics(base: int) -> None:
     s = _socket(base + 7)
     got: dict[int, int] = {}
     while True:
-        k, _ = FRAME.unpack(s.recv(64))
+        k, _ = FRAME.unpack_from(s.recv(64))
         if k == STOP:
             os._exit(0)
         got[k] = got.get(k, 0) + 1
@@ -112,6 +118,58 @@ def _floor_dynamics(base: int) -> None:
             del got[k]
             for j in range(1, 7):
                 s.sendto(FRAME.pack(k, 1), ("127.0.0.1", base + j))
+
+
+#: the compute floor's frames: (tick, tag) then q, v̂, u (a state) or τ in the first float
+STATE = struct.Struct("<Qq3d")
+
+
+def _compute_joint(base: int, j: int, period: float) -> None:
+    """The floor's joint with our critical-path compute in it and nothing else of ours: on a
+    sample, JointController.update (the Kalman filter and the CT3 law, on a hold at 0 rad with
+    a small encoder signal); on τ, JointController.torque_command (the clamp)."""
+    from bus.model.config import Scheme, SimConfig
+    from bus.model.segments import Segment, SegmentTable
+    from joint_controllers.controller import JointController
+
+    hold = SegmentTable([Segment(0, 0.0, 1e6, (0.0,) * 6)])
+    ctl = JointController(j - 1, Scheme.parse("CT3"), SimConfig(period=period), hold, 0.0)
+    s = _socket(base + j)
+    row = 0
+    while True:
+        data = s.recv(64)
+        k, tag = FRAME.unpack_from(data)
+        if k == STOP:
+            os._exit(0)
+        if tag == 0:
+            st = ctl.update(row, 1e-4 * math.sin(k / 50))
+            row += 1
+            s.sendto(STATE.pack(k, j, st.q, st.v_hat, st.u), ("127.0.0.1", base + 7))
+        else:
+            tau, _ = ctl.torque_command(STATE.unpack(data)[2])
+            s.sendto(STATE.pack(k, j, tau, 0.0, 0.0), ("127.0.0.1", base))
+
+
+def _compute_dynamics(base: int) -> None:
+    """The floor's dynamics server with our critical-path compute in it: once the six states of
+    a tick are in, InverseDynamics.torque (Pinocchio's RNEA, CT), then τ_j to joint j."""
+    from dynamics_server.model import InverseDynamics
+
+    model = InverseDynamics()
+    s = _socket(base + 7)
+    got: dict[int, list[np.ndarray]] = {}
+    while True:
+        k, j, q, v, u = STATE.unpack(s.recv(64))
+        if k == STOP:
+            os._exit(0)
+        qvu = got.setdefault(k, [np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(1)])
+        qvu[0][j - 1], qvu[1][j - 1], qvu[2][j - 1] = q, v, u
+        qvu[3][0] += 1
+        if qvu[3][0] == 6:
+            del got[k]
+            tau = model.torque("CT", qvu[0], qvu[1], qvu[2])
+            for i in range(1, 7):
+                s.sendto(STATE.pack(k, 1, float(tau[i - 1]), 0.0, 0.0), ("127.0.0.1", base + i))
 
 
 def cpu_of(pids: list[int]) -> float:
@@ -157,9 +215,13 @@ def stop_client(client: subprocess.Popen) -> int:
         return 0
 
 
-def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = False) -> dict[str, float]:
+def floor(
+    period: float, seconds: float, sched_fifo: int = 0, stream: bool = False, compute: bool = False
+) -> dict[str, float]:
     """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
-    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler). With `stream`, the
+    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler). With `compute`, the
+    joints and the dynamics server do our critical path's compute and only that (`_compute_joint`,
+    `_compute_dynamics`): what is left between it and a run is the runtime's. With `stream`, the
     live view's floor runs beside it (bench/live_stream_floor.py and a client subscribed to it);
     its server's CPU is then counted with the eight, and `live_messages` is the client's count."""
     base = 30000 + os.getpid() % 20000
@@ -178,12 +240,18 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
         server.stdout.readline()  # "listening"
         client = start_client(port)
         time.sleep(1.0)  # connected and subscribed
+    if compute:  # loaded once, before the forks
+        import dynamics_server.model  # noqa: F401
+        import joint_controllers.controller  # noqa: F401
     for role in [("joint", j) for j in range(1, 7)] + [("dynamics", 0)]:
         pid = os.fork()
         if pid == 0:
             try:
                 set_fifo(sched_fifo)
-                _floor_joint(base, role[1]) if role[0] == "joint" else _floor_dynamics(base)
+                if compute:
+                    _compute_joint(base, role[1], period) if role[0] == "joint" else _compute_dynamics(base)
+                else:
+                    _floor_joint(base, role[1]) if role[0] == "joint" else _floor_dynamics(base)
             finally:
                 os._exit(1)
         kids.append(pid)
@@ -191,7 +259,7 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
     s.setblocking(False)
     try:
         set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
-        time.sleep(0.3)
+        time.sleep(1.0 if compute else 0.3)  # (the compute floor's models built)
         n = int(seconds / period)
         period_ns = round(period * 1e9)
         latencies, late = [], 0
@@ -213,7 +281,7 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
                     break
                 while True:
                     try:
-                        kk, _ = FRAME.unpack(s.recv(64))
+                        kk, _ = FRAME.unpack_from(s.recv(64))
                     except BlockingIOError:
                         break
                     got += kk == k
@@ -226,7 +294,7 @@ def floor(period: float, seconds: float, sched_fifo: int = 0, stream: bool = Fal
     finally:
         set_fifo(0)
         for p in range(1, 8):
-            s.sendto(FRAME.pack(STOP, 0), ("127.0.0.1", base + p))
+            s.sendto(STATE.pack(STOP, 0, 0.0, 0.0, 0.0), ("127.0.0.1", base + p))
         s.close()
         for pid in kids:
             os.waitpid(pid, 0)
@@ -379,20 +447,21 @@ def ours(
 def format_table(results: list[dict]) -> str:
     lines = [
         "| trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
-        "| p50 ours / floor | misses per tick | late share: ours / floor | warm start (s) "
-        "| CPU of 2 cores: ours / floor |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| floor + our compute p50 / p99 (µs) | p50 ours / floor | misses per tick "
+        "| late share: ours / floor | warm start (s) | CPU of 2 cores: ours / floor / floor + our compute |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
-        o, f = r["ours"], r["floor"]
+        o, f, c = r["ours"], r["floor"], r["floor"]["with_compute"]
         ratio = o["sample_to_applied_p50_us"] / f["p50_us"] if f["p50_us"] else float("nan")
         lines.append(
             f"| {r.get('trajectory', 'T1')} | {r['period_ms']:g} | {o['completed']}/{o['runs']} "
             f"| {o['sample_to_applied_p50_us']:.0f} / "
-            f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} | {ratio:.1f}× "
+            f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} "
+            f"| {c['p50_us']:.0f} / {c['p99_us']:.0f} | {ratio:.1f}× "
             f"| {o['misses_per_tick']:.3f} | {o['late_share']:.3f} / {f['late_share']:.3f} "
             f"| {o['warm_start_s']:.2f} "
-            f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % |"
+            f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % / {100 * c['cpu_share']:.0f} % |"
         )
     return "\n".join(lines)
 
@@ -454,7 +523,13 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
-        fl = floor(period, args.floor_seconds, args.sched_fifo)
+        fl: dict[str, Any] = dict(floor(period, args.floor_seconds, args.sched_fifo))
+        print(
+            f"  T = {period * 1e3:g} ms: the floor with our critical path's compute in it …",
+            file=sys.stderr,
+            flush=True,
+        )
+        fl["with_compute"] = floor(period, args.floor_seconds, args.sched_fifo, compute=True)
         if args.live:
             print(
                 f"  T = {period * 1e3:g} ms: the floor with the live view's floor beside it …",
