@@ -11,48 +11,25 @@ Run `ddarm COMMAND --help` for each command's options.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from typing import Any
 
-from bus.model.config import (
-    ALL_SCHEMES,
-    APPLY_DEADLINE_FRACTION,
-    CPU_LATENCY_MAX_US,
-    DEFAULT_SCHED_FIFO,
-    DYNAMICS_BUDGET_FRACTION,
-    TORQUE_WAIT_FRACTION,
-    ConfigError,
-    LiveConfig,
-    RealtimeKnobs,
-    RuntimeConfig,
-    Scheme,
-    SimConfig,
-)
+from bus.model.config import ALL_SCHEMES, ConfigError, RuntimeConfig, Scheme, SimConfig
 from deploy.exit_codes import ExitCode
+from deploy.flags import (
+    PRECEDENCE,
+    RUNTIME_FLAGS,
+    SIM_FLAGS,
+    add_flags,
+    apply_flags,
+    cpu_latency_arg,
+    parse_duration,
+)
+from deploy.run_config import RunConfig, build
 
-
-def _ms(seconds: float) -> str:
-    """A duration as the flags write it, e.g. 0.15 → "150ms"."""
-    return f"{seconds * 1e3:g}ms"
-
-
-def parse_duration(text: str) -> float:
-    """'2ms', '500us', '0.002s' or '0.002' (seconds) → seconds (for argparse)."""
-    from bus.transports.faults import FaultSpecError
-    from bus.transports.faults import parse_duration as duration
-
-    try:
-        return duration(text)
-    except FaultSpecError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def cpu_latency_arg(text: str) -> str:
-    """--cpu-latency-us: "off" or a limit in µs (an int ≥ 0)."""
-    if text == "off" or (text.isdigit() and int(text) <= CPU_LATENCY_MAX_US):
-        return text
-    raise argparse.ArgumentTypeError(f"expected off or a latency in µs (0, 10, ...), not {text!r}")
+__all__ = ["cpu_latency_arg", "parse_duration"]  # the benches' and tests' imports from here
 
 
 def parse_schemes(text: str) -> list[Scheme]:
@@ -82,37 +59,13 @@ def add_sim_arguments(p: argparse.ArgumentParser, schemes: str = "all") -> None:
         help=f"comma-separated schemes or 'all' ({', '.join(ALL_SCHEMES)}); default {schemes}",
     )
     p.add_argument(
-        "--config", help="TOML file of SimConfig fields (see bus/model/config.py); flags override it"
+        "--config",
+        metavar="FILE",
+        help="run-config TOML: tables [sim], [runtime], [transport] of those dataclasses' fields "
+        "(bus/model/config.py, bus/transports/transport.py; deploy/run_config.py), or SimConfig's "
+        f"fields alone; {PRECEDENCE}",
     )
-    p.add_argument(
-        "--period", type=parse_duration, help=f"control period, e.g. 1ms (default {_ms(SimConfig.period)})"
-    )
-    p.add_argument(
-        "--exact-model",
-        action="store_true",
-        help="the dynamics server uses the true parameters (no mismatch)",
-    )
-    p.add_argument(
-        "--mismatch",
-        type=float,
-        help=f"max relative per-link mass/inertia error (default {SimConfig.mismatch:.2f})",
-    )
-    p.add_argument(
-        "--mismatch-seed", type=int, help=f"seed of the model errors (default {SimConfig.mismatch_seed})"
-    )
-    p.add_argument(
-        "--noise-seed", type=int, help=f"seed of the sensor-noise streams (default {SimConfig.noise_seed})"
-    )
-    p.add_argument(
-        "--no-quantization",
-        action="store_true",
-        help=f"ideal encoders (no {SimConfig.encoder_bits}-bit quantization)",
-    )
-    p.add_argument(
-        "--velocity-sensor",
-        action="store_true",
-        help="add a noisy velocity sensor, fused in the Kalman filter",
-    )
+    add_flags(p, SIM_FLAGS, {})
     p.add_argument(
         "--allow-saturation",
         action="store_true",
@@ -120,29 +73,20 @@ def add_sim_arguments(p: argparse.ArgumentParser, schemes: str = "all") -> None:
     )
 
 
-def config_from_args(args: argparse.Namespace) -> SimConfig:
-    """SimConfig from --config, then the flags on top."""
-    data: dict[str, Any] = SimConfig.from_toml(args.config).to_dict() if args.config else {}
-    if args.period is not None:
-        data["period"] = args.period
-        data.setdefault("physics_substep", min(0.0005, args.period))
-    if args.mismatch is not None:
-        data["mismatch"] = args.mismatch
-    if args.exact_model:
-        data["mismatch"] = 0.0
-    if args.mismatch_seed is not None:
-        data["mismatch_seed"] = args.mismatch_seed
-    if args.noise_seed is not None:
-        data["noise_seed"] = args.noise_seed
-    if args.no_quantization:
-        data["encoder_bits"] = 0
-    if args.velocity_sensor:
-        data["velocity_sensor"] = True
-    if getattr(args, "fault", None):  # sensor faults belong to the plant's sensors: SimConfig
-        from bus.transports.faults import parse_faults
+def run_config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """The RunConfig of a command line: `base` (default: --config's file, else the defaults), then
+    every flag given over it (deploy/flags.py: SIM_FLAGS, RUNTIME_FLAGS, the bus flags)."""
+    from bus.transports.transport import transport_config_from_args
 
-        data.update(parse_faults(args.fault).sensor)
-    return SimConfig.from_dict(data)
+    if base is None:
+        base = RunConfig.from_toml(args.config) if getattr(args, "config", None) else RunConfig()
+    run = apply_flags(base, args, SIM_FLAGS + RUNTIME_FLAGS)
+    return dataclasses.replace(run, transport=transport_config_from_args(args, run.transport))
+
+
+def config_from_args(args: argparse.Namespace) -> SimConfig:
+    """SimConfig from --config, then the flags on top (run_config_from_args(args).sim)."""
+    return run_config_from_args(args).sim
 
 
 def cmd_reference(args: argparse.Namespace) -> int:
@@ -189,64 +133,19 @@ def cmd_reference(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
-def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> Any:
-    from bus.model.config import RuntimeConfig
-
-    data = dict(base or {})
-    data["clock"] = args.clock
-    knobs = dict(data.get("knobs", {}))
-    if getattr(args, "gc", None):
-        knobs["gc_mode"] = args.gc
-    if getattr(args, "sched_fifo", None) is not None:
-        knobs["sched_fifo"] = args.sched_fifo
-    if getattr(args, "timer_slack_ns", None) is not None:
-        knobs["timer_slack_ns"] = args.timer_slack_ns
-    if getattr(args, "cpu_latency_us", None) is not None:
-        knobs["cpu_latency_us"] = None if args.cpu_latency_us == "off" else int(args.cpu_latency_us)
-    data["knobs"] = knobs
-    links = dict(data.get("links", {}))
-    for name in ("fieldbus", "wiring"):
-        if getattr(args, name, None):
-            links[name] = getattr(args, name)
-    if links:
-        data["links"] = links
-    if getattr(args, "fault", None):
-        from bus.transports.faults import parse_faults
-
-        plan = parse_faults(args.fault)
-        data["faults"] = {link: lf.to_dict() for link, lf in plan.links.items()}
-        data["dynamics_slow"] = plan.dynamics_slow
-        data["process_faults"] = plan.process
-    if getattr(args, "fault_seed", None) is not None:
-        data["fault_seed"] = args.fault_seed
-    live_where = {"host": getattr(args, "live_host", None), "port": getattr(args, "live_port", None)}
-    if getattr(args, "live", False):
-        data["live"] = {**data.get("live", {}), "enabled": True}
-        data["live"].update({k: v for k, v in live_where.items() if v is not None})
-    elif any(v is not None for v in live_where.values()):
-        raise ConfigError("--live-host and --live-port need --live")
-    for name in (
-        "torque_wait",
-        "apply_deadline",
-        "dynamics_budget",
-        "max_consecutive_misses",
-        "tracking_error_limit",
-        "heartbeat_timeout",
-    ):
-        value = getattr(args, name, None)
-        if value is not None:
-            data[name] = value
-    return RuntimeConfig.from_dict(data)
+def runtime_from_args(args: argparse.Namespace, base: dict[str, Any] | None = None) -> RuntimeConfig:
+    """RuntimeConfig from --config (or `base`, RuntimeConfig fields), then the flags on top."""
+    start = None if base is None else RunConfig(runtime=build(RuntimeConfig, base, "", "runtime"))
+    return run_config_from_args(args, start).runtime
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bus.transports.transport import transport_config_from_args
     from deploy.launch import LaunchFailed, run_distributed
     from supervisor.report import format_table2
     from supervisor.trajectory import load_trajectory
 
-    config = config_from_args(args)
-    runtime = runtime_from_args(args)
+    run = run_config_from_args(args)
+    config, runtime = run.sim, run.runtime
     schemes = parse_schemes(args.scheme)
     trajectory = load_trajectory(args.trajectory)  # validate here: a clear error before any process
     from deploy.experiment import SaturationError, check_feasible
@@ -263,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             config,
             runtime,
             out_base=args.out,
-            transport=transport_config_from_args(args),
+            transport=run.transport,
             quiet=args.json,
             figures=not args.no_figures,
             prefork=args.prefork,
@@ -308,7 +207,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_deploy(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from bus.transports.transport import transport_config_from_args
     from deploy.launch import LaunchFailed, recorded_status, run_distributed, stop_recorded
     from deploy.topology import load_topology
 
@@ -333,7 +231,8 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         return ExitCode.RUN_FAILED
     from supervisor.trajectory import load_trajectory
 
-    config, runtime = config_from_args(args), runtime_from_args(args)
+    run = run_config_from_args(args)
+    config, runtime = run.sim, run.runtime
     load_trajectory(args.trajectory)
     try:
         run_dir, summary = run_distributed(
@@ -345,7 +244,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             quiet=args.json,
             topology=topology,
             state_file=state,
-            transport=transport_config_from_args(args),
+            transport=run.transport,
             figures=not args.no_figures,
             prefork=args.prefork,
         )
@@ -369,7 +268,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
     from deploy.campaign import format_campaign, run_campaign
     from supervisor.trajectory import load_trajectory
 
-    config, runtime = config_from_args(args), runtime_from_args(args)
+    run = run_config_from_args(args)
+    config, runtime = run.sim, run.runtime
     load_trajectory(args.trajectory)
     schemes = parse_schemes(args.scheme)
     latencies = [fault_duration(x) for x in args.latency.split(",")]
@@ -470,140 +370,39 @@ def cmd_role(args: argparse.Namespace) -> int:
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """Options of every command that runs the nine processes (ddarm run, ddarm deploy up)."""
+    from bus.transports.faults import FAULT_HELP
     from bus.transports.transport import add_bus_arguments
 
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: bit-reproducible, simulated time; realtime: wall-clock period",
+    groups = {
+        "links": p.add_argument_group(
+            "links",
+            "what the fieldbus (supervisor, dynamics server, joints) and the wiring (joints <-> plant) "
+            "ride: zenoh (default) or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], INTERFACE one of "
+            "socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; for kernels without "
+            "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
+            "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
+        ),
+        "faults": p.add_argument_group(
+            "faults",
+            "inject faults, seeded and recorded in summary.json (repeat --fault; bus/transports/faults.py):\n"
+            "  --fault LINK:KIND=VALUE,...   LINK fieldbus or wiring; KIND:\n"
+            + "\n".join("    " + line for line in FAULT_HELP.splitlines()[3:] if line.strip())
+            + "\n  --fault sensor:encoder_noise=1e-4,velocity_noise=0.05,stuck=3@0.5s"
+            "\n  --fault dynamics:slow=0.3ms      added compute time per tick in the dynamics server"
+            "\n  --fault process:kill=joint3@1s   SIGKILL at run time 1 s (stop=NODE@T[,for=0.5s]: SIGSTOP)",
+        ),
+        "live view": p.add_argument_group(
+            "live view",
+            "watch the run in Foxglove while it runs (off by default: then no node sends anything for it):\n"
+            "the supervisor serves the joints' q, q_d, error, v̂, τ, the hops' latencies, the deadline\n"
+            "misses, each node's health, the safe stop and the arm in 3-D over a Foxglove WebSocket;\n"
+            "in Foxglove: Open connection → Foxglove WebSocket → ws://HOST:PORT (docs/live-view.md)",
+        ),
+    }
+    groups["faults"].add_argument(
+        "--fault", action="append", default=[], metavar="SPEC", help="a fault, see above"
     )
-    p.add_argument(
-        "--torque-wait",
-        dest="torque_wait",
-        type=parse_duration,
-        help="how long a joint waits for τ(k) after its sample before the IJC fallback "
-        f"(default {TORQUE_WAIT_FRACTION:g} T)",
-    )
-    p.add_argument(
-        "--apply-deadline",
-        dest="apply_deadline",
-        type=parse_duration,
-        help="a command later than this after the sample is a miss at the plant "
-        f"(default {APPLY_DEADLINE_FRACTION:g} T)",
-    )
-    p.add_argument(
-        "--dynamics-budget",
-        dest="dynamics_budget",
-        type=parse_duration,
-        help="the dynamics server's budget from inputs complete to τ published "
-        f"(default {DYNAMICS_BUDGET_FRACTION:g} T)",
-    )
-    p.add_argument(
-        "--gc",
-        choices=("default", "freeze"),
-        help="freeze: gc.freeze() + gc.disable() in every process while the arm is active",
-    )
-    p.add_argument(
-        "--sched-fifo",
-        dest="sched_fifo",
-        type=int,
-        metavar="PRIO",
-        help="realtime: every process runs SCHED_FIFO at this priority (root only; default "
-        f"{DEFAULT_SCHED_FIFO}; 0 = the normal scheduler); lockstep never does",
-    )
-    p.add_argument(
-        "--timer-slack-ns",
-        dest="timer_slack_ns",
-        type=int,
-        help="prctl(PR_SET_TIMERSLACK) for every process (kernel default 50000)",
-    )
-    p.add_argument(
-        "--cpu-latency-us",
-        dest="cpu_latency_us",
-        type=cpu_latency_arg,
-        metavar="US|off",
-        help="every process holds this CPU wake-up latency limit (/dev/cpu_dma_latency, root), so "
-        f"idle CPUs poll instead of halting (default {RealtimeKnobs.cpu_latency_us}; off = the "
-        "kernel's default)",
-    )
-    links = p.add_argument_group(
-        "links",
-        "what the fieldbus (supervisor, dynamics server, joints) and the wiring (joints <-> plant) "
-        "ride: zenoh (default) or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], INTERFACE one of "
-        "socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; for kernels without "
-        "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
-        "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
-    )
-    from bus.transports.faults import FAULT_HELP
-
-    faults = p.add_argument_group(
-        "faults",
-        "inject faults, seeded and recorded in summary.json (repeat --fault; bus/transports/faults.py):\n"
-        "  --fault LINK:KIND=VALUE,...   LINK fieldbus or wiring; KIND:\n"
-        + "\n".join("    " + line for line in FAULT_HELP.splitlines()[3:] if line.strip())
-        + "\n  --fault sensor:encoder_noise=1e-4,velocity_noise=0.05,stuck=3@0.5s"
-        "\n  --fault dynamics:slow=0.3ms      added compute time per tick in the dynamics server"
-        "\n  --fault process:kill=joint3@1s   SIGKILL at run time 1 s (stop=NODE@T[,for=0.5s]: SIGSTOP)",
-    )
-    faults.add_argument("--fault", action="append", default=[], metavar="SPEC", help="a fault, see above")
-    faults.add_argument(
-        "--fault-seed",
-        type=int,
-        default=None,
-        help=f"seed of the fault decisions (default {RuntimeConfig.fault_seed})",
-    )
-    faults.add_argument(
-        "--max-misses",
-        dest="max_consecutive_misses",
-        type=int,
-        help="N deadline misses in a row at a joint → safe stop "
-        f"(default {RuntimeConfig.max_consecutive_misses})",
-    )
-    faults.add_argument(
-        "--heartbeat-timeout",
-        dest="heartbeat_timeout",
-        type=parse_duration,
-        help="a node silent this long with the arm active → safe stop (default "
-        f"{_ms(RuntimeConfig(clock='realtime').watchdog_timeout)} realtime, "
-        f"{RuntimeConfig(clock='lockstep').watchdog_timeout:g}s lockstep)",
-    )
-    faults.add_argument(
-        "--tracking-limit",
-        dest="tracking_error_limit",
-        type=float,
-        help=f"|q_d − q| beyond this (rad) → safe stop (default {RuntimeConfig.tracking_error_limit:g})",
-    )
-    links.add_argument(
-        "--fieldbus",
-        metavar="LINK",
-        help="auto (default: mq in realtime when every node is on this host, else zenoh), zenoh, "
-        "mq (same-host POSIX message queues), or a CAN link, e.g. can:socketcan:vcan0",
-    )
-    links.add_argument(
-        "--wiring", metavar="LINK", help="as --fieldbus; e.g. can:udp_multicast:239.74.163.2:43114"
-    )
-    live = p.add_argument_group(
-        "live view",
-        "watch the run in Foxglove while it runs (off by default: then no node sends anything for it):\n"
-        "the supervisor serves the joints' q, q_d, error, v̂, τ, the hops' latencies, the deadline\n"
-        "misses, each node's health, the safe stop and the arm in 3-D over a Foxglove WebSocket;\n"
-        "in Foxglove: Open connection → Foxglove WebSocket → ws://HOST:PORT (docs/live-view.md)",
-    )
-    live.add_argument("--live", action="store_true", help="serve the live view (supervisor.live)")
-    live.add_argument(
-        "--live-host",
-        dest="live_host",
-        metavar="HOST",
-        help=f"the address it listens on, on the supervisor's host (default {LiveConfig.host})",
-    )
-    live.add_argument(
-        "--live-port",
-        dest="live_port",
-        type=int,
-        metavar="PORT",
-        help=f"its TCP port (default {LiveConfig.port})",
-    )
+    add_flags(p, RUNTIME_FLAGS, groups)
     add_bus_arguments(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")

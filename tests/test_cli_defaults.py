@@ -57,7 +57,7 @@ def test_flags_left_out_give_the_configuration_s_defaults(command):
     args = build_parser().parse_args(_args(command))
     assert config_from_args(args) == SimConfig()
     if command in RUNTIME_COMMANDS:
-        assert runtime_from_args(args) == RuntimeConfig(clock=args.clock)
+        assert runtime_from_args(args) == RuntimeConfig()
 
 
 @pytest.mark.parametrize("command", sorted(subparsers()))
