@@ -33,6 +33,7 @@ from bus.wire.security import identity_of
 from deploy.exit_codes import ExitCode
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.progress import RunProgress, SupervisorLog
+from deploy.run_config import RunConfig
 from deploy.staging import RunStaging, StagingError
 from deploy.topology import Topology
 from supervisor.rundir import new_run_dir, write_atomic
@@ -232,17 +233,7 @@ def run_distributed(
     (run_dir / "logs").mkdir()
     runtime = same_host_links(runtime, topology, run_dir)
     config_path = run_dir / "config.json"
-    config_path.write_text(
-        json.dumps(
-            {
-                "sim": sim.to_dict(),
-                "runtime": runtime.to_dict(),
-                "placement": topology.placement,
-                "figures": figures,
-            },
-            indent=2,
-        )
-    )
+    config_path.write_text(RunConfig(sim, runtime, transport, topology.placement, figures).to_json())
     sup_host = topology.host_of("supervisor")
     used = {topology.placement[n]: topology.hosts[topology.placement[n]] for n in NODE_NAMES}
     trajectory_file = Path(trajectory).resolve() if Path(trajectory).exists() else None

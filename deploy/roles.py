@@ -5,7 +5,7 @@
     ddarm role joint --joint N --config C [bus options]
     ddarm role supervisor --config C --run-dir D --trajectory T1 --schemes CT3,IJC3 [bus options]
 
-C is the run's config.json ({"sim": SimConfig fields, "runtime": RuntimeConfig fields}); D the
+C is the run's config.json (deploy/run_config.py: RunConfig.load reads it); D the
 run directory, which only the supervisor writes: the other roles send their telemetry to it
 over the bus (TELEMETRY), so their hosts need no file system in common with it. Each process
 closes its bus session on exit, including on SIGTERM and Ctrl-C.
@@ -13,7 +13,6 @@ closes its bus session on exit, including on SIGTERM and Ctrl-C.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -26,24 +25,25 @@ from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.transports.can_transport import open_bus
 from bus.transports.transport import Transport, TransportConfig
 from deploy.exit_codes import ExitCode
+from deploy.run_config import RunConfig
 
 if TYPE_CHECKING:
     from supervisor.live import LiveView
 
 
 def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
-    data = json.loads(Path(path).read_text())
-    return SimConfig.from_dict(data.get("sim", {})), RuntimeConfig.from_dict(data.get("runtime", {}))
+    run = RunConfig.load(path)
+    return run.sim, run.runtime
 
 
 def load_placement(path: str | Path) -> dict[str, str]:
     """node → host name, as the launcher wrote it into config.json (empty: all on one host)."""
-    return dict(json.loads(Path(path).read_text()).get("placement", {}))
+    return RunConfig.load(path).placement
 
 
 def load_figures(path: str | Path) -> bool:
     """Whether the supervisor writes the run's figures (config.json "figures", default true)."""
-    return bool(json.loads(Path(path).read_text()).get("figures", True))
+    return RunConfig.load(path).figures
 
 
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
