@@ -102,9 +102,10 @@ class Flag:
         if self.switch is not _UNSET:
             where.add_argument(self.option, dest=self.name, action="store_true", help=self.help_text())
             return
-        where.add_argument(
-            self.option, dest=self.name, type=self.type, default=None, help=self.help_text(), **self.extra
-        )
+        keywords: dict[str, Any] = {"default": None, "help": self.help_text(), **self.extra}
+        if self.type is not None:
+            keywords["type"] = self.type
+        where.add_argument(self.option, dest=self.name, **keywords)
 
     def write(self, data: dict[str, Any], args: argparse.Namespace) -> None:
         """Write this flag's value into `data` (RunConfig.to_dict()'s shape) if it was given."""
