@@ -160,6 +160,21 @@ def assemble(
     missing (NaN, and -1 for times) instead of an error. The plant's file is always needed.
     until_tick: keep ticks before it only (a safe stop's first tick: what the nodes did while
     the plant stopped the arm is not the scheme's)."""
+    files = _load_run_files(folder, until_tick)
+    missing = _missing_nodes(files, scheme)
+    if missing and allow_missing and "plant" in files:
+        _fill_missing(files, missing)
+        missing = [n for n in missing if n not in files]
+    if missing:
+        raise FileNotFoundError(f"{folder}: no telemetry from {', '.join(missing)}")
+    run = _scheme_run(files, scheme, trajectory, sim)
+    hops = hop_samples(files, scheme.uses_dynamics_server, offsets_ns)
+    return run, _statistics(files, hops, scheme, sim, runtime), hops
+
+
+def _load_run_files(folder: Path, until_tick: int | None) -> dict[str, dict[str, np.ndarray]]:
+    """The nodes' files of `folder` (stop.npz aside), each per-tick array cut to its first
+    `until_tick` rows (None: all); an array is per tick if its length is the plant's rows."""
     files = load_node_files(folder)
     files.pop("stop", None)  # the plant's safe-stop record (stop.npz) is not a node
     if until_tick is not None and "plant" in files:
@@ -168,31 +183,51 @@ def assemble(
             name: {k: (v[:until_tick] if v.ndim and v.shape[0] == rows else v) for k, v in f.items()}
             for name, f in files.items()
         }
+    return files
+
+
+def _missing_nodes(files: dict[str, dict[str, np.ndarray]], scheme: Scheme) -> list[str]:
+    """The nodes the scheme runs (plant, joint1-6, the dynamics server if it uses one) without
+    a file."""
     missing = [n for n in ("plant", *(f"joint{j}" for j in range(1, 7))) if n not in files]
     if scheme.uses_dynamics_server and "dynamics" not in files:
         missing.append("dynamics")
-    if missing and allow_missing and "plant" in files:
-        n_rows = files["plant"]["q"].shape[0]
-        for name in missing:
-            like = next((f for n, f in files.items() if n.startswith("joint")), None)
-            if name.startswith("joint") and like is not None:
-                files[name] = {k: _missing_like(v) for k, v in like.items() if not k.startswith("meta_")}
-            elif name == "dynamics":
-                files[name] = {
-                    **{
-                        f: np.full((n_rows, 6), np.nan)
-                        for f in ("tau", "tau_inertial", "tau_velocity", "tau_gravity")
-                    },
-                    "state_latency_ns": np.full((n_rows, 6), -1),
-                    **{f: np.full(n_rows, -1) for f in ("complete_ns", "publish_ns", "compute_ns")},
-                }
-        missing = [n for n in missing if n not in files]
-    if missing:
-        raise FileNotFoundError(f"{folder}: no telemetry from {', '.join(missing)}")
+    return missing
+
+
+def _fill_missing(files: dict[str, dict[str, np.ndarray]], missing: list[str]) -> None:
+    """Stand-ins, in place, for the missing nodes' files: a joint's shaped like a present joint's
+    (NaN, -1 for integers; none if no joint's file came), the dynamics server's NaN torques and
+    -1 times, as many rows as the plant's."""
+    n_rows = files["plant"]["q"].shape[0]
+    for name in missing:
+        like = next((f for n, f in files.items() if n.startswith("joint")), None)
+        if name.startswith("joint") and like is not None:
+            files[name] = {k: _missing_like(v) for k, v in like.items() if not k.startswith("meta_")}
+        elif name == "dynamics":
+            files[name] = {
+                **{
+                    f: np.full((n_rows, 6), np.nan)
+                    for f in ("tau", "tau_inertial", "tau_velocity", "tau_gravity")
+                },
+                "state_latency_ns": np.full((n_rows, 6), -1),
+                **{f: np.full(n_rows, -1) for f in ("complete_ns", "publish_ns", "compute_ns")},
+            }
+
+
+def _stack(files: dict[str, dict[str, np.ndarray]], name: str) -> np.ndarray:
+    """(n, 6): field `name` of joint1..joint6's files side by side."""
+    return np.stack([files[f"joint{j}"][name] for j in range(1, 7)], axis=1)
+
+
+def _scheme_run(
+    files: dict[str, dict[str, np.ndarray]], scheme: Scheme, trajectory: Trajectory, sim: SimConfig
+) -> SchemeRun:
+    """The run's SERIES per tick: the plant's q, v, q_meas, τ; the joints' v̂, u, saturated,
+    fallback; q_d, v_d, a_d of the trajectory at the tick times t_k = sim.tick_time(k); the
+    torque terms of the dynamics server (CT, RCT) or the joints' τ_ijc as tau_inertial (IJC)."""
     plant = files["plant"]
-    joints = [files[f"joint{j}"] for j in range(1, 7)]
     n = plant["q"].shape[0]
-    stack = lambda name: np.stack([jf[name] for jf in joints], axis=1)  # noqa: E731
     series = {name: np.zeros((n, 6)) for name in SERIES}
     series["q"], series["v"], series["q_meas"], series["tau"] = (
         plant["q"],
@@ -201,7 +236,7 @@ def assemble(
         plant["tau"],
     )
     for name in ("v_hat", "u", "saturated", "fallback"):
-        series[name] = stack(name)
+        series[name] = _stack(files, name)
     # Desired values from the trajectory itself, by the same evaluator and tick times the joints
     # use (so identical in lockstep, and defined even where a realtime joint missed a sample).
     t = np.array([sim.tick_time(int(i)) for i in range(n)])
@@ -213,10 +248,24 @@ def assemble(
         for name in ("tau_inertial", "tau_velocity", "tau_gravity"):
             series[name] = dyn[name]
     else:
-        series["tau_inertial"] = stack("tau_ijc")
-    run = SchemeRun(scheme.name, trajectory.name, np.arange(n), t, series)
-    hops = hop_samples(files, scheme.uses_dynamics_server, offsets_ns)
-    fallbacks = int(np.nansum(stack("fallback")))
+        series["tau_inertial"] = _stack(files, "tau_ijc")
+    return SchemeRun(scheme.name, trajectory.name, np.arange(n), t, series)
+
+
+def _statistics(
+    files: dict[str, dict[str, np.ndarray]],
+    hops: dict[str, np.ndarray],
+    scheme: Scheme,
+    sim: SimConfig,
+    runtime: RuntimeConfig,
+) -> dict[str, Any]:
+    """The run's statistics: ticks n; deadline misses (joint fallbacks, late at the plant, the
+    dynamics server's compute over its budget; total = fallbacks + late) and their rate
+    total / (6 n); late_share, the share of ticks with any of them; overruns; message counts per
+    hop; CAN counters, node counters and status; CPU s; latency percentiles per hop (µs)."""
+    plant = files["plant"]
+    n = plant["q"].shape[0]
+    fallbacks = int(np.nansum(_stack(files, "fallback")))
     plant_late = int(np.nansum(plant["late"]))
     budget = 0
     if scheme.uses_dynamics_server:
@@ -235,7 +284,11 @@ def assemble(
         ),  # n = 0: stopped in the warm start
         # ticks with at least one joint's fallback or one command late at the plant
         "late_share": round(
-            float(((np.nan_to_num(stack("fallback")) + np.nan_to_num(plant["late"])) > 0).any(axis=1).sum())
+            float(
+                ((np.nan_to_num(_stack(files, "fallback")) + np.nan_to_num(plant["late"])) > 0)
+                .any(axis=1)
+                .sum()
+            )
             / max(1, n),
             6,
         ),
@@ -262,4 +315,4 @@ def assemble(
     }
     if scheme.uses_dynamics_server:
         stats["dynamics_compute_only_us"] = percentiles_us(files["dynamics"]["compute_ns"])
-    return run, stats, hops
+    return stats

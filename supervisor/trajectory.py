@@ -167,6 +167,34 @@ def _number(value: Any, what: str, label: str) -> float:
 
 
 def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> Trajectory:
+    """The `Trajectory` of a parsed trajectory file (module docstring: its keys, the segment
+    equations and the rules); raises `TrajectoryError` naming `label`, the waypoint and joint."""
+    name, blend = _header(data, label, default_name)
+    t, q = _waypoints(data.get("waypoint"), label)
+    _check_times(t, blend, label)
+    _check_ranges(q, label)
+    if blend is None:
+        segments, peak = _quintic_segments(t, q)
+    else:
+        segments, peak = _blend_segments(t, q, blend)
+    a_peak, joint, where = peak
+    if a_peak > MAX_JOINT_ACCELERATION + _A_TOL:
+        raise _error(
+            label,
+            f"{where}: joint {joint + 1} peak acceleration {a_peak:.4g} rad/s² exceeds the "
+            f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²",
+        )
+
+    if "cut" in data:
+        segments = _cut(segments, _window(data["cut"], segments, label))
+
+    t.setflags(write=False)
+    q.setflags(write=False)
+    return Trajectory(name, source, t, q, blend, segments)
+
+
+def _header(data: dict[str, Any], label: str, default_name: str) -> tuple[str, float | None]:
+    """(name, blend s or None) of the file's top level, whose keys are all known ones."""
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise _error(
@@ -179,8 +207,11 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
     blend = None if data.get("blend") is None else _number(data["blend"], "blend", label)
     if blend is not None and not MIN_BLEND <= blend <= MAX_BLEND:
         raise _error(label, f"blend must be in [{MIN_BLEND:g}, {MAX_BLEND:g}] s, got {blend} s")
+    return name, blend
 
-    wps = data.get("waypoint")
+
+def _waypoints(wps: Any, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t (n,) s, q (n, 6) rad) of the [[waypoint]] tables, each with a number t and six q."""
     if wps is None or (isinstance(wps, list) and not wps):
         raise _error(label, "no waypoints: expected a list of [[waypoint]] tables with t and q")
     if not isinstance(wps, list) or not all(isinstance(w, dict) for w in wps):
@@ -203,9 +234,12 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
             raise _error(label, f"{where}: q must be a list of {N_JOINTS} angles (rad), got {qi!r}")
         angles.append([_number(x, f"{where}: joint {j + 1} angle", label) for j, x in enumerate(qi)])
         times.append(ti)
-    t = np.array(times)
-    q = np.array(angles)
+    return np.array(times), np.array(angles)
 
+
+def _check_times(t: np.ndarray, blend: float | None, label: str) -> None:
+    """The time rules: each t in [0, MAX_T] s, MIN_SPACING s after the one before; with a blend
+    b, t_1 ≥ b/2 and t_{i+1} − t_i ≥ b (to _T_TOL)."""
     for i in range(len(t)):
         if not 0 <= t[i] <= MAX_T:
             raise _error(label, f"waypoint {i + 1}: t must be in [0, {MAX_T:g}] s, got {t[i]} s")
@@ -230,8 +264,11 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
                     f"{t[i] - t[i - 1]:.6g} s, shorter than the blend {blend} s",
                 )
 
+
+def _check_ranges(q: np.ndarray, label: str) -> None:
+    """Every waypoint angle q[i, j] (rad) inside joint j's range of `arm_limits()`."""
     limits = arm_limits()
-    for i in range(len(t)):
+    for i in range(len(q)):
         for j in range(N_JOINTS):
             lo, hi = limits.q_min[j], limits.q_max[j]
             if not lo <= q[i, j] <= hi:
@@ -240,25 +277,6 @@ def _build(data: dict[str, Any], label: str, source: str, default_name: str) -> 
                     f"waypoint {i + 1}: joint {j + 1} angle {q[i, j]} rad is outside its "
                     f"range [{lo}, {hi}] rad",
                 )
-
-    if blend is None:
-        segments, peak = _quintic_segments(t, q)
-    else:
-        segments, peak = _blend_segments(t, q, blend)
-    a_peak, joint, where = peak
-    if a_peak > MAX_JOINT_ACCELERATION + _A_TOL:
-        raise _error(
-            label,
-            f"{where}: joint {joint + 1} peak acceleration {a_peak:.4g} rad/s² exceeds the "
-            f"arm's limit {MAX_JOINT_ACCELERATION:g} rad/s²",
-        )
-
-    if "cut" in data:
-        segments = _cut(segments, _window(data["cut"], segments, label))
-
-    t.setflags(write=False)
-    q.setflags(write=False)
-    return Trajectory(name, source, t, q, blend, segments)
 
 
 def _window(value: Any, segments, label: str) -> tuple[float, float]:
