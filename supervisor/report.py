@@ -223,61 +223,22 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
     Channel metadata holds the run's trajectory and its ``extra`` (JSON). ``metadata`` is written as
     the metadata record "ddarm", non-string values as their JSON.
     """
-    from mcap.writer import CompressionType, Writer
+    from mcap.writer import Writer
 
     runs = list(runs)
     topics = [f"/{r.scheme}/joints" for r in runs]
     if len(set(topics)) != len(topics):
         raise ValueError(f"duplicate schemes in runs: {[r.scheme for r in runs]}")
-    t0 = min((float(r.t[0]) for r in runs if len(r.t)), default=0.0)
-
-    stamps = []
-    for r in runs:
-        t = np.asarray(r.t, dtype=np.float64)
-        ns = np.rint((t - t0) * 1e9).astype(np.int64)
-        if len(ns) and (ns[0] < 0 or np.any(np.diff(ns) < 0)):
-            raise ValueError(f"{r.scheme}: t must be non-decreasing (log times would go back)")
-        stamps.append(ns)
-
-    try:
-        import zstandard  # noqa: F401
-
-        compression = CompressionType.ZSTD
-    except ImportError:  # pragma: no cover
-        compression = CompressionType.NONE
+    stamps = _log_stamps(runs)
 
     with open(path, "wb") as f:
-        writer = Writer(f, compression=compression)
+        writer = Writer(f, compression=_mcap_compression())
         writer.start(profile="", library="ddarm supervisor.report")
         schema_ids: dict[bytes, int] = {}
         channel_ids, payloads = [], []
         for r in runs:
-            names = _series_names(r)
-            schema = _json_schema(names)
-            if schema not in schema_ids:
-                schema_ids[schema] = writer.register_schema(
-                    name=MCAP_SCHEMA_NAME, encoding="jsonschema", data=schema
-                )
-            chan_meta = {"scheme": str(r.scheme), "trajectory": str(r.trajectory)}
-            try:
-                chan_meta["extra"] = json.dumps(r.extra, default=_jsonable)
-            except (TypeError, ValueError):
-                chan_meta["extra"] = json.dumps({"unserialisable": sorted(map(str, r.extra))})
-            channel_ids.append(
-                writer.register_channel(
-                    topic=f"/{r.scheme}/joints",
-                    message_encoding="json",
-                    schema_id=schema_ids[schema],
-                    metadata=chan_meta,
-                )
-            )
-            cols = {n: _rows_to_json(r.series[n]) for n in names}
-            for n, rows in cols.items():
-                if len(rows) != len(r.t):
-                    raise ValueError(f"{r.scheme}: series {n} has {len(rows)} rows, t has {len(r.t)}")
-            ks = np.asarray(r.k).tolist()
-            ts = np.asarray(r.t, dtype=np.float64).tolist()
-            payloads.append((ks, ts, cols))
+            channel_ids.append(_register_run(writer, r, schema_ids))
+            payloads.append(_run_columns(r))
 
         order = sorted((int(stamp), ri, i) for ri, st in enumerate(stamps) for i, stamp in enumerate(st))
         for log_ns, ri, i in order:
@@ -298,6 +259,61 @@ def write_mcap(path, runs: list[SchemeRun], metadata: dict) -> None:
         }
         writer.add_metadata(MCAP_METADATA_NAME, meta)
         writer.finish()
+
+
+def _log_stamps(runs: list[SchemeRun]) -> list[np.ndarray]:
+    """Per run, each tick's log time, ns: rint((t − t0)·1e9), t0 the earliest t[0] of all runs
+    (0 if none has a tick); a run whose log times would be negative or go back raises ValueError."""
+    t0 = min((float(r.t[0]) for r in runs if len(r.t)), default=0.0)
+    stamps = []
+    for r in runs:
+        t = np.asarray(r.t, dtype=np.float64)
+        ns = np.rint((t - t0) * 1e9).astype(np.int64)
+        if len(ns) and (ns[0] < 0 or np.any(np.diff(ns) < 0)):
+            raise ValueError(f"{r.scheme}: t must be non-decreasing (log times would go back)")
+        stamps.append(ns)
+    return stamps
+
+
+def _mcap_compression() -> Any:
+    """zstd if the zstandard module is there, else none."""
+    from mcap.writer import CompressionType
+
+    try:
+        import zstandard  # noqa: F401
+
+        return CompressionType.ZSTD
+    except ImportError:  # pragma: no cover
+        return CompressionType.NONE
+
+
+def _register_run(writer: Any, r: SchemeRun, schema_ids: dict[bytes, int]) -> int:
+    """Register run r's channel ``/<scheme>/joints`` (its schema once per distinct schema:
+    `schema_ids`, schema → id, is updated) with its trajectory and ``extra`` as metadata; its id."""
+    schema = _json_schema(_series_names(r))
+    if schema not in schema_ids:
+        schema_ids[schema] = writer.register_schema(name=MCAP_SCHEMA_NAME, encoding="jsonschema", data=schema)
+    chan_meta = {"scheme": str(r.scheme), "trajectory": str(r.trajectory)}
+    try:
+        chan_meta["extra"] = json.dumps(r.extra, default=_jsonable)
+    except (TypeError, ValueError):
+        chan_meta["extra"] = json.dumps({"unserialisable": sorted(map(str, r.extra))})
+    return writer.register_channel(
+        topic=f"/{r.scheme}/joints",
+        message_encoding="json",
+        schema_id=schema_ids[schema],
+        metadata=chan_meta,
+    )
+
+
+def _run_columns(r: SchemeRun) -> tuple[list[Any], list[float], dict[str, list[Any]]]:
+    """(k per tick, t per tick s, series name → its rows as JSON values) of run r; a series
+    whose row count is not len(t) raises ValueError."""
+    cols = {n: _rows_to_json(r.series[n]) for n in _series_names(r)}
+    for n, rows in cols.items():
+        if len(rows) != len(r.t):
+            raise ValueError(f"{r.scheme}: series {n} has {len(rows)} rows, t has {len(r.t)}")
+    return np.asarray(r.k).tolist(), np.asarray(r.t, dtype=np.float64).tolist(), cols
 
 
 def read_mcap(path) -> dict[str, SchemeRun]:
@@ -658,6 +674,32 @@ def figure_caption(name: str, schemes: Sequence[str] = ()) -> str:
     return f"{text} — {', '.join(named)}" if named else text
 
 
+#: report.html's style sheet (no external resource)
+_HTML_STYLE = (
+    "<style>body{font-family:sans-serif;margin:1.5em auto;max-width:1200px;padding:0 1em}"
+    "table{border-collapse:collapse;margin:.5em 0 1.2em}th,td{border:1px solid #bbb;padding:2px 8px}"
+    "th{background:#eee}.r{text-align:right}.l{text-align:left}"
+    ".figures{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:1em}"
+    "figure{margin:0}figure img{width:100%;height:auto;border:1px solid #ddd}"
+    "figcaption{font-size:.9em;color:#333}pre{background:#f6f6f6;padding:.5em;overflow:auto}</style>"
+)
+
+
+def _html_table(header: Sequence[str] | None, rows: Sequence[Sequence[str]], align: str) -> str:
+    """An HTML table of escaped cells; align: per column "l" or "r" (its cells' class)."""
+    from html import escape
+
+    def cells(tag: str, row: Sequence[str]) -> str:
+        return "".join(
+            f'<{tag} class="{"l" if a == "l" else "r"}">{escape(str(c))}</{tag}>'
+            for c, a in zip(row, align, strict=True)
+        )
+
+    body = "".join(f"<tr>{cells('td', r)}</tr>" for r in rows)
+    head = f"<thead><tr>{cells('th', header)}</tr></thead>" if header else ""
+    return f"<table>{head}<tbody>{body}</tbody></table>"
+
+
 def html_report(
     summary: dict[str, Any],
     provenance_record: dict[str, Any],
@@ -672,24 +714,10 @@ def html_report(
     resource: it opens from the folder in any browser."""
     from html import escape
 
-    plan = plan or {}
     entries = list(summary.get("schemes", []))
-    heading, sections, saturation = table2_sections(entries)
     trajectory = summary.get("trajectory") or next((e.get("trajectory") for e in entries), "")
     kind = summary.get("kind", "run")
     title = f"ddarm {kind}: {trajectory}, {', '.join(str(e.get('scheme')) for e in entries)}"
-
-    def table(header: Sequence[str] | None, rows: Sequence[Sequence[str]], align: str) -> str:
-        def cells(tag: str, row: Sequence[str]) -> str:
-            return "".join(
-                f'<{tag} class="{"l" if a == "l" else "r"}">{escape(str(c))}</{tag}>'
-                for c, a in zip(row, align, strict=True)
-            )
-
-        body = "".join(f"<tr>{cells('td', r)}</tr>" for r in rows)
-        head = f"<thead><tr>{cells('th', header)}</tr></thead>" if header else ""
-        return f"<table>{head}<tbody>{body}</tbody></table>"
-
     facts = [
         ("kind", kind),
         ("trajectory", trajectory),
@@ -703,26 +731,39 @@ def html_report(
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{escape(title)}</title>",
-        "<style>body{font-family:sans-serif;margin:1.5em auto;max-width:1200px;padding:0 1em}"
-        "table{border-collapse:collapse;margin:.5em 0 1.2em}th,td{border:1px solid #bbb;padding:2px 8px}"
-        "th{background:#eee}.r{text-align:right}.l{text-align:left}"
-        ".figures{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:1em}"
-        "figure{margin:0}figure img{width:100%;height:auto;border:1px solid #ddd}"
-        "figcaption{font-size:.9em;color:#333}pre{background:#f6f6f6;padding:.5em;overflow:auto}</style>",
+        _HTML_STYLE,
         "</head><body>",
         f"<h1>{escape(title)}</h1>",
-        table(None, [[k, str(v)] for k, v in facts if v != ""], "ll"),
+        _html_table(None, [[k, str(v)] for k, v in facts if v != ""], "ll"),
     ]
     stop = summary.get("safe_stop")
     if isinstance(stop, dict) and stop.get("reason"):
         parts.append(f'<p class="stop"><b>Safe stop</b>: {escape(str(stop["reason"]))}</p>')
-    parts.append(f"<h2>{escape(heading)}</h2>")
+    parts += _html_tables(entries)
+    parts += _html_figures(figures, plan or {})
+    config = provenance_record.get("config")
+    if config:
+        parts.append("<details><summary>Configuration (provenance.json)</summary><pre>")
+        parts.append(escape(json.dumps(config, indent=2, default=_jsonable)))
+        parts.append("</pre></details>")
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def _html_tables(entries: list[dict[str, Any]]) -> list[str]:
+    """report.html's tables: :func:`table2_sections` of the schemes' entries (the comparison
+    with the paper's anchored as #table2), then ticks, deadline misses and outcome per scheme
+    where the run counted them."""
+    from html import escape
+
+    heading, sections, saturation = table2_sections(entries)
+    parts = [f"<h2>{escape(heading)}</h2>"]
     if not sections:
         parts.append("<p>(no scheme was scored)</p>")
     for name, header, rows, align in sections:
         comparison = name.startswith("Comparison")
         parts.append(f"<h3{' id=table2' if comparison else ''}>{escape(name)}</h3>")
-        parts.append(table(header, rows, align))
+        parts.append(_html_table(header, rows, align))
     if saturation:
         parts.append(f"<p>{escape(saturation)}</p>")
     counted = [e for e in entries if isinstance(e.get("deadline_misses"), dict)]
@@ -737,24 +778,25 @@ def html_report(
             for e in counted
         ]
         parts.append("<h3>Per scheme: ticks, deadline misses (joint fallbacks + late at the plant)</h3>")
-        parts.append(table(["scheme", "ticks", "deadline misses", "outcome"], rows, "lrrl"))
-    parts.append("<h2>Figures</h2>")
-    if figures:
-        parts.append('<div class="figures">')
-        for path in figures:
-            name = Path(path).name
-            caption = figure_caption(name, plan.get(name, ()))
-            parts.append(
-                f'<figure><a href="figures/{escape(name)}"><img src="figures/{escape(name)}" '
-                f'alt="{escape(caption)}"></a><figcaption>{escape(caption)}</figcaption></figure>'
-            )
-        parts.append("</div>")
-    else:
-        parts.append("<p>No figures (the run was made with --no-figures).</p>")
-    config = provenance_record.get("config")
-    if config:
-        parts.append("<details><summary>Configuration (provenance.json)</summary><pre>")
-        parts.append(escape(json.dumps(config, indent=2, default=_jsonable)))
-        parts.append("</pre></details>")
-    parts.append("</body></html>")
-    return "\n".join(parts) + "\n"
+        parts.append(_html_table(["scheme", "ticks", "deadline misses", "outcome"], rows, "lrrl"))
+    return parts
+
+
+def _html_figures(figures: Sequence[str | Path], plan: dict[str, list[str]]) -> list[str]:
+    """report.html's figures: each as figures/NAME, linked, captioned by :func:`figure_caption`
+    with the schemes `plan` says it draws; a line saying there are none if there are none."""
+    from html import escape
+
+    parts = ["<h2>Figures</h2>"]
+    if not figures:
+        return [*parts, "<p>No figures (the run was made with --no-figures).</p>"]
+    parts.append('<div class="figures">')
+    for path in figures:
+        name = Path(path).name
+        caption = figure_caption(name, plan.get(name, ()))
+        parts.append(
+            f'<figure><a href="figures/{escape(name)}"><img src="figures/{escape(name)}" '
+            f'alt="{escape(caption)}"></a><figcaption>{escape(caption)}</figcaption></figure>'
+        )
+    parts.append("</div>")
+    return parts
