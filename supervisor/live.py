@@ -37,6 +37,9 @@ schema, except the two foxglove ones; k the trajectory's tick, t its time (k −
 (CT, RCT) the dynamics server's LIVE of k are in (or, partial, once a tick 2 N later arrives).
 Every message carries the supervisor's wall-clock time of its
 arrival as its log time (the ones made from one LIVE share it: /plant and /arm/transforms).
+
+This module is the process shell (the server, its channels, what is waiting per tick, when to
+send); what each record says is built by supervisor.live_records, pure functions of what came in.
 """
 
 from __future__ import annotations
@@ -47,17 +50,29 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
-from bus.model.arm import Link, arm_links, hinge_rotation
+from bus.model.arm import Link, arm_links
 from bus.model.config import LiveConfig, SimConfig
 from bus.model.segments import SegmentTable
 from bus.wire.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
+from supervisor.live_records import (
+    HOPS,
+    Tick,
+    frame_transforms,
+    health_record,
+    joints_record,
+    latency_record,
+    link_offsets,
+    misses_record,
+    plant_record,
+    safe_stop_record,
+    scene_update,
+    us,
+)
 
 HEALTH_PERIOD_S = 0.1  # /health and /safe_stop
 SCENE_PERIOD_S = 1.0  # /arm/scene again (for clients that connected since)
-HOPS = ("sample", "state", "torque", "command")
 #: Foxglove's WebSocket subprotocols this server speaks (foxglove-sdk 0.30: the v1 protocol of
 #: serverInfo / advertise / subscribe and binary messageData frames, under these names)
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.sdk.v1.1")
@@ -184,26 +199,6 @@ TRANSFORMS_TOPIC = "/arm/transforms"
 SCENE_TOPIC = "/arm/scene"
 
 
-def _us(ns: int) -> float | None:
-    """A hop latency in µs, None for none (−1: not in, −2: not measured)."""
-    return ns / 1e3 if ns >= 0 else None
-
-
-def _finite_or_none(x: float) -> float | None:
-    return x if math.isfinite(x) else None
-
-
-@dataclass
-class _Tick:
-    """What came in for one tick k of /latency and /deadline_misses."""
-
-    sources: set[str] = field(default_factory=set)
-    hops: dict[str, list[float | None]] = field(default_factory=lambda: {h: [None] * 6 for h in HOPS})
-    dynamics_budget: int = 0
-    plant: LivePlant | None = None  # its command hops, fallbacks and late commands
-    v_hat: tuple[float, ...] | None = None  # the dynamics server's inputs of k
-
-
 class LiveView:
     """The Foxglove server and its channels (module docstring). Thread-safe: `on_live` runs in
     the transport's callback threads, `start_scheme` and `poll` in the supervisor's loop, one at
@@ -212,7 +207,6 @@ class LiveView:
     def __init__(self, config: LiveConfig, sim: SimConfig, clock: str):
         import foxglove
         from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
-        from foxglove.messages import Vector3
 
         self.config, self.sim, self.clock = config, sim, clock
         self.every = config.every(sim.period)
@@ -227,12 +221,9 @@ class LiveView:
         self.transforms = FrameTransformsChannel(TRANSFORMS_TOPIC, context=self.context)
         self.scene = SceneUpdateChannel(SCENE_TOPIC, context=self.context)
         self.links: tuple[Link, ...] = arm_links()
-        #: each link's fixed offset from its parent (the MJCF's), for its transform
-        self.offsets = [
-            Vector3(x=float(lk.pos[0]), y=float(lk.pos[1]), z=float(lk.pos[2])) for lk in self.links
-        ]
+        self.offsets = link_offsets(self.links)  # each link's from its parent, for its transform
         self.scheme, self.label, self.n_ticks, self.uses_dynamics = "", "", 0, False
-        self.ticks: dict[int, _Tick] = {}
+        self.ticks: dict[int, Tick] = {}
         self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
         self.run_k = 0  # the newest tick of the plant's LIVE (/run)
         self.joint_newest: list[LiveJoint | None] = [None] * 6  # each joint's newest LIVE
@@ -282,14 +273,14 @@ class LiveView:
         t = self.sim.tick_time(k)
         tick = self.ticks.get(k)
         if tick is None:
-            tick = self.ticks[k] = _Tick()
+            tick = self.ticks[k] = Tick()
         tick.sources.add(msg.node)
         if isinstance(msg, LivePlant):
             self._on_plant(msg, k, t, now)
             tick.plant = msg
-            tick.hops["command"] = [_us(ns) for ns in msg.command_latency_ns]
+            tick.hops["command"] = [us(ns) for ns in msg.command_latency_ns]
         elif isinstance(msg, LiveDynamics):
-            tick.hops["state"] = [_us(ns) for ns in msg.state_latency_ns]
+            tick.hops["state"] = [us(ns) for ns in msg.state_latency_ns]
             tick.dynamics_budget = msg.budget_misses
             tick.v_hat = msg.v_hat
         expected = 2 if self.uses_dynamics else 1
@@ -299,44 +290,13 @@ class LiveView:
         self._flush(k - 2 * self.every)
 
     def _on_plant(self, msg: LivePlant, k: int, t: float, now: int) -> None:
-        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp
-
-        self._log_if_watched(
-            "/plant",
-            lambda: {
-                "k": k,
-                "t": t,
-                "q": list(msg.q),
-                "v": list(msg.v),
-                "tau": [_finite_or_none(x) for x in msg.tau],
-                "braked": list(msg.braked),
-                "stopping": msg.stopping,
-                "done": msg.done,
-                "late_commands": msg.late_commands,
-                "watchdog_trips": msg.watchdog_trips,
-            },
-            now,
-        )
+        self._log_if_watched("/plant", lambda: plant_record(msg, k, t), now)
         self.run_k = k
         if msg.braked != self.braked:
             self.braked = msg.braked
             self._scene_due = 0.0  # redraw now: a braked link turns red
-        if not self.transforms.has_sinks():
-            return
-        stamp = Timestamp(now // 1_000_000_000, now % 1_000_000_000)
-        transforms = []
-        for link, offset, angle in zip(self.links, self.offsets, msg.q, strict=True):
-            w, x, y, z = hinge_rotation(link, angle)
-            transforms.append(
-                FrameTransform(
-                    timestamp=stamp,
-                    parent_frame_id=link.parent,
-                    child_frame_id=link.name,
-                    translation=offset,
-                    rotation=Quaternion(x=x, y=y, z=z, w=w),
-                )
-            )
-        self.transforms.log(FrameTransforms(transforms=transforms), log_time=now)
+        if self.transforms.has_sinks():
+            self.transforms.log(frame_transforms(self.links, self.offsets, msg.q, now), log_time=now)
 
     def next_due(self) -> float:
         """CLOCK_MONOTONIC s of poll's next update (/health, /safe_stop or the scene)."""
@@ -354,13 +314,13 @@ class LiveView:
         if mono >= self._health_due:
             self._health_due = mono + HEALTH_PERIOD_S
             now = time.time_ns()
-            self._log("/health", self._health(supervisor, mono), now)
-            self._log("/safe_stop", self._safe_stop(supervisor), now)
+            self._log("/health", health_record(supervisor, mono), now)
+            self._log("/safe_stop", safe_stop_record(supervisor, self.braked), now)
             if self.scheme:  # (a scheme configured)
                 self._log("/run", self._run_record(self.run_k), now)
         if mono >= self._scene_due and self.scene.has_sinks():
             self._scene_due = mono + SCENE_PERIOD_S
-            self.scene.log(self._scene_update(), log_time=time.time_ns())
+            self.scene.log(scene_update(self.links, self.braked), log_time=time.time_ns())
 
     # -- the records ---------------------------------------------------------------------------
 
@@ -387,54 +347,20 @@ class LiveView:
             "every": self.every,
         }
 
-    def _send_tick(self, k: int, tick: _Tick, now: int) -> None:
+    def _send_tick(self, k: int, tick: Tick, now: int) -> None:
+        """Send tick k's /joints (once the plant's LIVE is in), /latency and /deadline_misses,
+        its sample and torque hops each joint's newest."""
         t = self.sim.tick_time(k)
         for j, newest in enumerate(self.joint_newest):
             if newest is not None:
-                tick.hops["sample"][j] = _us(newest.sample_latency_ns)
-                tick.hops["torque"][j] = _us(newest.torque_latency_ns)
+                tick.hops["sample"][j] = us(newest.sample_latency_ns)
+                tick.hops["torque"][j] = us(newest.torque_latency_ns)
         if tick.plant is not None:
-            self._log_if_watched("/joints", lambda: self._joints_record(k, t, tick), now)
-        self._log_if_watched(
-            "/latency", lambda: {"k": k, "t": t, **{f"{h}_us": v for h, v in tick.hops.items()}}, now
-        )
-        plant = tick.plant  # (a partial tick without it: nothing counted yet)
-        fallbacks = list(plant.fallbacks) if plant is not None else [0] * 6
-        late = plant.late_commands if plant is not None else 0
-        self._log_if_watched(
-            "/deadline_misses",
-            lambda: {
-                "k": k,
-                "t": t,
-                "joint_fallbacks": fallbacks,
-                "late_at_plant": late,
-                "dynamics_budget": tick.dynamics_budget,
-                "total": sum(fallbacks) + late,
-            },
-            now,
-        )
-
-    def _joints_record(self, k: int, t: float, tick: _Tick) -> dict[str, Any]:
-        """/joints at tick k: the plant's side of each joint, v̂, q_d(t) of the trajectory."""
-        plant = tick.plant
-        assert plant is not None
-        q_d: list[float | None] = [table.evaluate(t)[0] for table in self.tables] or [None] * 6
-        if tick.v_hat is not None:
-            v_hat: list[float | None] = list(tick.v_hat)
-        else:  # no dynamics server (IJC): each joint's newest
-            v_hat = [None if newest is None else newest.v_hat for newest in self.joint_newest]
-        return {
-            "k": k,
-            "t": t,
-            "q": list(plant.q_meas),
-            "q_d": q_d,
-            "error": [None if d is None else d - q for d, q in zip(q_d, plant.q_meas, strict=True)],
-            "v_hat": v_hat,
-            "tau": [_finite_or_none(x) for x in plant.tau],
-            "saturated": list(plant.saturated),
-            "fallback": list(plant.fallback),
-            "deadline_misses": list(plant.fallbacks),
-        }
+            self._log_if_watched(
+                "/joints", lambda: joints_record(k, t, tick, self.tables, self.joint_newest), now
+            )
+        self._log_if_watched("/latency", lambda: latency_record(k, t, tick), now)
+        self._log_if_watched("/deadline_misses", lambda: misses_record(k, t, tick), now)
 
     def _flush(self, before: int | None) -> None:
         """Send, partial, every tick below `before` (None: all) that is still waiting."""
@@ -443,97 +369,6 @@ class LiveView:
             if before is not None and k >= before:
                 break
             self._send_tick(k, self.ticks.pop(k), now)
-
-    def _health(self, supervisor: Any, mono: float) -> dict[str, Any]:
-        from supervisor.node import NODES
-
-        nodes = {}
-        for name in NODES:
-            status = supervisor.status.get(name)
-            seen = supervisor.last_seen.get(name)
-            nodes[name] = {
-                "state": (status.state if status is not None else None) or "unknown",
-                "age_ms": round((mono - seen) * 1e3, 1) if seen is not None else None,
-                "lost": name in supervisor.lost,
-                "error": (status.error if status is not None else None) or "",
-            }
-        return {"watching": bool(supervisor.watching), "nodes": nodes}
-
-    def _safe_stop(self, supervisor: Any) -> dict[str, Any]:
-        plant = supervisor.status.get("plant")
-        report = plant.safe_stop if plant is not None else None
-        if report is not None and report.complete_tick is not None:
-            state = "stopped"
-        elif supervisor.stopping or report is not None:
-            state = "stopping"
-        elif supervisor.watching:
-            state = "active"
-        else:
-            state = "idle"
-        braked = list(self.braked)
-        if plant is not None and plant.braked is not None:  # the plant's heartbeat: 1-based axes
-            braked = [j + 1 in plant.braked for j in range(6)]
-        return {
-            "state": state,
-            "reason": report.reason if report is not None else None,
-            "started_tick": report.started_tick if report is not None else None,
-            "complete_tick": report.complete_tick if report is not None else None,
-            "braked": braked,
-            "duration_s": report.duration_s if report is not None else None,
-        }
-
-    def _scene_update(self) -> Any:
-        """Each link's shapes (bus.model.arm: from the MJCF) as a frame-locked entity in its frame."""
-        from foxglove.messages import (
-            Color,
-            CubePrimitive,
-            CylinderPrimitive,
-            Pose,
-            Quaternion,
-            SceneEntity,
-            SceneUpdate,
-            SpherePrimitive,
-            Vector3,
-        )
-
-        entities = []
-        for j, link in enumerate(self.links):
-            if self.braked[j]:
-                color = Color(r=0.85, g=0.15, b=0.1, a=1.0)
-            else:
-                shade = 0.55 + 0.07 * (j % 2)
-                color = Color(r=shade, g=shade, b=shade + 0.1, a=1.0)
-            cylinders, spheres, cubes = [], [], []
-            for shape in link.shapes:
-                pose = Pose(
-                    position=Vector3(x=float(shape.pos[0]), y=float(shape.pos[1]), z=float(shape.pos[2])),
-                    orientation=Quaternion(
-                        x=float(shape.quat[1]),
-                        y=float(shape.quat[2]),
-                        z=float(shape.quat[3]),
-                        w=float(shape.quat[0]),
-                    ),
-                )
-                size = Vector3(x=float(shape.size[0]), y=float(shape.size[1]), z=float(shape.size[2]))
-                if shape.kind == "cylinder":
-                    cylinders.append(
-                        CylinderPrimitive(pose=pose, size=size, bottom_scale=1.0, top_scale=1.0, color=color)
-                    )
-                elif shape.kind == "sphere":
-                    spheres.append(SpherePrimitive(pose=pose, size=size, color=color))
-                else:
-                    cubes.append(CubePrimitive(pose=pose, size=size, color=color))
-            entities.append(
-                SceneEntity(
-                    frame_id=link.name,
-                    id=link.name,
-                    frame_locked=True,
-                    cylinders=cylinders,
-                    spheres=spheres,
-                    cubes=cubes,
-                )
-            )
-        return SceneUpdate(entities=entities)
 
 
 def start_live_view(config: LiveConfig, sim: SimConfig, clock: str) -> LiveView | None:
