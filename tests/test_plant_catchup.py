@@ -78,7 +78,7 @@ def test_on_time_samples_without_a_command_still_trip_the_watchdog(plant):
         on_time_tick(node, clock, samples, joints=[0, 1, 3, 4, 5])
     assert node.plant.braked.tolist() == [False, False, True, False, False, False]
     assert node.counters["watchdog_trips"] == 1 and node.counters["overruns"] == 0
-    assert int(node.watchdog["3"]) == 21 + M  # its newest command was of row 20
+    assert int(node.watchdog.trips["3"]) == 21 + M  # its newest command was of row 20
 
 
 def test_a_stall_does_not_hide_a_silent_axis_for_long(plant):

@@ -349,10 +349,10 @@ def test_the_realtime_watchdog_trips_an_axis_without_a_usable_command_newer_than
         node = PlantNode(t, SIM, RuntimeConfig(clock="realtime"))
         node.on_configure(Control(command="configure", label="rt", n_ticks=100, q0=tuple(Q_POSE.tolist())))
         m = SIM.safety.watchdog_ticks
-        node.newest_usable_tick[:] = [30, 30, 30, 30 - 1, 30, 30]
+        node.watchdog.newest_usable[:] = [30, 30, 30, 30 - 1, 30, 30]
         node._realtime_watchdog(30 + m)  # joint 4's newest is 29 < 30: tripped
         assert node.plant.braked.tolist() == [False, False, False, True, False, False]
-        assert node.watchdog == {"4": 30 + m} and node.counters["watchdog_trips"] == 1
+        assert node.watchdog.trips == {"4": 30 + m} and node.counters["watchdog_trips"] == 1
 
 
 def test_safe_stop_mid_run_damps_and_brakes_every_axis_and_ends_the_run(rig, tmp_path):

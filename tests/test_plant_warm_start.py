@@ -17,7 +17,8 @@ from bus.transports.transport import TransportConfig
 from bus.wire.control_plane import Control
 from bus.wire.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
 from plant_sim import node as plant_node
-from plant_sim.node import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, PlantNode
+from plant_sim.node import PlantNode
+from plant_sim.warm_start import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME
 
 SIM = SimConfig()
 PERIOD_NS = round(SIM.period * 1e9)
@@ -53,14 +54,14 @@ def tick(node, clock, samples, on_time=range(6), late=(), tau=1.0):
     node.on_timeout()
     k = samples[-1].header.k
     for when, joints in ((PERIOD_NS // 4, on_time), (PERIOD_NS * 19 // 20, late)):
-        clock.ns = node.t0_ns + (node.k if not node.warming else node.warm_k) * PERIOD_NS + when
+        clock.ns = node.t0_ns + (node.k if not node.warming else node.warm.k) * PERIOD_NS + when
         for j in joints:
             node.handle(
                 KEYS.command(j),
                 encode_command(j, k, k * SIM.period, k * SIM.period, clock.ns, tau, 0),
                 clock.ns,
             )
-    clock.ns = node.t0_ns + (node.k + 1 if not node.warming else node.warm_k + 1) * PERIOD_NS
+    clock.ns = node.t0_ns + (node.k + 1 if not node.warming else node.warm.k + 1) * PERIOD_NS
 
 
 def test_the_warm_start_ends_on_warm_on_time_ticks_in_a_row_and_names_the_start_tick(plant):
@@ -70,9 +71,9 @@ def test_the_warm_start_ends_on_warm_on_time_ticks_in_a_row_and_names_the_start_
     tick(node, clock, samples, on_time=[0, 1, 3, 4, 5], late=[2])  # joint 3 late: the row restarts
     for _ in range(WARM_ON_TIME):
         tick(node, clock, samples)
-    assert node.warm_status is None  # the last one's commands are judged at the next sample
+    assert node.warm.status is None  # the last one's commands are judged at the next sample
     tick(node, clock, samples)
-    warm = node.warm_status
+    warm = node.warm.status
     assert warm is not None and warm["ended_by"] == "on_time" and warm["on_time_in_a_row"] == WARM_ON_TIME
     start = 31 + WARM_ON_TIME + LEAD
     assert warm["start_tick"] == start and warm["seconds"] == pytest.approx(start * SIM.period)
@@ -95,10 +96,10 @@ def test_the_warm_start_ends_on_warm_on_time_ticks_in_a_row_and_names_the_start_
 
 def test_without_on_time_ticks_the_warm_start_ends_at_its_limit(plant):
     node, clock, samples, _ = plant
-    while node.warm_status is None:
+    while node.warm.status is None:
         tick(node, clock, samples, on_time=[], late=range(6))  # every command late
-    assert node.warm_status["ended_by"] == "limit" and node.warm_status["on_time_in_a_row"] == 0
-    assert node.warm_status["start_tick"] == round(WARM_MAX_S / SIM.period) + LEAD
+    assert node.warm.status["ended_by"] == "limit" and node.warm.status["on_time_in_a_row"] == 0
+    assert node.warm.status["start_tick"] == round(WARM_MAX_S / SIM.period) + LEAD
     assert node.counters["watchdog_trips"] == 0 and not node.plant.braked.any()  # not armed yet
 
 

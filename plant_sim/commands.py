@@ -1,0 +1,219 @@
+"""The amplifiers' command intake: which COMMAND or LOST is joint j's input of tick k, and how
+it is taken (plant_sim.node feeds it the messages; no transport here).
+
+Unusable commands. A LOST of a COMMAND (lockstep: the fault layer's stand-in for a dropped one)
+or a COMMAND whose τ is NaN or ±inf is not taken: the amplifier keeps holding its last torque
+(no new event). Either counts as joint j's input of tick k (the lockstep tick can advance) and
+is counted: `lost_commands`, `bad_commands`. A finite τ beyond the limit is clamped, as always.
+A COMMAND whose header contradicts its key or itself (a damaged message that still decodes:
+joint ≠ the key's, sample_time ≠ k·T, sim_time not in [k·T, k·T + MAX_COMMAND_LATENCY]) is bad
+too, counted also in `corrupt_commands`, and filed under the key's joint and its sample's tick
+(`addressee`). A command for an axis its watchdog braked is counted in `commands_to_braked`
+and not taken (0 N·m recorded).
+
+When a usable command takes effect (an event (absolute substep, τ) in `pending`):
+
+  lockstep  at simulated time max(its sim_time, kT + compute_delay), rounded up to a physics
+            substep; a later instant falls into a later period. Late if that is more than
+            apply_deadline after its sample.
+  realtime  at the substep of its arrival after the published sample; late if it arrived more
+            than apply_deadline after its sample was published.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from bus.model.config import SimConfig
+from bus.wire.messages import (
+    FLAG_FALLBACK,
+    FLAG_SATURATED,
+    LATENCY_NOT_MEASURED,
+    Command,
+    Lost,
+    hop_latency_ns,
+)
+from plant_sim.plant import Plant
+from plant_sim.watchdog import AmplifierWatchdog
+
+#: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
+MAX_COMMAND_LATENCY = 1.0
+
+
+def key_joint(key: str) -> int | None:
+    """The 0-based joint a command key names (…/command/{j}, 1-based), None if it names none."""
+    try:
+        return int(key.rsplit("/", 1)[1]) - 1
+    except ValueError:
+        return None
+
+
+def addressee(
+    key: str, msg: Command | Lost, period: float, base: int, newest_cmd_tick: np.ndarray, k_now: int
+) -> tuple[int, int, bool]:
+    """(joint, row tick, corrupt) of a COMMAND or LOST that arrived on `key`, for a plant at row
+    k_now whose row 0 is wire tick `base`; newest_cmd_tick: each joint's newest row with an input.
+
+    A damaged message can still decode (bus.transports.faults: one bit flipped). The key names the
+    joint; the header must agree, carry sample_time = k·T, and (a COMMAND) a sim_time in
+    [k·T, k·T + MAX_COMMAND_LATENCY]. One flipped field is then found and the message is
+    "corrupt" (held like a non-finite τ): a wrong joint → the key's; a wrong k → the tick of
+    its sample_time if that is a tick the joint still owes (so the lockstep tick it answers
+    is not left waiting)."""
+    h = msg.header
+    j, k, corrupt = h.joint, h.k, False  # k: the wire tick until the end
+    j_key = key_joint(key)
+    if j_key is not None and j != j_key and 0 <= j_key < 6:
+        j, corrupt = j_key, True
+    tol = 1e-6 * period
+    if not abs(h.sample_time - k * period) <= tol:
+        corrupt = True
+        if math.isfinite(h.sample_time) and 0.0 <= h.sample_time < 2.0**32 * period:
+            k_rec = round(h.sample_time / period)
+            due = newest_cmd_tick[j] + base < k_rec <= k_now + base  # a tick it still owes
+            if abs(k_rec * period - h.sample_time) <= tol and due:
+                k = k_rec  # k was the damaged field (an exponent flip of sample_time is not)
+    if isinstance(msg, Command) and not (
+        -tol <= h.sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
+    ):
+        corrupt = True
+    return j, k - base, corrupt
+
+
+class CommandIntake:
+    """The six amplifiers' inputs over one run: what each took, when, and which are in for the
+    current tick. Writes the plant record's command fields (plant_sim.node.PLANT_FIELDS)."""
+
+    def __init__(
+        self,
+        sim: SimConfig,
+        lockstep: bool,
+        plant: Plant,
+        watchdog: AmplifierWatchdog,
+        counters: dict[str, int],
+    ):
+        self.sim, self.lockstep, self.plant, self.watchdog = sim, lockstep, plant, watchdog
+        self.counters = counters
+        self.n_sub = sim.substeps_per_tick
+        self.h_ns = round(sim.physics_substep * 1e9)
+        self.pending: list[list[tuple[int, float]]] = [[] for _ in range(6)]  # (absolute substep, τ)
+        self.got = np.zeros(6, dtype=bool)  # joint j's input of the current tick is in
+        self.newest_cmd_tick = np.full(6, -1)  # newest tick with a command or LOST (dups are stale)
+        self.last_tau = np.zeros(6)  # the torque each amplifier last took, N·m
+        self.fallbacks_per_joint = np.zeros(6, dtype=np.int64)  # fallback commands taken, by joint
+
+    def take(
+        self,
+        msg: Command | Lost,
+        to: tuple[int, int, bool],
+        recv_ns: int,
+        k: int,
+        rec: dict[str, np.ndarray],
+        last_publish_ns: int,
+        apply_deadline: float,
+        now_ns: Callable[[], int],
+    ) -> bool:
+        """A COMMAND or LOST for `to` = (joint j, tick kc, corrupt) (`addressee`), arrived at
+        recv_ns (CLOCK_MONOTONIC ns), with the plant at tick k, its last sample out at
+        last_publish_ns; now_ns reads the clock for the realtime apply instant. True when this
+        completes the inputs of tick k (lockstep: the period can be integrated)."""
+        j, kc, corrupt = to
+        lockstep = self.lockstep
+        if j >= 6 or kc <= self.newest_cmd_tick[j] or kc > k:
+            self.counters["stale_commands"] += 1
+            return False
+        self.newest_cmd_tick[j] = kc
+        if isinstance(msg, Lost):
+            self.counters["lost_commands"] += 1
+            rec["lost"][kc, j] = 1.0
+            return self._hold(j, kc, k, rec)
+        rec["cmd_recv_ns"][kc, j] = recv_ns
+        latency = hop_latency_ns(recv_ns, msg.header.send_ns)
+        rec["cmd_latency_ns"][kc, j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
+        if corrupt or not math.isfinite(msg.tau):
+            self.counters["bad_commands"] += 1
+            if corrupt:
+                self.counters["corrupt_commands"] += 1
+            rec["bad"][kc, j] = 1.0
+            return self._hold(j, kc, k, rec)
+        self.counters["commands"] += 1
+        self.watchdog.usable(j, kc)
+        rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
+        if msg.flags & FLAG_FALLBACK:
+            self.fallbacks_per_joint[j] += 1  # the joint's deadline misses, as the live view shows them
+        rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0
+        if self.plant.is_braked(j):  # the amplifier is off for good this run
+            self.counters["commands_to_braked"] += 1
+            rec["tau"][kc, j] = 0.0
+            return self._taken(j, kc, k)
+        tau = self.plant.clamp_one(j, msg.tau)
+        rec["tau"][kc, j] = tau
+        h = msg.header
+        if lockstep:
+            t_apply = max(h.sim_time, h.sample_time + self.sim.compute_delay)
+            substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)
+            late = t_apply - h.sample_time > apply_deadline + 1e-12
+        else:
+            offset_ns = recv_ns - last_publish_ns
+            substep = k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
+            late = (recv_ns - int(rec["publish_ns"][kc])) > apply_deadline * 1e9
+        rec["apply_substep"][kc, j] = substep - kc * self.n_sub
+        rec["applied_ns"][kc, j] = recv_ns if lockstep else now_ns()
+        rec["late"][kc, j] = 1.0 if late else 0.0
+        if late:
+            self.counters["late_commands"] += 1
+        self.pending[j].append((substep, tau))
+        self.last_tau[j] = tau
+        return self._taken(j, kc, k)
+
+    def _hold(self, j: int, kc: int, k: int, rec: dict[str, np.ndarray]) -> bool:
+        """Joint j's input of tick kc is unusable (LOST or non-finite): the amplifier holds."""
+        rec["tau"][kc, j] = 0.0 if self.plant.is_braked(j) else self.last_tau[j]
+        if kc == k:
+            self.watchdog.unusable(j)
+        return self._taken(j, kc, k)
+
+    def _taken(self, j: int, kc: int, k: int) -> bool:
+        if kc == k and not self.got[j]:
+            self.got[j] = True
+            return bool(self.got.all())
+        return False
+
+    def new_tick(self) -> None:
+        """The current tick's sample is out: no input of it is in (braked axes' neither)."""
+        self.got[:] = False
+
+    def events(self, k: int) -> list[list[tuple[int, float]]]:
+        """Period k's amplifier events, (substep within the period, τ) per joint, taken out of
+        `pending` (an event due before the period takes effect at its substep 0)."""
+        start, end = k * self.n_sub, (k + 1) * self.n_sub
+        events: list[list[tuple[int, float]]] = []
+        for j in range(6):
+            now_ev = [(max(0, s - start), tau) for s, tau in self.pending[j] if s < end]
+            self.pending[j] = [(s, tau) for s, tau in self.pending[j] if s >= end]
+            events.append(now_ev)
+        return events
+
+    def stop_events(self, k: int, first: bool) -> list[list[tuple[int, float]]]:
+        """Period k of a safe stop: in its first period the events before the stop's substep
+        stand (`cut` dropped the rest), later none; `pending` is emptied."""
+        start = k * self.n_sub
+        events: list[list[tuple[int, float]]] = [[] for _ in range(6)]
+        if first:
+            events = [
+                [(max(0, s - start), tau) for s, tau in ev if s < start + self.n_sub] for ev in self.pending
+            ]
+        self.pending = [[] for _ in range(6)]
+        return events
+
+    def cut(self, substep: int) -> None:
+        """A safe stop from absolute substep `substep` on: drop the events due from then."""
+        self.pending = [[(s, tau) for s, tau in ev if s < substep] for ev in self.pending]
+
+    def trip(self, j: int) -> None:
+        """Axis j's watchdog braked it: its amplifier is off (no events, 0 N·m held)."""
+        self.pending[j] = []
+        self.last_tau[j] = 0.0
