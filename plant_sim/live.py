@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import NamedTuple
 
 import numpy as np
 
@@ -19,22 +18,13 @@ from bus.node import Recorder
 from bus.wire.messages import encode_live_plant
 
 
-class LiveFlags(NamedTuple):
-    """The plant's state a LIVE row carries beside the row's own."""
-
-    braked: np.ndarray  # bool per axis
-    stopping: bool
-    done: bool
-    late_commands: int
-    watchdog_trips: int
-    fallbacks: np.ndarray  # fallback commands taken, per joint
-
-
 class LiveRows:
     """The row awaiting its commands, and the payload of each row the live view carries."""
 
-    def __init__(self, every: int):
-        self.every = every  # rows
+    def __init__(self, every: int, counters: dict[str, int], fallbacks: np.ndarray):
+        """Every `every`-th row; the node's counters (late_commands, watchdog_trips) and each
+        joint's fallback commands taken, as they grow."""
+        self.every, self.counters, self.fallbacks = every, counters, fallbacks
         self.held: tuple[int, float, np.ndarray, np.ndarray] | None = None  # (row, t s, q rad, v rad/s)
 
     def at_sample(
@@ -43,22 +33,30 @@ class LiveRows:
         sample: tuple[float, np.ndarray, np.ndarray],
         rec: Recorder | None,
         stop_k0: int | None,
-        flags: LiveFlags,
+        braked: np.ndarray,
+        done: bool,
         now_ns: Callable[[], int],
     ) -> bytes | None:
         """At sample k = (time s, q, v): the LIVE of row k − 1 if it is one the live view carries
         (`row`), else None; and hold row k's state if it is one."""
-        payload = self.row(k, rec, stop_k0, flags, now_ns)
+        payload = self.row(k, rec, stop_k0, braked, done, now_ns)
         if k % self.every == 0:
             self.held = (k, *sample)
         return payload
 
     def row(
-        self, k: int, rec: Recorder | None, stop_k0: int | None, flags: LiveFlags, now_ns: Callable[[], int]
+        self,
+        k: int,
+        rec: Recorder | None,
+        stop_k0: int | None,
+        braked: np.ndarray,
+        done: bool,
+        now_ns: Callable[[], int],
     ) -> bytes | None:
         """The LIVE of the held row if it is row k − 1 (its period is over: sample k is due, or
         the run ended at k), else None; the row is let go either way. stop_k0: the tick a safe
-        stop began at (the plant record ends there), None without one."""
+        stop began at (the plant record ends there), None without one; braked: the brakes
+        engaged; done: the run is."""
         held, self.held = self.held, None
         if held is None or held[0] != k - 1:
             return None
@@ -77,13 +75,13 @@ class LiveRows:
             v_row,
             tau,
             latency,
-            flags.braked,
-            flags.stopping,
-            flags.done,
-            flags.late_commands,
-            flags.watchdog_trips,
+            braked,
+            stop_k0 is not None,
+            done,
+            self.counters["late_commands"],
+            self.counters["watchdog_trips"],
             q_meas=q_meas,
             saturated=saturated == 1.0,  # (NaN: not in yet)
             fallback=fallback == 1.0,
-            fallbacks=flags.fallbacks,
+            fallbacks=self.fallbacks,
         )
