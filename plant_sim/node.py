@@ -159,7 +159,7 @@ class PlantNode(PlantLoop):
             self.counters["safe_stops"] += 1
             self.done = True
             self._brake_all()
-            self.stop = self.stop or SafeStop(self.sim, "", 0, 0, {}, {}, record=False)
+            self.stop = self.stop or SafeStop(self.sim, "", 0, 0, {}, {}, record=False)  # (k0 0)
             self.stop.status = SafeStop.in_error_status(reason, self.k, self.plant.data.qpos)
         elif self.state != State.ACTIVE or self.done or self.rec is None:
             self.publish_status(

@@ -5,6 +5,7 @@ trajectory's row 0. Driven through the node's handlers on an inproc bus with a f
 nothing here depends on this host's timing."""
 
 import json
+import math
 
 import fake_clock
 import numpy as np
@@ -18,7 +19,7 @@ from bus.wire.control_plane import Control
 from bus.wire.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
 from plant_sim import node as plant_node
 from plant_sim.node import PlantNode
-from plant_sim.warm_start import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME
+from plant_sim.warm_start import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, WarmStart
 
 SIM = SimConfig()
 PERIOD_NS = round(SIM.period * 1e9)
@@ -113,3 +114,28 @@ def test_a_safe_stop_during_the_warm_start_is_complete_at_once(plant):
     st = node.stop_status
     assert st["complete_tick"] == 0 and st["brake_cause"] == ["warm_start"] * 6 and "warm start" in st["note"]
     assert json.loads(json.dumps(statuses[-1]))["safe_stop"]["complete_tick"] == 0
+
+
+def test_the_warm_start_core_names_the_start_tick_once_and_ends_there():
+    """plant_sim.warm_start.WarmStart on its own: ticks and commands in, the start tick out."""
+    warm, deadline = WarmStart(SIM.period), 0.9 * SIM.period
+    for k in range(WARM_ON_TIME):
+        warm.published(k * PERIOD_NS)
+        warm.command(5, 5, k, 1.0, k * PERIOD_NS + deadline * 1e9 + 1, deadline)  # late: not on time
+        for j in range(6):
+            warm.command(j, j, k, math.nan if j == 0 and k == 0 else 1.0, k * PERIOD_NS + 1000, deadline)
+        assert not warm.close() and warm.status is None
+    warm.published(WARM_ON_TIME * PERIOD_NS)
+    for j in range(6):
+        warm.command(j, j, WARM_ON_TIME, 1.0, WARM_ON_TIME * PERIOD_NS + 1000, deadline)
+    assert warm.close() and warm.start_tick == WARM_ON_TIME + 1 + LEAD  # tick 0's NaN: not on time
+    assert warm.status == {
+        "start_tick": WARM_ON_TIME + 1 + LEAD,
+        "seconds": round((WARM_ON_TIME + 1 + LEAD) * SIM.period, 6),
+        "ended_by": "on_time",
+        "on_time_in_a_row": WARM_ON_TIME,
+    }
+    while not warm.over:
+        warm.published(0)
+        assert not warm.close()  # named once
+    assert warm.k == warm.start_tick
