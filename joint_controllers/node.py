@@ -32,6 +32,10 @@ counted) and also `warmup_misses`; they do not add to the row. Lockstep is warm 
 Nor do the misses of a host stall add to it (`stall_misses`): the joint woke a period past its
 deadline, or the plant published the tick's sample (or the next) overdue, catching up after its
 own host stalled (every process of the host frozen for tens of ms, then a burst of samples).
+
+This module is the process shell; its pure parts, each without transport: the algorithm
+(joint_controllers.controller), the rows it records (.records), the trajectory as it arrives
+(.trajectory), the warm start's bookkeeping (.warm_start) and the misses' (.misses).
 """
 
 from __future__ import annotations
@@ -41,8 +45,7 @@ import time
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
-from bus.model.segments import Segment, SegmentTable
-from bus.node import Recorder, RoleNode, State, warm_start_tick
+from bus.node import RoleNode, State, warm_start_tick
 from bus.transports.transport import Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
@@ -58,36 +61,27 @@ from bus.wire.messages import (
     Torque,
     encode_command,
     encode_joint_state,
-    encode_live_joint,
-    hop_latency_ns,
 )
 from joint_controllers.controller import JointController
+from joint_controllers.misses import MissRow, PlantSchedule
+from joint_controllers.records import JointRecorder
+from joint_controllers.trajectory import TrajectorySegments
+from joint_controllers.warm_start import WarmStart
 
-JOINT_FIELDS: dict[str, tuple[int, ...]] = {
-    "q": (),
-    "q_hat": (),
-    "v_hat": (),
-    "q_d": (),
-    "v_d": (),
-    "a_d": (),
-    "u": (),
-    "tau_ijc": (),
-    "tau": (),
-    "fallback": (),
-    "saturated": (),
-    "late_torque": (),
-    "sample_recv_ns": (),
-    "sample_latency_ns": (),
-    "torque_recv_ns": (),
-    "torque_latency_ns": (),
-    "command_sent_ns": (),
-}
-
-
-#: Realtime: the misses-in-a-row stop counts once this many torques in a row were on time ...
-WARM_ON_TIME = 50
-#: ... or this long after the joint's first sample of the run, s.
-WARM_MAX_S = 2.0
+#: what a joint counts (besides bus.node's drops), zeroed at each configure
+JOINT_COUNTERS = (
+    "deadline_misses",
+    "late_torques",
+    "samples",
+    "stray",
+    "lost_samples",
+    "stall_misses",
+    "stale_samples",
+    "bad_torques",
+    "warmup_misses",
+    "warm_start_samples",
+    "warm_start_misses",
+)
 
 
 class JointNode(RoleNode):
@@ -106,41 +100,23 @@ class JointNode(RoleNode):
         self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.wire.messages: LIVE)
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
-        self.listen(self.keys.sample)
-        self.listen(self.keys.torque)
-        self.listen(self.keys.segment(joint))
-        self.listen(self.keys.start)  # the warm start's start tick (realtime)
-        self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
-        self.last_warm_k: int | None = None  # newest warm-start sample handled (wire tick)
-        # a warm-start tick waiting for τ: (wire k, sample_time, sim_time, deadline_ns, τ_ijc)
-        self.warm_pending: tuple[int, float, float, int, float] | None = None
-        self.segments: dict[int, Segment] = {}
-        self.expected_segments = -1
+        for key in (self.keys.sample, self.keys.torque, self.keys.segment(joint), self.keys.start):
+            self.listen(key)  # (start: the warm start's start tick, realtime)
+        self.trajectory = TrajectorySegments(joint)  # this joint's segments, before activate
         self.controller: JointController | None = None
-        self.rec: Recorder | None = None
-        self.pending: tuple[int, float, float, int] | None = (
-            None  # k, sample_time, sample sim_time, deadline_ns
-        )
+        self.rec: JointRecorder | None = None
+        self.counters.update(dict.fromkeys(JOINT_COUNTERS, 0))
+        self._new_run()
+
+    def _new_run(self) -> None:
+        """The per-run state of the tick, as before a run's first sample."""
+        lockstep = self.runtime.clock == "lockstep"
+        self.warm_start = WarmStart(lockstep)  # where row 0 is on the wire; warm-start ticks
+        self.misses = MissRow(warm=lockstep)  # the misses-in-a-row stop's count and warm-up
+        self.schedule = PlantSchedule(self.runtime.overrun_threshold, self.sim.period)  # realtime
+        self.pending: tuple[int, float, float, int] | None = None  # k, sample_time, sim_time, deadline_ns
         self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
         self.last_k = -1  # the newest row whose sample was handled
-        self.plant_t0_ns: int | None = None  # the plant's schedule: wire tick K due at t0 + K·T
-        self.counters.update(
-            deadline_misses=0,
-            late_torques=0,
-            samples=0,
-            stray=0,
-            lost_samples=0,
-            stall_misses=0,
-            stale_samples=0,
-            bad_torques=0,
-            warmup_misses=0,
-            warm_start_samples=0,
-            warm_start_misses=0,
-        )
-        self.consecutive_misses = 0
-        self.on_time_in_a_row = 0
-        self.first_sample_ns: int | None = None
-        self.warm = runtime.clock == "lockstep"
         self.fault: dict[str, Any] | None = None
 
     def on_configure(self, body: Control) -> None:
@@ -149,29 +125,14 @@ class JointNode(RoleNode):
         self.scheme = Scheme.parse(body.scheme)
         self.n_ticks = body.n_ticks
         self.q0 = body.q0[self.joint]
-        self.expected_segments = body.segments[self.joint]
-        self.segments = {}
+        self.trajectory = TrajectorySegments(self.joint, body.segments[self.joint])
         self.controller = None
-        self.pending = None
-        self.rec = Recorder(self.n_ticks, JOINT_FIELDS)
-        for c in self.counters:
-            self.counters[c] = 0
-        self.consecutive_misses = 0
-        self.on_time_in_a_row = 0
-        self.first_sample_ns = None
-        self.warm = self.runtime.clock == "lockstep"
-        self.fault = None
-        self.base = 0 if self.runtime.clock == "lockstep" else None
-        self.last_warm_k = None
-        self.warm_pending = None
-        self.pending_overdue = False
-        self.plant_t0_ns = None
-        self.last_k = -1
+        self.rec = JointRecorder(self.n_ticks)
+        self.counters.update(dict.fromkeys(self.counters, 0))  # all of them, bus.node's too
+        self._new_run()
 
     def on_activate(self, body: Control) -> None:
-        if len(self.segments) != self.expected_segments:
-            raise RuntimeError(f"has {len(self.segments)} of {self.expected_segments} trajectory segments")
-        table = SegmentTable([self.segments[i] for i in sorted(self.segments)])
+        table = self.trajectory.table()  # (a missing segment refuses activate)
         self.controller = JointController(self.joint, self.scheme, self.sim, table, self.q0)
 
     def on_deactivate(self, body: Control) -> None:
@@ -180,10 +141,10 @@ class JointNode(RoleNode):
         self.end_of_activity()
         self.controller = None
         self.pending = None
-        self.warm_pending = None  # its deadline must not fire once the controller is gone
+        self.warm_start.pending = None  # its deadline must not fire once the controller is gone
 
     def status_extra(self) -> dict[str, Any]:
-        extra: dict[str, Any] = {"segments": len(self.segments), "expected_segments": self.expected_segments}
+        extra = self.trajectory.status()
         if self.fault is not None:
             extra["fault"] = self.fault
         return extra
@@ -198,16 +159,16 @@ class JointNode(RoleNode):
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
         if isinstance(msg, SegmentMsg):
-            if self.state == State.INACTIVE and msg.segment.joint == self.joint:
-                self.segments[msg.index] = msg.segment
-                if len(self.segments) == self.expected_segments:
-                    self.publish_status(**self.status_extra())
+            if self.state == State.INACTIVE and self.trajectory.add(msg):  # complete: say so at once
+                self.publish_status(**self.status_extra())
             return
         if self.state != State.ACTIVE or self.controller is None or self.rec is None:
             return
         start = warm_start_tick(key, msg, self.keys)
         if start is not None:
-            self._start_at(start)
+            late = self.warm_start.name_start(start)
+            if late is not None:
+                self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=late)
         elif isinstance(msg, Sample):
             self._on_sample(msg, recv_ns)
         elif isinstance(msg, Torque):
@@ -226,33 +187,14 @@ class JointNode(RoleNode):
         elif msg.lost_type == MessageType.TORQUE and self.pending is not None and self.pending[0] == h.k:
             self._fallback()
 
-    def _start_at(self, start: int) -> None:
-        """The plant named the trajectory's start tick (its STATUS): wire tick `start` is row 0."""
-        if self.base is not None:
-            return
-        self.base = start
-        if self.last_warm_k is not None and self.last_warm_k >= start:
-            self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=self.last_warm_k)
-
-    def _overdue(self, msg: Sample) -> bool:
-        """Realtime: the plant published this sample late, catching up after a stall of its own
-        host (sent more than overrun_threshold · T after its due time t0 + K·T, t0 being the
-        earliest send − K·T seen). The ticks around such a stall miss their torques for a reason
-        that is the host's, not the links' or the dynamics server's: their misses are counted
-        apart (stall_misses), as the plant's amplifier watchdog does not count such ticks."""
-        if self.runtime.clock != "realtime":
-            return False
-        t0 = msg.header.send_ns - round(msg.header.sample_time * 1e9)
-        if self.plant_t0_ns is None or t0 < self.plant_t0_ns:
-            self.plant_t0_ns = t0
-        return t0 - self.plant_t0_ns > self.runtime.overrun_threshold * self.sim.period * 1e9
-
     def _on_sample(self, msg: Sample, recv_ns: int) -> None:
-        overdue = self._overdue(msg)
-        if self.base is None or msg.header.k < self.base:
+        h = msg.header
+        overdue = self.runtime.clock == "realtime" and self.schedule.overdue(h.send_ns, h.sample_time)
+        base = self.warm_start.base
+        if base is None or h.k < base:
             self._warm_sample(msg, recv_ns)
             return
-        k = msg.header.k - self.base
+        k = h.k - base
         if not 0 <= k < self.n_ticks or self.controller is None or self.rec is None:
             self.counters["stray"] += 1
             return
@@ -264,41 +206,30 @@ class JointNode(RoleNode):
             self._fallback(host_stalled=self.pending_overdue or overdue)
         self.pending_overdue = overdue
         self.counters["samples"] += 1
-        if self.first_sample_ns is None:
-            self.first_sample_ns = recv_ns
+        self.misses.sampled(recv_ns)
         j = self.joint
         v_meas = None if math.isnan(msg.v_meas[j]) else msg.v_meas[j]
         st = self.controller.update(k, msg.q_meas[j], v_meas)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
-        rec = self.rec
-        rec["q"][k], rec["q_hat"][k], rec["v_hat"][k] = st.q, st.q_hat, st.v_hat
-        rec["q_d"][k], rec["v_d"][k], rec["a_d"][k], rec["u"][k] = st.q_d, st.v_d, st.a_d, st.u
-        rec["tau_ijc"][k] = st.tau_ijc
-        rec["sample_recv_ns"][k] = recv_ns
-        rec["sample_latency_ns"][k] = hop_latency_ns(recv_ns, msg.header.send_ns)
-        h = msg.header
+        self.rec.sample(k, st, recv_ns, h.send_ns)
         if not self.scheme.uses_dynamics_server:
-            self._command(k, h.sample_time, h.sim_time, st.tau_ijc, 0)
+            self._command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0, k)
             return
-        sim_time = h.sim_time + self.runtime.latency("state")
-        self.state_pub.put(
-            encode_joint_state(
-                self.joint, h.k, h.sample_time, sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u
-            )
-        )
+        sim_time, now = h.sim_time + self.runtime.latency("state"), time.monotonic_ns()
+        self.state_pub.put(encode_joint_state(j, h.k, h.sample_time, sim_time, now, st.q, st.v_hat, st.u))
         self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.deadlines.torque_wait * 1e9))
 
     def _on_torque(self, msg: Torque, recv_ns: int) -> None:
-        wp = self.warm_pending
+        ws, wp = self.warm_start, self.warm_start.pending
         if wp is not None and msg.header.k == wp[0]:  # a warm-start tick's τ
-            self.warm_pending = None
+            ws.pending = None
             tau = msg.tau[self.joint]
-            self._send_command(wp[0], wp[1], msg.header.sim_time, tau if math.isfinite(tau) else wp[4], 0)
+            self._command(wp[0], wp[1], msg.header.sim_time, tau if math.isfinite(tau) else wp[4], 0)
             return
-        if self.base is None or msg.header.k < self.base:
+        if ws.base is None or msg.header.k < ws.base:
             return  # a warm-start tick's τ after its deadline
-        k = msg.header.k - self.base
+        k = msg.header.k - ws.base
         if self.pending is None or self.pending[0] != k:
             self.counters["late_torques"] += 1
             if self.rec is not None and 0 <= k < self.n_ticks:
@@ -306,8 +237,7 @@ class JointNode(RoleNode):
             return
         _, sample_time, _, _ = self.pending
         assert self.rec is not None
-        self.rec["torque_recv_ns"][k] = recv_ns
-        self.rec["torque_latency_ns"][k] = hop_latency_ns(recv_ns, msg.header.send_ns)
+        self.rec.torque(k, recv_ns, msg.header.send_ns)
         deadline_sim = sample_time + self.deadlines.torque_wait
         if self.runtime.clock == "lockstep" and msg.header.sim_time > deadline_sim + 1e-12:
             self.rec["late_torque"][k] = 1.0
@@ -319,143 +249,88 @@ class JointNode(RoleNode):
             self._fallback()
             return
         self.pending = None
-        self.consecutive_misses = 0
-        self.on_time_in_a_row += 1
-        if self.on_time_in_a_row >= WARM_ON_TIME:
-            self.warm = True
-        self._command(k, sample_time, msg.header.sim_time, tau, 0)
+        self.misses.on_time()
+        self._command(msg.header.k, sample_time, msg.header.sim_time, tau, 0, k)
 
     def _fallback(self, host_stalled: bool = False) -> None:
-        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. N misses
-        in a row (max_consecutive_misses) ask for a safe stop; a miss because a host stalled
-        (host_stalled: the joint woke a period or more past its deadline, or the sample of the
-        tick, or the next, came out overdue: `_overdue`) is counted apart and does not add to
-        the row; nor does a miss before the joint is warm (module docstring)."""
-        assert self.pending is not None and self.rec is not None
+        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. A row of
+        max_consecutive_misses asks for a safe stop; a miss while cold, or because a host stalled
+        (host_stalled: the joint woke a period past its deadline, or the sample of the tick or
+        the next came out overdue: PlantSchedule), is counted apart, not in the row (MissRow)."""
+        base = self.warm_start.base
+        assert self.pending is not None and self.rec is not None and base is not None
         k, sample_time, sample_sim_time, _ = self.pending
         self.pending = None
         self.counters["deadline_misses"] += 1
-        self.on_time_in_a_row = 0
-        if not self.warm and self.first_sample_ns is not None:
-            self.warm = time.monotonic_ns() - self.first_sample_ns >= WARM_MAX_S * 1e9
-        if host_stalled:
-            self.counters["stall_misses"] += 1
-        elif not self.warm:
-            self.counters["warmup_misses"] += 1
-        else:
-            self.consecutive_misses += 1
-            if self.consecutive_misses >= self.runtime.max_consecutive_misses:
-                self._raise_fault("deadline_misses", k, consecutive=self.consecutive_misses)
-        self._command(
-            k,
-            sample_time,
-            max(sample_sim_time, sample_time + self.deadlines.torque_wait),
-            float(self.rec["tau_ijc"][k]),
-            FLAG_FALLBACK,
-        )
+        apart = self.misses.miss(time.monotonic_ns(), host_stalled)
+        if apart is not None:
+            self.counters[apart] += 1
+        elif self.misses.consecutive >= self.runtime.max_consecutive_misses:
+            self._raise_fault("deadline_misses", k, consecutive=self.misses.consecutive)
+        at = max(sample_sim_time, sample_time + self.deadlines.torque_wait)  # the deadline's sim time
+        self._command(k + base, sample_time, at, float(self.rec["tau_ijc"][k]), FLAG_FALLBACK, k)
 
-    def _send_command(
-        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int
-    ) -> tuple[float, bool, int]:
-        """COMMAND τ (clamped to the limit) for wire tick wire_k: (τ sent, saturated, send ns)."""
-        assert self.controller is not None
-        tau_applied, saturated = self.controller.torque_command(tau)
+    def _command(
+        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int, k: int | None = None
+    ) -> None:
+        """COMMAND τ (clamped to the limit) for wire tick wire_k. Of row k (wire tick k + base):
+        recorded, then LIVE of the row if due; k None (a warm-start tick): nothing recorded."""
+        assert self.controller is not None and self.rec is not None
+        tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
         if saturated:
             flags |= FLAG_SATURATED
         now = time.monotonic_ns()
-        self.command_pub.put(
-            encode_command(
-                self.joint,
-                wire_k,
-                sample_time,
-                sim_time + self.runtime.latency("command"),
-                now,
-                tau_applied,
-                flags,
-            )
-        )
-        return tau_applied, saturated, now
-
-    def _command(self, k: int, sample_time: float, sim_time: float, tau: float, flags: int) -> None:
-        """COMMAND for row k (wire tick k + base), recorded."""
-        assert self.rec is not None and self.base is not None
-        tau_applied, saturated, now = self._send_command(k + self.base, sample_time, sim_time, tau, flags)
-        rec = self.rec
-        rec["tau"][k] = tau_applied
-        rec["fallback"][k] = 1.0 if flags & FLAG_FALLBACK else 0.0
-        rec["saturated"][k] = 1.0 if saturated else 0.0
-        rec["command_sent_ns"][k] = now
+        sim_time += self.runtime.latency("command")
+        self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
+        if k is None:
+            return
+        fallback = bool(flags & FLAG_FALLBACK)
+        self.rec.command(k, tau, fallback, saturated, now)
         if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
-            self._publish_live(k, sample_time, saturated, bool(flags & FLAG_FALLBACK))
-
-    def _publish_live(self, k: int, sample_time: float, saturated: bool, fallback: bool) -> None:
-        """LIVE of row k (the live view, bus.wire.messages): its q, q_d, v̂, the τ sent, its flags,
-        the sample and torque hops it measured, its deadline misses so far."""
-        assert self.rec is not None and self.live_pub is not None
-        rec = self.rec
-        self.live_pub.put(
-            encode_live_joint(
-                self.joint,
-                k,
-                sample_time,
-                time.monotonic_ns(),
-                float(rec["q"][k]),
-                float(rec["q_d"][k]),
-                float(rec["v_hat"][k]),
-                float(rec["tau"][k]),
-                int(rec["sample_latency_ns"][k]),
-                int(rec["torque_latency_ns"][k]),
-                saturated,
-                fallback,
-                self.counters["deadline_misses"],
-            )
-        )
+            misses = self.counters["deadline_misses"]
+            live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
+            self.live_pub.put(live)
 
     def _warm_sample(self, msg: Sample, recv_ns: int) -> None:
         """A warm-start sample (module docstring): the loop on a position hold at q(0), with the
         sample's wire tick; nothing recorded."""
         assert self.controller is not None
         h = msg.header
-        if self.last_warm_k is not None and h.k <= self.last_warm_k:  # handled already
+        if not self.warm_start.take(h.k):  # handled already
             self.counters["stale_samples"] += 1
             return
-        if self.warm_pending is not None:  # the previous warm tick's τ never came
+        if self.warm_start.pending is not None:  # the previous warm tick's τ never came
             self._warm_fallback()
         self.counters["warm_start_samples"] += 1
-        self.last_warm_k = h.k
         j = self.joint
         st = self.controller.hold(msg.q_meas[j], None if math.isnan(msg.v_meas[j]) else msg.v_meas[j])
         if not self.scheme.uses_dynamics_server:
-            self._send_command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0)
+            self._command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0)
             return
-        self.state_pub.put(
-            encode_joint_state(j, h.k, h.sample_time, h.sim_time, time.monotonic_ns(), st.q, st.v_hat, st.u)
-        )
+        now = time.monotonic_ns()
+        self.state_pub.put(encode_joint_state(j, h.k, h.sample_time, h.sim_time, now, st.q, st.v_hat, st.u))
         deadline = recv_ns + round(self.deadlines.torque_wait * 1e9)
-        self.warm_pending = (h.k, h.sample_time, h.sim_time, deadline, st.tau_ijc)
+        self.warm_start.pending = (h.k, h.sample_time, h.sim_time, deadline, st.tau_ijc)
 
     def _warm_fallback(self) -> None:
-        assert self.warm_pending is not None
-        k, sample_time, sim_time, _, tau_ijc = self.warm_pending
-        self.warm_pending = None
+        assert self.warm_start.pending is not None
+        k, sample_time, sim_time, _, tau_ijc = self.warm_start.pending
+        self.warm_start.pending = None
         self.counters["warm_start_misses"] += 1
-        self._send_command(k, sample_time, sim_time + self.deadlines.torque_wait, tau_ijc, FLAG_FALLBACK)
+        self._command(k, sample_time, sim_time + self.deadlines.torque_wait, tau_ijc, FLAG_FALLBACK)
 
     def next_timeout(self) -> float:
         if self.runtime.clock != "realtime":
             return 0.05
-        if self.pending is not None:
-            return (self.pending[3] - time.monotonic_ns()) / 1e9
-        if self.warm_pending is not None:
-            return (self.warm_pending[3] - time.monotonic_ns()) / 1e9
-        return 0.05
+        pending = self.pending or self.warm_start.pending  # (the row's tick first)
+        return 0.05 if pending is None else (pending[3] - time.monotonic_ns()) / 1e9
 
     def on_timeout(self) -> None:
         now = time.monotonic_ns()
-        if self.state != State.ACTIVE or self.controller is None:
+        if self.state != State.ACTIVE or self.controller is None or self.runtime.clock != "realtime":
             return
-        if self.warm_pending is not None and self.runtime.clock == "realtime" and now >= self.warm_pending[3]:
+        if self.warm_start.pending is not None and now >= self.warm_start.pending[3]:
             self._warm_fallback()
-        if self.pending is not None and self.runtime.clock == "realtime" and now >= self.pending[3]:
+        if self.pending is not None and now >= self.pending[3]:
             stalled = now - self.pending[3] > self.sim.period * 1e9  # this host stalled us
             self._fallback(host_stalled=stalled or self.pending_overdue)

@@ -12,7 +12,8 @@ from bus.transports.inproc import InProcTransport
 from bus.transports.transport import TransportConfig
 from bus.wire import messages as m
 from joint_controllers import node as joint_node
-from joint_controllers.node import WARM_MAX_S, WARM_ON_TIME, JointNode
+from joint_controllers.misses import WARM_MAX_S, WARM_ON_TIME
+from joint_controllers.node import JointNode
 
 SIM = SimConfig(period=0.01)
 KEYS = m.KeySpace()
@@ -79,11 +80,11 @@ def test_a_cold_start_misses_many_in_a_row_without_a_stop_then_the_row_counts(st
     for k in range(20):  # cold: 20 misses in a row, 4 × the stop's N = 5
         tick(node, clock, k, on_time=False)
     assert node.counters["deadline_misses"] == node.counters["warmup_misses"] == 20
-    assert node.fault is None and not node.warm
+    assert node.fault is None and not node.misses.warm
     for k in range(20, 20 + WARM_ON_TIME):  # 50 on time: warm
-        assert not node.warm
+        assert not node.misses.warm
         tick(node, clock, k, on_time=True)
-    assert node.warm
+    assert node.misses.warm
     k0 = 20 + WARM_ON_TIME
     for k in range(k0, k0 + 5):  # now 5 misses in a row stop the arm
         tick(node, clock, k, on_time=False)
@@ -100,7 +101,7 @@ def test_a_joint_never_on_time_is_warm_after_two_seconds_and_then_stops(started)
         assert node.fault is None, k
     for k in range(ticks_cold, ticks_cold + 5):
         tick(node, clock, k, on_time=False)
-    assert node.warm and node.fault is not None and node.fault["kind"] == "deadline_misses"
+    assert node.misses.warm and node.fault is not None and node.fault["kind"] == "deadline_misses"
     assert node.counters["warmup_misses"] >= ticks_cold - 1
 
 
@@ -111,7 +112,7 @@ def test_misses_on_samples_the_plant_published_overdue_do_not_add_to_the_row(sta
     node, clock = started
     for k in range(WARM_ON_TIME):
         tick(node, clock, k, on_time=True)
-    assert node.warm
+    assert node.misses.warm
     k = WARM_ON_TIME
     clock.ns += 30 * 10_000_000  # the host stalls for 30 periods
     for k in range(WARM_ON_TIME, WARM_ON_TIME + 30):  # the catch-up: 30 samples 0.1 ms apart
@@ -120,7 +121,7 @@ def test_misses_on_samples_the_plant_published_overdue_do_not_add_to_the_row(sta
     assert node.fault is None
     assert node.counters["deadline_misses"] == node.counters["stall_misses"] == 29
     k0 = WARM_ON_TIME + 30  # back on schedule (t0 + k·T) with the next sample
-    clock.ns = node.plant_t0_ns + k0 * 10_000_000
+    clock.ns = node.schedule.t0_ns + k0 * 10_000_000
     for k in range(k0, k0 + 5):
         tick(node, clock, k, on_time=False)
     assert node.fault is not None and node.fault["kind"] == "deadline_misses"
@@ -130,7 +131,7 @@ def test_misses_on_samples_the_plant_published_overdue_do_not_add_to_the_row(sta
 def test_lockstep_is_warm_from_the_first_tick(monkeypatch):
     with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup-ls")) as transport:
         node = JointNode(0, transport, SIM, RuntimeConfig(clock="lockstep"))
-        assert node.warm
+        assert node.misses.warm
 
 
 def test_warm_start_samples_run_a_position_hold_unrecorded_until_the_start_tick(joint):
@@ -150,7 +151,7 @@ def test_warm_start_samples_run_a_position_hold_unrecorded_until_the_start_tick(
     start_at(node, 40)
     for k in range(30, 45):
         tick(node, clock, k, on_time=True)
-    assert node.base == 40 and node.fault is None
+    assert node.warm_start.base == 40 and node.fault is None
     assert node.counters["warm_start_samples"] == 40 and node.counters["samples"] == 5
     assert np.isfinite(node.rec["q"][:5]).all() and np.isnan(node.rec["q"][5:]).all()
     assert [c.header.k for c in commands][-5:] == list(range(40, 45))  # wire ticks on the wire
