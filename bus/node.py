@@ -1,17 +1,13 @@
 """How every process behaves on the bus: lifecycle, control commands, status and heartbeat.
 
-Lifecycle (ros2_control's, with physical meaning), driven by the supervisor's CONTROL messages:
-
-    UNCONFIGURED --configure--> INACTIVE --activate--> ACTIVE (torque enabled)
-    ACTIVE --deactivate--> INACTIVE --cleanup--> UNCONFIGURED
-    any --shutdown--> FINALIZED          any --(error)--> ERROR
-
-`TRANSITIONS` is that table; a command not in it for the current state is refused (reported
-in STATUS, state unchanged). Each node publishes STATUS on `ddarm/status/{node}` every
-`heartbeat_period` (the heartbeat, from a thread of its own) and at once after each transition
-(with "ack": the command). A role's handlers run in the transport's callback threads, one at
-a time under the node's lock (so they never need locks of their own); `serve()`'s thread runs
-the role's timed work (deadlines, the realtime plant's clock) under the same lock.
+The lifecycle and the hooks a role implements are bus.lifecycle's (State, TRANSITIONS,
+RoleHooks; State and TRANSITIONS are importable from here too). A command not in TRANSITIONS for
+the current state is refused (reported in STATUS, state unchanged). Each node publishes STATUS
+on `ddarm/status/{node}` every `heartbeat_period` (the heartbeat, from a thread of its own) and
+at once after each transition (with "ack": the command). A role's handlers run in the
+transport's callback threads, one at a time under the node's lock (so they never need locks of
+their own); `serve()`'s thread runs the role's timed work (deadlines, the realtime plant's
+clock) under the same lock.
 """
 
 from __future__ import annotations
@@ -27,11 +23,11 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
+from bus.lifecycle import TRANSITIONS, RoleHooks, State
 from bus.model.config import RuntimeConfig, SimConfig
 from bus.transports.transport import ProtocolError, ProtocolVersionError, Publisher, Transport
 from bus.wire.control_plane import Control
@@ -57,32 +53,14 @@ ORPHAN_FACTOR = 3.0
 ORPHAN_MIN_S = 5.0
 
 
-class State(StrEnum):
-    UNCONFIGURED = "unconfigured"
-    INACTIVE = "inactive"
-    ACTIVE = "active"
-    FINALIZED = "finalized"
-    ERROR = "error"
-
-
 #: The nodes of a run, by name: the supervisor (listed first: it is started first, as the hub
 #: peer), the plant, the dynamics server and the six joint boards.
 NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
 
-#: (state, command) -> next state. "shutdown" is allowed from every state.
-TRANSITIONS: dict[tuple[State, str], State] = {
-    (State.UNCONFIGURED, "configure"): State.INACTIVE,
-    (State.INACTIVE, "configure"): State.INACTIVE,
-    (State.INACTIVE, "activate"): State.ACTIVE,
-    (State.ACTIVE, "deactivate"): State.INACTIVE,
-    (State.INACTIVE, "deactivate"): State.INACTIVE,
-    (State.INACTIVE, "cleanup"): State.UNCONFIGURED,
-    **{(s, "shutdown"): State.FINALIZED for s in State},
-}
 
-
-class Node:
-    """Base of a role's process. Subclasses implement the on_* hooks; `serve()` runs it."""
+class Node(RoleHooks):
+    """Base of a role's process. Subclasses implement the hooks (bus.lifecycle.RoleHooks);
+    `serve()` runs it."""
 
     heartbeat_period = 0.05  # s
     #: Below this many seconds to a deadline, serve() polls the inbox instead of a timed lock
@@ -105,8 +83,7 @@ class Node:
         self._status_lock = threading.Lock()
         self._status_pub = transport.publisher(self.keys.status(name), reliable=True)
         self._seq = 0
-        self._stop = threading.Event()
-        self._heartbeat = threading.Thread(target=self._beat, name=f"{name}-heartbeat", daemon=True)
+        self._heartbeat = Heartbeat(self)  # (started by serve())
         self._lock = threading.RLock()
         self._wakeup = threading.Condition(self._lock)
         self._wake_at = math.inf
@@ -168,17 +145,6 @@ class Node:
                 body["peers"] = self.transport.peer_count()
             self._status_pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
 
-    def _beat(self) -> None:
-        while not self._stop.wait(self.heartbeat_period):
-            try:
-                self.publish_status(**self.status_extra())
-            except Exception:  # a closed transport at shutdown ends the heartbeat
-                return
-            self.check_orphaned()
-
-    def check_orphaned(self) -> None:
-        """Called after each heartbeat (RoleNode: stop when the supervisor is gone)."""
-
     # -- the loop ------------------------------------------------------------------------------
 
     def serve(self) -> None:
@@ -198,8 +164,7 @@ class Node:
             try:
                 self._serve_inbox(*claim)
             finally:
-                self._stop.set()
-                self._heartbeat.join(timeout=1.0)
+                self._heartbeat.stop(join=True)
             return
         try:
             with self._lock:
@@ -223,8 +188,7 @@ class Node:
                     if self.next_deadline() <= time.monotonic():
                         self.on_timeout()
         finally:
-            self._stop.set()
-            self._heartbeat.join(timeout=1.0)
+            self._heartbeat.stop(join=True)
 
     def _serve_inbox(self, receive_one: Callable[[float], bool | None], wake: Callable[[], None]) -> None:
         """serve() on a claimed inbox: wait in receive_one until the next deadline (at most
@@ -299,10 +263,7 @@ class Node:
             return
         if command == "activate":
             self._cpu0, self._wall0 = time.process_time(), time.monotonic()
-            if self.gc_mode in ("freeze", "disable"):
-                gc.collect()
-                gc.freeze()  # what exists now is never scanned again
-                gc.disable()  # no collection pauses while torque is enabled
+            hold_gc(self.gc_mode)
         try:
             getattr(self, f"on_{command}")(body)
         except Exception as e:
@@ -319,28 +280,12 @@ class Node:
             "counters_json": json.dumps(self.counters),  # what it counted (drops, misses, trips, ...)
             "status_json": json.dumps(self.status_extra(), default=str),
         }
-        fault_stats = getattr(self.transport, "fault_stats", None)
-        if fault_stats is not None:  # a FaultyTransport: what it injected here, per link
-            for link, stats in fault_stats().items():
-                meta.update({f"fault_{link}_{k}": v for k, v in stats.items()})
-        can_stats = getattr(self.transport, "can_stats", None)
-        if can_stats is not None:  # a LinkRouter with CAN links: their frame counters
-            for link, stats in can_stats().items():
-                meta.update({f"can_{link}_{k}": v for k, v in stats.items() if isinstance(v, int)})
-        mq_stats = getattr(self.transport, "mq_stats", None)
-        if mq_stats is not None:  # a LinkRouter with same-host links: sends dropped on a full inbox
-            for link, stats in mq_stats().items():
-                meta[f"mq_{link}_drops"] = int(sum(stats["drops"].values()))
+        meta.update(transport_meta(self.transport))
         return meta
-
-    def resend_telemetry(self, body: Control) -> None:
-        """CONTROL resend_telemetry: nodes that send telemetry (RoleNode) put it again."""
 
     def end_of_activity(self) -> None:
         """Called by roles at deactivate: re-enable the garbage collector if it was held off."""
-        if self.gc_mode in ("freeze", "disable"):
-            gc.enable()
-            gc.unfreeze()
+        release_gc(self.gc_mode)
 
     def fail(self, reason: str, detail: str = "") -> None:
         """Enter ERROR and say why (the supervisor fails the run with this reason)."""
@@ -349,49 +294,68 @@ class Node:
         self.publish_status(**({"detail": detail} if detail else {}))
 
     def close(self) -> None:
-        self._stop.set()
+        self._heartbeat.stop(join=False)
         self.transport.close()
 
-    # -- hooks for the roles -------------------------------------------------------------------
 
-    def next_timeout(self) -> float:
-        """Seconds until the role wants on_timeout without a message (default 50 ms)."""
-        return 0.05
+def hold_gc(mode: str) -> None:
+    """At activate, with gc_mode "freeze"/"disable": collect once, then no collector while ACTIVE."""
+    if mode in ("freeze", "disable"):
+        gc.collect()
+        gc.freeze()  # what exists now is never scanned again
+        gc.disable()  # no collection pauses while torque is enabled
 
-    def on_timeout(self) -> None:
-        pass
 
-    def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        pass
+def release_gc(mode: str) -> None:
+    """At deactivate: the collector back on, if hold_gc held it off."""
+    if mode in ("freeze", "disable"):
+        gc.enable()
+        gc.unfreeze()
 
-    def status_extra(self) -> dict[str, Any]:
-        """Extra fields for STATUS (e.g. progress)."""
-        return {}
 
-    def ack_extra(self, command: str) -> dict[str, Any]:
-        """Extra fields for the STATUS that acknowledges `command` (after its transition)."""
-        return {}
+class Heartbeat(threading.Thread):
+    """`node`'s STATUS every node.heartbeat_period s (read at each beat: a role may set it after
+    construction), each followed by node.check_orphaned(), until `stop`. A daemon thread."""
 
-    commands: tuple[str, ...] = ()
-    """CONTROL commands this role handles itself in any state (not lifecycle transitions)."""
+    def __init__(self, node: Node):
+        super().__init__(name=f"{node.name}-heartbeat", daemon=True)
+        self.node = node
+        self.stopped = threading.Event()
 
-    def on_command(self, command: str, body: Control) -> None:
-        """Handle one of `commands` (runs under the node's lock, like every handler)."""
+    def run(self) -> None:
+        node = self.node
+        while not self.stopped.wait(node.heartbeat_period):
+            try:
+                node.publish_status(**node.status_extra())
+            except Exception:  # a closed transport at shutdown ends the heartbeat
+                return
+            node.check_orphaned()
 
-    def on_configure(self, body: Control) -> None:
-        pass
+    def stop(self, join: bool) -> None:
+        """No beat after this one; with join, wait (at most 1 s) for the thread to end."""
+        self.stopped.set()
+        if join:
+            self.join(timeout=1.0)
 
-    def on_activate(self, body: Control) -> None:
-        pass
 
-    def on_deactivate(self, body: Control) -> None:
-        pass
-
-    def on_cleanup(self, body: Control) -> None:
-        pass
-
-    def on_shutdown(self, body: Control) -> None:
-        pass
+def transport_meta(transport: Transport) -> dict[str, Any]:
+    """What the transport counted, for telemetry: a FaultyTransport's injections per link
+    (fault_{link}_{stat}), a LinkRouter's CAN frame counters (can_{link}_{stat}) and its sends
+    dropped on a full same-host inbox (mq_{link}_drops); {} for a plain transport."""
+    meta: dict[str, Any] = {}
+    fault_stats = getattr(transport, "fault_stats", None)
+    if fault_stats is not None:
+        for link, stats in fault_stats().items():
+            meta.update({f"fault_{link}_{k}": v for k, v in stats.items()})
+    can_stats = getattr(transport, "can_stats", None)
+    if can_stats is not None:
+        for link, stats in can_stats().items():
+            meta.update({f"can_{link}_{k}": v for k, v in stats.items() if isinstance(v, int)})
+    mq_stats = getattr(transport, "mq_stats", None)
+    if mq_stats is not None:
+        for link, stats in mq_stats().items():
+            meta[f"mq_{link}_drops"] = int(sum(stats["drops"].values()))
+    return meta
 
 
 class RoleNode(Node):

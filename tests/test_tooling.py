@@ -58,7 +58,8 @@ BUS_ROOMS = {
     "wire": {"errors", "model"},
     "can": {"errors", "model", "wire"},
     "transports": {"errors", "model", "wire", "can"},
-    "node": {"errors", "model", "wire", "transports"},
+    "lifecycle": {"errors", "model", "wire"},
+    "node": {"errors", "model", "wire", "transports", "lifecycle"},
 }
 #: known inversions, to undo (issue #17): the configuration checks its link and fault specs with
 #: the transports' own parsers (imported lazily inside RuntimeConfig's checks)
