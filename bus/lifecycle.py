@@ -9,8 +9,9 @@ Lifecycle (ros2_control's, with physical meaning), driven by the supervisor's CO
 `TRANSITIONS` is that table; a command not in it for the current state is refused. `RoleHooks`
 is what a role may override, each with its default: the lifecycle callbacks (on_configure …
 on_shutdown, run before the transition they name: an exception refuses it and enters ERROR),
-its own commands, its message and timeout handlers, and the extra fields of its STATUS. Every
-hook runs under the node's lock, one at a time, so a role needs no locks of its own.
+its own commands, its message and timeout handlers, and the extra fields of its STATUS. The
+handlers (on_*, next_timeout) run under the node's lock, one at a time, so a role needs no locks
+of its own; status_extra and check_orphaned are called from the heartbeat thread too, without it.
 """
 
 from __future__ import annotations

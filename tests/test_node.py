@@ -138,3 +138,56 @@ def test_a_role_that_never_heard_its_supervisor_is_an_orphan_after_the_orphan_ti
         heard.check_orphaned()
         assert never.state == State.FINALIZED and never.counters["orphaned"] == 1
         assert heard.state == State.UNCONFIGURED and "orphaned" not in heard.counters
+
+
+def test_the_transports_counters_go_into_telemetry_by_link():
+    """transport_meta: a plain transport adds nothing; fault, CAN and same-host counters are
+    named by link (CAN: its integer counters only)."""
+    from bus.node import transport_meta
+
+    class Counting:
+        def fault_stats(self):
+            return {"fieldbus": {"dropped": 3}}
+
+        def can_stats(self):
+            return {"wiring": {"frames": 7, "bus_state": "active"}}
+
+        def mq_stats(self):
+            return {"wiring": {"drops": {"plant": 2, "joint1": 1}}}
+
+    assert transport_meta(object()) == {}
+    assert transport_meta(Counting()) == {
+        "fault_fieldbus_dropped": 3,
+        "can_wiring_frames": 7,
+        "mq_wiring_drops": 3,
+    }
+
+
+@pytest.mark.parametrize("mode", ["default", "freeze", "disable"])
+def test_the_collector_is_held_off_only_in_the_modes_that_ask_for_it(mode):
+    import gc
+
+    from bus.node import hold_gc, release_gc
+
+    assert gc.isenabled()
+    try:
+        hold_gc(mode)
+        assert gc.isenabled() == (mode == "default")
+    finally:
+        release_gc(mode)
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_the_heartbeat_beats_at_the_period_set_after_construction_until_stopped(bus):
+    node = Probe(bus)
+    seen = statuses(bus)
+    node.heartbeat_period = 0.01  # as a role sets it, after Node's construction
+    node._heartbeat.start()
+    end = time.monotonic() + 10  # 2 beats take 20 ms; a loaded host may take longer
+    while time.monotonic() < end and len(seen) < 2:
+        time.sleep(0.01)
+    node._heartbeat.stop(join=True)
+    assert len(seen) >= 2 and not node._heartbeat.is_alive()
+    beats = len(seen)
+    time.sleep(0.05)
+    assert len(seen) == beats  # none after stop
