@@ -38,10 +38,10 @@ def test_the_supervisor_asks_again_for_a_file_not_in_after_the_ack_and_gets_it(t
     import numpy as np
     import pytest
 
-    from supervisor import node as supervisor_node
+    from supervisor import collection
     from supervisor.node import StepTimeout, SupervisorNode
 
-    monkeypatch.setattr(supervisor_node, "TELEMETRY_REASK_S", 0.3)
+    monkeypatch.setattr(collection, "TELEMETRY_REASK_S", 0.3)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-telemetry-reask")) as transport:
         sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
         sup.heartbeat_timeout = 60.0  # this joint3 is a stand-in that sends no heartbeats
