@@ -72,7 +72,7 @@ class InboxHandlers:
     """What each message in a SupervisorNode's inbox does: a table from key (the launcher's
     death reports, the operator's e-stops: raw payloads) and else from message type (STATUS,
     TELEMETRY, a LIVE off its key) to a short handler that updates the node and reports trouble
-    to it (`sup._trouble`). Handlers run in the node's loop; `on_live` in a transport thread."""
+    to it (`sup.trouble`). Handlers run in the node's loop; `on_live` in a transport thread."""
 
     def __init__(self, sup: SupervisorNode):
         self.sup = sup
@@ -114,9 +114,9 @@ class InboxHandlers:
                 self.sup.telemetry.expected[node] = list(body.telemetry or ())
         self.sup.clocks.on_status(node, body, time.monotonic_ns())
         if body.state == "error":
-            self.sup._trouble("error", node, f"{node}: {body.error or 'entered ERROR'}")
+            self.sup.trouble("error", node, f"{node}: {body.error or 'entered ERROR'}")
         if body.fault is not None:
-            self.sup._trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
+            self.sup.trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
 
     def _on_telemetry(self, key: str, msg: Telemetry, recv_ns: int) -> None:
         if key != self.sup.keys.telemetry(msg.node):  # a node's file comes on its own key
@@ -134,7 +134,7 @@ class InboxHandlers:
         self.sup.publish_status(
             estop_ack=self.sup.safety.estop_ack(request, self.sup.plant_tick(), recv_ns).to_json()
         )
-        self.sup._trouble("estop", "operator", f"operator e-stop{': ' + why if why else ''}")
+        self.sup.trouble("estop", "operator", f"operator e-stop{': ' + why if why else ''}")
 
     def _on_death(self, payload: bytes, recv_ns: int, step: str) -> None:
         """The launcher saw a role's process die: a safe stop now if the arm is active (the node
@@ -150,7 +150,7 @@ class InboxHandlers:
         self.sup.lost.add(node)
         phase = "while the arm was active" if self.sup.watching else f"while waiting for {step}"
         detail = death_detail(death, time.monotonic_ns())
-        self.sup._trouble("died", node, f"{node} {death.exit or 'died'} {phase}", **detail)
+        self.sup.trouble("died", node, f"{node} {death.exit or 'died'} {phase}", **detail)
 
     def on_live(self, key: str, payload: bytes) -> None:
         """A LIVE (transport callback thread): checked, and handed to the live view; anything

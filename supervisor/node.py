@@ -39,6 +39,13 @@ declares nobody lost, the stall is counted and reported, and every peer's silenc
 from the end of the stall (their heartbeats were held up by the same pause). A detection
 reports the silence, the detection latency (silence − heartbeat_period: past the heartbeat that
 did not come) and the watchdog's own longest stall while watching.
+
+Where it lives: SupervisorNode is the process shell (the bus, `pump`, the public steps); its
+collaborators are supervisor.inbox (what each message does: a table by key and by message type),
+supervisor.watchdog (the heartbeat watchdog, pure), supervisor.trouble (the state machine above,
+pure), supervisor.steps (bring-up and one scheme), supervisor.safe_stop, supervisor.collection
+(the telemetry files), supervisor.process_faults, supervisor.clocks; the exceptions are in
+supervisor.failures.
 """
 
 from __future__ import annotations
@@ -141,6 +148,7 @@ class SupervisorNode(RoleNode):
 
     @property
     def stopping(self) -> bool:
+        """The arm's safe stop is under way (trouble is noted, not raised)."""
         return self.safety.stopping
 
     @property
@@ -195,8 +203,8 @@ class SupervisorNode(RoleNode):
                 self.live.poll(self)
             if self.watching and self.faults.pending:
                 self.faults.inject(self.plant_tick(), self.sim.period, self._pid_of)
-            # a stall of ours, not (necessarily) the others': read the queue first
-            if not (self.watching and self.watchdog.stalled(gap, now, limit)) and self.inbox.empty():
+            stalled = self.watching and self.watchdog.stalled(gap, now, limit)
+            if not stalled and self.inbox.empty():  # after a stall of ours, the queue is read first
                 self._check_silence(now, limit)
             try:
                 key, payload, recv_ns = self.inbox.get(
@@ -233,7 +241,7 @@ class SupervisorNode(RoleNode):
                     f"{silence.node} stopped sending heartbeats ({silence.silence:.1f} s of silence)"
                 )
             message = f"{silence.node} lost: no heartbeat for {silence.silence * 1e3:.0f} ms"
-            self._trouble("heartbeat", silence.node, message, **self.watchdog.detail(silence))
+            self.trouble("heartbeat", silence.node, message, **self.watchdog.detail(silence))
 
     def count(self, name: str) -> None:
         """One more of counter `name` (from this loop or a live callback)."""
@@ -244,7 +252,7 @@ class SupervisorNode(RoleNode):
         with self._count_lock:
             super().count_drop(why, key)
 
-    def _trouble(self, kind: str, node: str, message: str, **detail: Any) -> None:
+    def trouble(self, kind: str, node: str, message: str, **detail: Any) -> None:
         """While watching: a safe stop (raised once); while stopping: noted; otherwise RunFailed
         (supervisor.trouble)."""
         self.safety.trouble(kind, node, message, self.plant_tick(), time.monotonic_ns(), **detail)
@@ -279,7 +287,10 @@ class SupervisorNode(RoleNode):
     # -- the run -------------------------------------------------------------------------------
 
     def wait_ready(self, timeout: float = 60.0) -> None:
-        """Every node up with direct links to every other, then the clocks measured (supervisor.steps)."""
+        """Start beating; every node up with direct links to every other, then the clocks
+        measured (supervisor.steps)."""
+        if not self._heartbeat.is_alive():
+            self._heartbeat.start()
         steps.wait_ready(self, timeout)
 
     def measure_clocks(self, probes: int = 8) -> None:

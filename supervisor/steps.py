@@ -21,10 +21,8 @@ __all__ = ["run_scheme", "wait_ready"]
 
 
 def wait_ready(sup: SupervisorNode, timeout: float) -> None:
-    """Start `sup`'s heartbeat; wait until every node is up with direct links to every other
-    (each STATUS's peer count, and this transport's, ≥ the number of nodes); measure the clocks."""
-    if not sup._heartbeat.is_alive():
-        sup._heartbeat.start()
+    """Wait until every node is up with direct links to every other (each STATUS's peer count,
+    and this transport's, ≥ the number of nodes); then measure the clocks."""
     n_peers = len(sup.nodes)  # every other node and this one: a full mesh of direct links
 
     def meshed() -> bool:
