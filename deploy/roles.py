@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,10 @@ from deploy.exit_codes import ExitCode
 
 if TYPE_CHECKING:
     from supervisor.live import LiveView
+    from supervisor.trajectory import Trajectory
+
+#: a supervisor's exit code for each way its session ends (supervisor.session.Outcome)
+OUTCOME_CODES = {"completed": ExitCode.OK, "safe_stop": ExitCode.SAFE_STOP, "run_failed": ExitCode.RUN_FAILED}
 
 
 def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
@@ -233,17 +236,17 @@ def _supervise(
     sim: SimConfig,
     runtime: RuntimeConfig,
     run_dir: Path,
-    trajectory: Any,
+    trajectory: Trajectory,
     schemes: list[Scheme],
     placement: dict[str, str] | None,
     figures: bool,
     live: LiveView | None,
 ) -> int:
-    """run_supervisor's run, with its live view (None: none)."""
-    from supervisor.evaluation import tracking_accuracy
-    from supervisor.node import RunFailed, SafetyStop, SupervisorNode
-    from supervisor.rundir import provenance, write_json, write_run_directory
-    from supervisor.telemetry import assemble, histogram
+    """run_supervisor's run, with its live view (None: none): a SupervisorNode on `transport`
+    that prints its progress lines, driven by supervisor.session; the session's outcome as the
+    exit code."""
+    from supervisor.node import SupervisorNode
+    from supervisor.session import SupervisorSession
 
     last = [0.0]
 
@@ -259,215 +262,7 @@ def _supervise(
             print(progress_line(scheme, tick, n, misses_so_far(node.status)), file=sys.stderr, flush=True)
 
     node = SupervisorNode(transport, sim, runtime, run_dir / "telemetry", progress=progress, live=live)
-    stop_record: dict[str, Any] | None = None
-    stops: list[dict[str, Any]] = []  # each scheme's safe stop, in order
-    not_run: list[dict[str, str]] = []  # the schemes a stop left out, with the reason
-    left_out: str | None = None
-    runs, entries, histograms = [], [], {}
-    all_hops: dict[str, list[Any]] = {}
-
-    def report_steps() -> None:  # where the time went (slow hosts: the emulated vcan VM)
-        steps = ", ".join(f"{what} {s:.1f} s" for what, s in node.step_seconds.items())
-        print(f"  steps so far: {steps}", file=sys.stderr, flush=True)
-        node.step_seconds.clear()
-
-    try:
-        node.wait_ready()
-        report_steps()
-        # each role's own pid and host, as it reports them (over ssh the launcher knows only its
-        # ssh client's pid): what `ddarm deploy down` stops
-        write_json(
-            run_dir / "roles.json",
-            {
-                "supervisor": {"pid": os.getpid(), "host": socket.gethostname()},
-                **{n: {"pid": st.pid, "host": st.host} for n, st in sorted(node.status.items())},
-            },
-        )
-        # Clock offsets correct the hop latencies only between nodes on different hosts: on one
-        # host CLOCK_MONOTONIC is shared, and an estimate (± half a round trip) would add noise.
-        here = (placement or {}).get("supervisor")
-        offsets = {
-            n: off for n, (off, _) in node.clock_offsets.items() if (placement or {}).get(n, here) != here
-        }
-        for i, scheme in enumerate(schemes):
-            if left_out is not None:  # a stop that ends the run: the rest are not run, and say why
-                not_run.append({"scheme": scheme.name, "reason": left_out})
-                print(f"  {scheme.name}: not run ({left_out})", file=sys.stderr, flush=True)
-                continue
-            stop_record = None
-            try:
-                label = node.run_scheme(trajectory, scheme, i)
-            except SafetyStop:
-                stop_record = node.stop_record
-                assert stop_record is not None
-                stop_record["scheme"] = scheme.name
-                stops.append(stop_record)
-                node.stop_record = None
-                label = stop_record["label"]
-                if stop_record.get("plant_lost"):  # no record of the arm: nothing to score
-                    entries.append(
-                        {
-                            "scheme": scheme.name,
-                            "ticks": 0,
-                            "deadline_misses": {"total": 0},
-                            "outcome": "safe_stop",
-                            "safe_stop": stop_record,
-                            "not_scored": stop_record["plant"]["note"],
-                        }
-                    )
-                    print(f"  {scheme.name}: SAFE STOP: {stop_record['reason']}", file=sys.stderr, flush=True)
-                    print(f"safe stop: {stop_record['plant']['note']}", file=sys.stderr, flush=True)
-                    left_out = f"the plant is gone: {stop_record['reason']}"
-                    continue
-                if "phase" in stop_record:  # e-stopped before the arm moved: nothing to score
-                    entries.append(
-                        {
-                            "scheme": scheme.name,
-                            "ticks": 0,
-                            "deadline_misses": {"total": 0},
-                            "outcome": "safe_stop",
-                        }
-                    )
-                    print(f"  {scheme.name}: SAFE STOP before the arm moved", file=sys.stderr, flush=True)
-                    print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
-                    left_out = f"the run was e-stopped: {stop_record['reason']}"
-                    continue
-            run, stats, hops = assemble(
-                run_dir / "telemetry" / label,
-                scheme,
-                trajectory,
-                sim,
-                runtime,
-                offsets,
-                allow_missing=stop_record is not None,
-                until_tick=None if stop_record is None else stop_record["plant"].get("started_tick"),
-            )
-            stats["outcome"] = "safe_stop" if stop_record is not None else "completed"
-            stats["cpu_s"]["supervisor"] = round(node.active_cpu_s, 4)  # the ninth process
-            stats["counters"]["supervisor"] = {k: v for k, v in node.counters.items() if v}
-            plant_status = node.status.get("plant")
-            warm = plant_status.warm_start if plant_status is not None else None
-            if warm is not None:  # realtime: how long the loop ran, arm held, before the trajectory's t = 0
-                stats["warm_start"] = warm.to_json()
-            stats["heartbeats"] = node.heartbeat_report()
-            if stop_record is not None:
-                stats["safe_stop"] = stop_record
-            runs.append(run)
-            entries.append({**tracking_accuracy(run), **stats})
-            histograms[scheme.name] = {h: histogram(v) for h, v in hops.items()}
-            for h, v in hops.items():
-                all_hops.setdefault(h, []).append(v.ravel())
-            warmed = f" after a {warm.seconds:g} s warm start ({warm.ended_by})" if warm is not None else ""
-            print(
-                f"  {scheme.name}: {'SAFE STOP' if stop_record else 'done'}, {stats['ticks']} ticks, "
-                f"{stats['deadline_misses']['total']} deadline misses{warmed}",
-                file=sys.stderr,
-                flush=True,
-            )
-            report_steps()
-            if stop_record is not None:
-                print(f"safe stop: {stop_record['reason']}", file=sys.stderr, flush=True)
-                left_out = ends_the_run(stop_record, node.lost)
-                if left_out is None and i + 1 < len(schemes):
-                    print("  the next scheme starts from rest", file=sys.stderr, flush=True)
-    except RunFailed as e:
-        print(f"ddarm run failed: {e}", file=sys.stderr, flush=True)
-        node.shutdown()
-        node.close()
-        return ExitCode.RUN_FAILED
-    node.shutdown()
-    import numpy as np
-
-    from supervisor.telemetry import percentiles_us
-
-    merged = {h: percentiles_us(np.concatenate(v)) for h, v in all_hops.items()}
-    summary = distributed_summary(trajectory.name, entries, runtime, type(transport).__name__, merged)
-    summary["time_base"] = {
-        "clock": "CLOCK_MONOTONIC of the supervisor's host; other hosts' offsets by round trip "
-        "(smallest of 8), applied only between nodes on different hosts",
-        "offsets_us": {
-            n: {"offset": round(o / 1e3, 1), "rtt": round(r / 1e3, 1), "applied": n in offsets}
-            for n, (o, r) in sorted(node.clock_offsets.items())
-        },
-    }
-    summary["outcome"] = "safe_stop" if stops else "completed"
-    if stops:
-        summary["safe_stop"] = stops[0]
-        if len(stops) > 1:
-            summary["safe_stops"] = stops
-    if not_run:
-        summary["not_run"] = not_run
-    elif node.estop_request is not None:  # came as the last scheme ended: the arm was at rest
-        summary["estop_after_completion"] = node.estop_request.record()
-    faults = {n: f for n, f in stats_faults(run_dir / "telemetry").items()}
-    if runtime.faults or runtime.dynamics_slow or faults:
-        summary["faults"] = {"config": runtime.faults, "seed": runtime.fault_seed, "injected": faults}
-    write_json(run_dir / "latency_histograms.json", histograms)
-    write_run_directory(
-        run_dir,
-        summary,
-        provenance(
-            {"sim": sim.to_dict(), "runtime": runtime.to_dict()},
-            {
-                "trajectory": {"name": trajectory.name, "source": trajectory.source},
-                "schemes": [s.name for s in schemes],
-                "seeds": {"mismatch_seed": sim.mismatch_seed, "noise_seed": sim.noise_seed},
-            },
-        ),
-        runs,
-        {"kind": "distributed"},
-        figures=figures,
+    session = SupervisorSession(
+        node, sim, runtime, run_dir, trajectory, schemes, placement, figures, type(transport).__name__
     )
-    node.close()
-    return ExitCode.SAFE_STOP if stops else ExitCode.OK
-
-
-def ends_the_run(stop: dict[str, Any], lost: set[str]) -> str | None:
-    """Why a scheme's safe stop leaves the schemes after it out, or None when the next can start
-    from rest: a fault a node reported (a tracking error, misses in a row) leaves every node
-    alive and the next configure releases the brakes; an operator's e-stop, a lost node or one
-    in ERROR ends the run."""
-    if stop.get("kind") == "fault" and not lost:
-        return None
-    if stop.get("kind") == "estop":
-        return f"the run was e-stopped: {stop['reason']}"
-    return f"{stop.get('scheme', 'a scheme')} stopped and its cause stays: {stop['reason']}"
-
-
-def stats_faults(telemetry: Path) -> dict[str, dict[str, int]]:
-    """What each node's fault layer injected (meta_fault_<link>_<counter>), summed over the run."""
-    import numpy as np
-
-    out: dict[str, dict[str, int]] = {}
-    for path in sorted(telemetry.glob("*/*.npz")):
-        with np.load(path) as f:
-            for key in f.files:
-                if key.startswith("meta_fault_"):
-                    link, counter = key[len("meta_fault_") :].split("_", 1)
-                    slot = out.setdefault(f"{path.stem}.{link}", {})
-                    slot[counter] = int(f[key])  # cumulative per process: the last run's value
-    return out
-
-
-def distributed_summary(
-    trajectory: str,
-    entries: list[dict[str, Any]],
-    runtime: RuntimeConfig,
-    transport_name: str,
-    latency_us: dict[str, Any],
-) -> dict[str, Any]:
-    """summary.json of a distributed run: per scheme, plus run-wide ticks, misses and latency."""
-    summary: dict[str, Any] = {
-        "kind": "distributed",
-        "clock": runtime.clock,
-        "transport": transport_name,
-        "trajectory": trajectory,
-        "schemes": entries,
-        "ticks": sum(e["ticks"] for e in entries),
-        "deadline_misses": sum(e["deadline_misses"]["total"] for e in entries),
-        "latency_us": latency_us,
-    }
-    if len(entries) == 1:
-        summary.update({k: v for k, v in entries[0].items() if k not in ("trajectory", "deadline_misses")})
-        summary["deadline_misses_by_kind"] = entries[0]["deadline_misses"]
-    return summary
+    return OUTCOME_CODES[session.run()]
