@@ -9,12 +9,19 @@ the host's exec prefix (deploy.staging). The launcher watches the processes: a p
 that exits before the supervisor has finished fails the run at once (within ~50 ms), naming it;
 Ctrl-C stops all; on every way out each child is terminated (SIGTERM, then SIGKILL) and reaped.
 Logs of each process: <run dir>/logs/<name>.log.
+
+`run_distributed` in steps: `plan_run` (the links resolved, config.json written, the staging
+planned), `role_commands` (each node's command line), `open_group` (the process group, the CAN
+monitor, the staging entered), `watch_group` (until the supervisor exits: a role's death,
+Ctrl-C / SIGTERM with its e-stop, kill_after), `check_ending` (the supervisor's exit code) and
+`finish_summary` (summary.json completed with what the launcher saw).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import re
 import signal
@@ -23,6 +30,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +42,7 @@ from deploy.exit_codes import ExitCode
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.progress import RunProgress, SupervisorLog
 from deploy.staging import RunStaging, StagingError
-from deploy.topology import Topology
+from deploy.topology import Host, Topology
 from supervisor.rundir import new_run_dir, write_atomic
 
 #: the supervisor's exits that end a run normally: done, or the arm stopped safely (the run
@@ -188,37 +196,37 @@ def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -
     return dataclasses.replace(runtime, links=links)
 
 
-def run_distributed(
+@dataclasses.dataclass
+class RunPlan:
+    """A run's files and addresses, before any process starts: the run directory (config.json
+    written in it), the runtime with its links resolved, the staging of the run's files to the
+    hosts with a workdir (not yet entered), the supervisor's host, the trajectory file (None: a
+    built-in trajectory, by name), the hub (the supervisor's zenoh endpoint), the protocol of
+    the others' own endpoints ("tcp", "tls") and the bus flags every role is given."""
+
+    run_dir: Path
+    runtime: RuntimeConfig
+    staging: RunStaging
+    sup_host: Host
+    trajectory_file: Path | None
+    hub: str
+    proto: str
+    common: list[str]
+
+
+def plan_run(
     trajectory: str,
     schemes: list[Scheme],
     sim: SimConfig,
     runtime: RuntimeConfig,
-    out_base: str | Path = "runs",
-    transport: TransportConfig | None = None,
-    kill_after: tuple[str, float] | None = None,
-    quiet: bool = False,
-    topology: Topology | None = None,
-    state_file: Path | None = None,
-    figures: bool = True,
-    prefork: bool = False,
-    progress: RunProgress | None = None,
-) -> tuple[Path, dict[str, Any]]:
-    """Run the schemes as nine processes; return (run_dir, summary). Raises LaunchFailed.
-
-    kill_after=(name, seconds) SIGKILLs that process that long after start (for tests and
-    demonstrations of the fail-fast path). topology places each role on a host (default: all
-    on this machine, loopback); each process is started through its host's exec prefix.
-    figures=False: the supervisor writes no figures/ (faster; everything else is the same).
-    prefork=True: the roles on this host (no exec prefix) are forked from this process once it
-    has imported their libraries (deploy.prefork: one import instead of nine; slow hosts).
-    Output: the supervisor writes to RUN_DIR/logs/supervisor.log, wherever it runs (its exec
-    prefix's stdout comes back here); this process reads that log as it grows and shows each
-    scheme's progress on its own stderr (deploy.progress: a bar on a terminal, plain lines
-    elsewhere), with the supervisor's other lines unless quiet. progress: the display to use (a
-    campaign's, across its runs; default: one of its own, off if quiet).
-    """
-    topology = topology or Topology.local()
-    transport = transport or TransportConfig()
+    out_base: str | Path,
+    transport: TransportConfig,
+    topology: Topology,
+    figures: bool,
+) -> RunPlan:
+    """Resolve the links, make the run directory (with logs/), write its config.json, and plan
+    its staging and addresses. LaunchFailed for a transport that cannot connect processes or
+    links the run cannot have."""
     if topology.links:  # the topology says what the links ride (each host may name its own channel)
         runtime = dataclasses.replace(runtime, links={**runtime.links, **topology.links})
     if transport.backend != "zenoh":
@@ -264,9 +272,59 @@ def run_distributed(
         common.append("--low-latency")
     if runtime.clock == "lockstep" or not transport.drop_when_congested:
         common.append("--reliable")  # lockstep stalls on a lost message: never drop one
-    scheme_arg = ",".join(s.name for s in schemes)
-    started = time.monotonic()
-    runtime.check_links(sim)
+    return RunPlan(run_dir, runtime, staging, sup_host, trajectory_file, hub, proto, common)
+
+
+def role_commands(
+    plan: RunPlan, trajectory: str, schemes: list[Scheme], transport: TransportConfig, topology: Topology
+) -> dict[str, list[str]]:
+    """Each node's full command line (its host's exec prefix, then `ddarm role ...`), in
+    NODE_NAMES order: the supervisor listens on the hub, the others connect to it and listen on
+    an ephemeral port of their own; under TLS each is given its own identity."""
+
+    def security(name: str) -> list[str]:
+        if not transport.tls_dir:
+            return []
+        args = ["--tls-dir", str(Path(transport.tls_dir).resolve()), "--tls-identity", identity_of(name)]
+        return [*args, "--access-control"] if transport.access_control else args
+
+    staging, sup_host = plan.staging, plan.sup_host
+    sup = role_argv(
+        "supervisor",
+        staging.path_on(sup_host.name, "config.json"),
+        staging.path_on(sup_host.name, ""),
+        ["--listen", plan.hub, *plan.common, *security("supervisor")],
+    )
+    if plan.trajectory_file is None:
+        where = trajectory  # a built-in trajectory, by name
+    elif sup_host.name in staging.dirs:
+        where = staging.path_on(sup_host.name, f"trajectory{plan.trajectory_file.suffix}")
+    else:
+        where = str(plan.trajectory_file)
+    sup += ["--trajectory", where, "--schemes", ",".join(s.name for s in schemes)]
+    commands = {"supervisor": [*sup_host.exec_prefix, *sup]}
+    for name in NODE_NAMES[1:]:
+        host = topology.host_of(name)
+        bus = [
+            "--connect",
+            plan.hub,
+            "--listen",
+            f"{plan.proto}/{host.address}:0",
+            *plan.common,
+            *security(name),
+        ]
+        for link, spec in host.can.items():  # this host's own channel of a CAN link
+            bus += [f"--{link}", spec]
+        argv = role_argv(name, staging.path_on(host.name, "config.json"), plan.run_dir, bus)
+        commands[name] = [*host.exec_prefix, *argv]
+    return commands
+
+
+def open_group(plan: RunPlan, topology: Topology, prefork: bool) -> tuple[ProcessGroup, CanMonitor]:
+    """The (empty) process group, forking the local roles from a Prefork if asked; the CAN
+    monitor entered (without a candump log when the bus is not reachable here); the staging
+    entered (the run's files shipped). On failure what was opened is closed again; a staging
+    failure is LaunchFailed."""
     local = [n for n in NODE_NAMES if not topology.host_of(n).exec_prefix]
     # forked before the CAN monitor starts its threads (deploy.prefork says why)
     warm = None
@@ -276,7 +334,7 @@ def run_distributed(
         except PreforkUnsafe as e:
             print(f"ddarm: --prefork: not forking: {e}; starting each role afresh", file=sys.stderr)
     group = ProcessGroup(warm)
-    monitor = CanMonitor(runtime.links, run_dir / "can")
+    monitor = CanMonitor(plan.runtime.links, plan.run_dir / "can")
     try:
         monitor.__enter__()
     except TransportUnavailable as e:  # e.g. the bus is on other hosts only: no candump here
@@ -287,205 +345,314 @@ def run_distributed(
         group.stop()
         raise
     try:
-        staging.__enter__()  # config.json (and a trajectory file) to the hosts with a workdir
+        plan.staging.__enter__()  # config.json (and a trajectory file) to the hosts with a workdir
     except BaseException as e:
         monitor.__exit__()
         group.stop()
         if isinstance(e, StagingError):
             raise LaunchFailed(f"cannot ship the run's files: {e}") from None
         raise
-    # All entered already (above): on leaving, the processes are stopped and reaped, then the
-    # CAN monitor closed, then the supervisor's run directory brought back, the hosts' folders removed.
-    with contextlib.ExitStack() as leaving:
-        leaving.push(staging)  # (push: its __exit__ only)
-        leaving.push(monitor)
-        leaving.enter_context(group)
-        # the supervisor's output, wherever it runs, comes to its log here: read as it grows
-        display = progress if progress is not None else RunProgress(enabled=not quiet)
-        display.expect((s.name for s in schemes), fresh=True)
-        relay = SupervisorLog(run_dir / "logs" / "supervisor.log", display, echo=not quiet)
+    return group, monitor
 
-        def last_output() -> None:  # (before the processes are stopped: leaving runs in reverse)
-            relay.poll(final=True)
-            relay.close()
-            if progress is None:
-                display.close()
 
-        leaving.callback(last_output)
+def relay_output(
+    leaving: contextlib.ExitStack,
+    run_dir: Path,
+    schemes: list[Scheme],
+    quiet: bool,
+    progress: RunProgress | None,
+) -> SupervisorLog:
+    """The supervisor's log (its output, wherever it runs, comes to it here), read as it grows
+    into the progress display; its last lines read, and a display of its own closed, on leaving
+    (before the processes are stopped: leaving runs in reverse)."""
+    display = progress if progress is not None else RunProgress(enabled=not quiet)
+    display.expect((s.name for s in schemes), fresh=True)
+    relay = SupervisorLog(run_dir / "logs" / "supervisor.log", display, echo=not quiet)
 
-        def security(name: str) -> list[str]:
-            if not transport.tls_dir:
-                return []
-            args = ["--tls-dir", str(Path(transport.tls_dir).resolve()), "--tls-identity", identity_of(name)]
-            return [*args, "--access-control"] if transport.access_control else args
+    def last_output() -> None:
+        relay.poll(final=True)
+        relay.close()
+        if progress is None:
+            display.close()
 
-        sup = role_argv(
-            "supervisor",
-            staging.path_on(sup_host.name, "config.json"),
-            staging.path_on(sup_host.name, ""),
-            ["--listen", hub, *common, *security("supervisor")],
-        )
-        if trajectory_file is None:
-            where = trajectory  # a built-in trajectory, by name
-        elif sup_host.name in staging.dirs:
-            where = staging.path_on(sup_host.name, f"trajectory{trajectory_file.suffix}")
-        else:
-            where = str(trajectory_file)
-        sup += ["--trajectory", where, "--schemes", scheme_arg]
+    leaving.callback(last_output)
+    return relay
 
-        reported: dict[str, dict[str, Any]] = {}  # each role's own pid, from the supervisor's roles.json
 
-        def record() -> None:
-            """Write down every process started so far: pids.json, and the deploy state file
-            that `ddarm deploy down` reads should this launcher itself die."""
-            text = json.dumps(
-                {
-                    "run_dir": str(run_dir),
-                    "hub": hub,  # how to reach the run (`ddarm estop`), and with which TLS files
-                    "tls_dir": str(Path(transport.tls_dir).resolve()) if transport.tls_dir else None,
-                    "access_control": transport.access_control,
-                    "processes": {
-                        n: {
-                            "pid": p.pid,
-                            "host": topology.placement[n],
-                            "exec": list(topology.host_of(n).exec_prefix),
-                            **({"role_pid": reported[n]["pid"]} if reported.get(n, {}).get("pid") else {}),
-                        }
-                        for n, p in group.procs.items()
-                    },
-                    # the run's folders on hosts with a workdir (`deploy down` removes them too)
-                    "staged": {
-                        h: {"dir": d, "exec": list(topology.hosts[h].exec_prefix)}
-                        for h, d in staging.dirs.items()
-                    },
-                },
-                indent=2,
-            )
-            write_atomic(run_dir / "pids.json", text)  # a reader never sees half of it
-            if state_file is not None:
-                state_file.parent.mkdir(parents=True, exist_ok=True)
-                write_atomic(state_file, text)
+def record_processes(
+    plan: RunPlan,
+    transport: TransportConfig,
+    topology: Topology,
+    group: ProcessGroup,
+    reported: dict[str, dict[str, Any]],
+    state_file: Path | None,
+) -> None:
+    """Write down every process started so far: pids.json, and the deploy state file that
+    `ddarm deploy down` reads should this launcher itself die. reported: each role's own pid,
+    from the supervisor's roles.json (over ssh the launcher's is its ssh client's)."""
+    text = json.dumps(
+        {
+            "run_dir": str(plan.run_dir),
+            "hub": plan.hub,  # how to reach the run (`ddarm estop`), and with which TLS files
+            "tls_dir": str(Path(transport.tls_dir).resolve()) if transport.tls_dir else None,
+            "access_control": transport.access_control,
+            "processes": {
+                n: {
+                    "pid": p.pid,
+                    "host": topology.placement[n],
+                    "exec": list(topology.host_of(n).exec_prefix),
+                    **({"role_pid": reported[n]["pid"]} if reported.get(n, {}).get("pid") else {}),
+                }
+                for n, p in group.procs.items()
+            },
+            # the run's folders on hosts with a workdir (`deploy down` removes them too)
+            "staged": {
+                h: {"dir": d, "exec": list(topology.hosts[h].exec_prefix)}
+                for h, d in plan.staging.dirs.items()
+            },
+        },
+        indent=2,
+    )
+    write_atomic(plan.run_dir / "pids.json", text)  # a reader never sees half of it
+    if state_file is not None:
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(state_file, text)
 
-        group.start("supervisor", [*sup_host.exec_prefix, *sup], run_dir / "logs" / "supervisor.log")
-        record()
-        for name in NODE_NAMES[1:]:
-            host = topology.host_of(name)
-            bus = ["--connect", hub, "--listen", f"{proto}/{host.address}:0", *common, *security(name)]
-            for link, spec in host.can.items():  # this host's own channel of a CAN link
-                bus += [f"--{link}", spec]
-            argv = role_argv(name, staging.path_on(host.name, "config.json"), run_dir, bus)
-            group.start(name, [*host.exec_prefix, *argv], run_dir / "logs" / f"{name}.log")
-            record()
-        killed = False
-        finished: list[str] = []
-        exits: list[dict[str, Any]] = []
-        # A process that dies while the arm is active is the supervisor's to handle (its watchdog
-        # stops the arm safely and ends the run): give it that long before failing the run here.
-        grace = runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
-        interrupted = False
-        terminated = False
-        # the death reporters' zenoh sessions must be closed before this process may exit (an
-        # interpreter finalized under zenoh's native threads aborts: SIGABRT)
-        reporters: list[threading.Thread] = []
-        leaving.callback(_join_all, reporters, ESTOP_CONNECT_S + 2.0)
 
-        def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
-            nonlocal terminated
-            terminated = True
-            raise KeyboardInterrupt
+@dataclasses.dataclass
+class Watch:
+    """The launcher's watch over a started run. started: monotonic s at the launch; killed:
+    kill_after done; finished: roles that exited cleanly (told to SHUT DOWN); exits: each role
+    that died, in order ({"node", "pid", "exit", "after_s"}); reported: each role's own pid from
+    roles.json; interrupted: Ctrl-C or SIGTERM came (terminated: it was SIGTERM); reporters: the
+    threads telling the supervisor of a death; rc: the supervisor's exit code once it exited."""
 
-        if threading.current_thread() is threading.main_thread():
-            leaving.callback(signal.signal, signal.SIGTERM, signal.signal(signal.SIGTERM, on_sigterm))
-        while True:
-            try:
-                time.sleep(0.02)
-                relay.poll()
-            except KeyboardInterrupt:
-                if interrupted:
-                    raise
-                interrupted = True  # Ctrl-C: the same safe stop as `ddarm estop`, then stop all
-                why = "SIGTERM" if terminated else "Ctrl-C"
-                print(f"ddarm: {why}: e-stop (safe stop), then stopping every process", file=sys.stderr)
-                try:
-                    ack = send_estop(hub, why, transport)
-                    print(f"ddarm: e-stop {describe_estop(ack)}", file=sys.stderr, flush=True)
-                except EstopFailed as e:
-                    print(f"ddarm: e-stop not acknowledged: {e}", file=sys.stderr, flush=True)
-                grace_end = time.monotonic() + runtime.watchdog_timeout + sim.safety.stop_timeout + 10.0
-                while group.procs["supervisor"].poll() is None and time.monotonic() < grace_end:
-                    time.sleep(0.02)
-                    relay.poll()
-                raise
-            if kill_after and not killed and time.monotonic() - started >= kill_after[1]:
-                group.procs[kill_after[0]].kill()
-                killed = True
-            if not reported and (run_dir / "roles.json").exists():  # (a local supervisor's run dir)
-                try:
-                    reported.update(json.loads((run_dir / "roles.json").read_text()))
-                    record()
-                except (OSError, ValueError):
-                    pass
-            rc = group.procs["supervisor"].poll()
-            if rc is not None:
-                break
-            dead = group.first_dead(ignore=("supervisor", *finished, *(e["node"] for e in exits)))
-            if dead is not None and dead[1] == 0:  # a clean exit: it was told to SHUT DOWN
-                finished.append(dead[0])
-                continue
-            if dead is not None:
-                name, code = dead
-                exits.append(
-                    {
-                        "node": name,
-                        "pid": group.procs[name].pid,
-                        "exit": describe_exit(code),
-                        "after_s": round(time.monotonic() - started, 3),
-                    }
-                )
-                print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
-                reporter = threading.Thread(  # tell the supervisor now, not after its watchdog
-                    target=report_death,
-                    args=(hub, name, describe_exit(code), transport, time.monotonic_ns()),
-                    name=f"report death of {name}",
-                    daemon=True,
-                )
-                reporter.start()
-                reporters.append(reporter)
-            if exits and time.monotonic() - started - exits[0]["after_s"] > grace:
-                first = exits[0]
-                raise LaunchFailed(
-                    f"process {first['node']} (pid {first['pid']}) {first['exit']} "
-                    f"during the run; see {run_dir / 'logs' / (first['node'] + '.log')}"
-                )
-        if rc not in ENDED and exits:
-            first = exits[0]
-            said = supervisor_said(run_dir)
-            raise LaunchFailed(
-                f"process {first['node']} (pid {first['pid']}) {first['exit']} during the run, "
-                f"and the supervisor {describe_exit(rc)}{': ' + said if said else ''}; see {run_dir / 'logs'}"
-            )
-        if rc not in ENDED:
-            said = supervisor_said(run_dir)
-            reason = f": {said}" if said else ""
-            raise LaunchFailed(f"the supervisor {describe_exit(rc)}{reason}; run directory {run_dir}")
-        end = time.monotonic() + 5.0  # the others got SHUTDOWN: let them exit cleanly
-        while time.monotonic() < end and any(p.poll() is None for p in group.procs.values()):
+    started: float
+    killed: bool = False
+    finished: list[str] = dataclasses.field(default_factory=list)
+    exits: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    reported: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    interrupted: bool = False
+    terminated: bool = False
+    reporters: list[threading.Thread] = dataclasses.field(default_factory=list)
+    rc: int | None = None
+
+
+def watch_group(
+    group: ProcessGroup,
+    relay: SupervisorLog,
+    watch: Watch,
+    record: Callable[[], None],
+    plan: RunPlan,
+    transport: TransportConfig,
+    kill_after: tuple[str, float] | None,
+    sim: SimConfig,
+) -> int:
+    """Watch the processes every 20 ms until the supervisor exits; its exit code. On the way:
+    the supervisor's output relayed, kill_after done, the roles' own pids recorded once
+    roles.json appears, each death noted and told to the supervisor. A death while the arm is
+    active is the supervisor's to handle (its watchdog stops the arm safely and ends the run):
+    LaunchFailed, naming the first, only if the supervisor has not ended the run `grace` s
+    later. Ctrl-C (or SIGTERM, raised as KeyboardInterrupt): the e-stop first, then re-raised."""
+    grace = plan.runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
+    while True:
+        try:
             time.sleep(0.02)
+            relay.poll()
+        except KeyboardInterrupt:
+            if watch.interrupted:
+                raise
+            watch.interrupted = True  # Ctrl-C: the same safe stop as `ddarm estop`, then stop all
+            estop_on_interrupt(
+                group, relay, plan, transport, "SIGTERM" if watch.terminated else "Ctrl-C", sim
+            )
+            raise
+        if kill_after and not watch.killed and time.monotonic() - watch.started >= kill_after[1]:
+            group.procs[kill_after[0]].kill()
+            watch.killed = True
+        if not watch.reported and (plan.run_dir / "roles.json").exists():  # (a local supervisor's run dir)
+            try:
+                watch.reported.update(json.loads((plan.run_dir / "roles.json").read_text()))
+                record()
+            except (OSError, ValueError):
+                pass
+        rc = group.procs["supervisor"].poll()
+        if rc is not None:
+            watch.rc = int(rc)
+            return watch.rc
+        if note_death(group, watch, plan.hub, transport):  # a clean exit: look again at once
+            continue
+        if watch.exits and time.monotonic() - watch.started - watch.exits[0]["after_s"] > grace:
+            first = watch.exits[0]
+            raise LaunchFailed(
+                f"process {first['node']} (pid {first['pid']}) {first['exit']} "
+                f"during the run; see {plan.run_dir / 'logs' / (first['node'] + '.log')}"
+            )
+
+
+def note_death(group: ProcessGroup, watch: Watch, hub: str, transport: TransportConfig) -> bool:
+    """The first role not yet seen gone that has exited: a clean exit (it was told to SHUT
+    DOWN) is put in watch.finished (True); a death in watch.exits, said on stderr and told to
+    the supervisor at `hub` from a thread (now, not after its watchdog). False otherwise."""
+    dead = group.first_dead(ignore=("supervisor", *watch.finished, *(e["node"] for e in watch.exits)))
+    if dead is None:
+        return False
+    name, code = dead
+    if code == 0:
+        watch.finished.append(name)
+        return True
+    watch.exits.append(
+        {
+            "node": name,
+            "pid": group.procs[name].pid,
+            "exit": describe_exit(code),
+            "after_s": round(time.monotonic() - watch.started, 3),
+        }
+    )
+    print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
+    reporter = threading.Thread(
+        target=report_death,
+        args=(hub, name, describe_exit(code), transport, time.monotonic_ns()),
+        name=f"report death of {name}",
+        daemon=True,
+    )
+    reporter.start()
+    watch.reporters.append(reporter)
+    return False
+
+
+def estop_on_interrupt(
+    group: ProcessGroup,
+    relay: SupervisorLog,
+    plan: RunPlan,
+    transport: TransportConfig,
+    why: str,
+    sim: SimConfig,
+) -> None:
+    """Ctrl-C or SIGTERM (`why`): the same safe stop as `ddarm estop`, said on stderr with its
+    acknowledgement, then the supervisor given the watchdog timeout + the stop timeout + 10 s to
+    end the run (its output relayed meanwhile) before every process is stopped."""
+    print(f"ddarm: {why}: e-stop (safe stop), then stopping every process", file=sys.stderr)
+    try:
+        ack = send_estop(plan.hub, why, transport)
+        print(f"ddarm: e-stop {describe_estop(ack)}", file=sys.stderr, flush=True)
+    except EstopFailed as e:
+        print(f"ddarm: e-stop not acknowledged: {e}", file=sys.stderr, flush=True)
+    grace_end = time.monotonic() + plan.runtime.watchdog_timeout + sim.safety.stop_timeout + 10.0
+    while group.procs["supervisor"].poll() is None and time.monotonic() < grace_end:
+        time.sleep(0.02)
+        relay.poll()
+
+
+def check_ending(rc: int, exits: list[dict[str, Any]], run_dir: Path) -> None:
+    """LaunchFailed unless the supervisor ended the run (ENDED), naming the first role that died
+    if one did, and the supervisor's last "run failed" line."""
+    if rc in ENDED:
+        return
+    said = supervisor_said(run_dir)
+    if exits:
+        first = exits[0]
+        raise LaunchFailed(
+            f"process {first['node']} (pid {first['pid']}) {first['exit']} during the run, "
+            f"and the supervisor {describe_exit(rc)}{': ' + said if said else ''}; see {run_dir / 'logs'}"
+        )
+    reason = f": {said}" if said else ""
+    raise LaunchFailed(f"the supervisor {describe_exit(rc)}{reason}; run directory {run_dir}")
+
+
+def finish_summary(
+    run_dir: Path,
+    watch: Watch,
+    monitor: CanMonitor,
+    sim: SimConfig,
+    schemes: list[Scheme],
+    state_file: Path | None,
+) -> dict[str, Any]:
+    """After every process is stopped: the state file removed, summary.json checked against its
+    files (read_records) and completed with the deaths seen, the CAN bus load, the run directory
+    and the wall time, written again; LaunchFailed if the records are incomplete."""
     if state_file is not None:
         state_file.unlink(missing_ok=True)
     summary = read_records(run_dir)
-    if exits:
-        summary["process_exits"] = exits
+    if watch.exits:
+        summary["process_exits"] = watch.exits
     if monitor.logs:
         summary["can_bus_load"] = can_bus_load(monitor.logs, sim, summary, schemes)
     summary["run_dir"] = str(run_dir)
-    summary["wall_time_s"] = round(time.monotonic() - started, 2)
+    summary["wall_time_s"] = round(time.monotonic() - watch.started, 2)
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if summary["outcome"] == "incomplete":
         raise LaunchFailed(
             f"the run's records are incomplete ({summary['incomplete']}); run directory {run_dir}"
         )
-    return run_dir, summary
+    return summary
+
+
+def run_distributed(
+    trajectory: str,
+    schemes: list[Scheme],
+    sim: SimConfig,
+    runtime: RuntimeConfig,
+    out_base: str | Path = "runs",
+    transport: TransportConfig | None = None,
+    kill_after: tuple[str, float] | None = None,
+    quiet: bool = False,
+    topology: Topology | None = None,
+    state_file: Path | None = None,
+    figures: bool = True,
+    prefork: bool = False,
+    progress: RunProgress | None = None,
+) -> tuple[Path, dict[str, Any]]:
+    """Run the schemes as nine processes; return (run_dir, summary). Raises LaunchFailed.
+
+    kill_after=(name, seconds) SIGKILLs that process that long after start (for tests and
+    demonstrations of the fail-fast path). topology places each role on a host (default: all
+    on this machine, loopback); each process is started through its host's exec prefix.
+    figures=False: the supervisor writes no figures/ (faster; everything else is the same).
+    prefork=True: the roles on this host (no exec prefix) are forked from this process once it
+    has imported their libraries (deploy.prefork: one import instead of nine; slow hosts).
+    Output: the supervisor writes to RUN_DIR/logs/supervisor.log, wherever it runs (its exec
+    prefix's stdout comes back here); this process reads that log as it grows and shows each
+    scheme's progress on its own stderr (deploy.progress: a bar on a terminal, plain lines
+    elsewhere), with the supervisor's other lines unless quiet. progress: the display to use (a
+    campaign's, across its runs; default: one of its own, off if quiet).
+    """
+    topology = topology or Topology.local()
+    transport = transport or TransportConfig()
+    plan = plan_run(trajectory, schemes, sim, runtime, out_base, transport, topology, figures)
+    watch = Watch(started=time.monotonic())
+    plan.runtime.check_links(sim)
+    commands = role_commands(plan, trajectory, schemes, transport, topology)
+    group, monitor = open_group(plan, topology, prefork)
+    # All entered already (above): on leaving, the processes are stopped and reaped, then the
+    # CAN monitor closed, then the supervisor's run directory brought back, the hosts' folders removed.
+    with contextlib.ExitStack() as leaving:
+        leaving.push(plan.staging)  # (push: its __exit__ only)
+        leaving.push(monitor)
+        leaving.enter_context(group)
+        relay = relay_output(leaving, plan.run_dir, schemes, quiet, progress)
+        record = functools.partial(
+            record_processes, plan, transport, topology, group, watch.reported, state_file
+        )
+        for name, argv in commands.items():
+            group.start(name, argv, plan.run_dir / "logs" / f"{name}.log")
+            record()
+        # the death reporters' zenoh sessions must be closed before this process may exit (an
+        # interpreter finalized under zenoh's native threads aborts: SIGABRT)
+        leaving.callback(_join_all, watch.reporters, ESTOP_CONNECT_S + 2.0)
+
+        def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
+            watch.terminated = True
+            raise KeyboardInterrupt
+
+        if threading.current_thread() is threading.main_thread():
+            leaving.callback(signal.signal, signal.SIGTERM, signal.signal(signal.SIGTERM, on_sigterm))
+        rc = watch_group(group, relay, watch, record, plan, transport, kill_after, sim)
+        check_ending(rc, watch.exits, plan.run_dir)
+        end = time.monotonic() + 5.0  # the others got SHUTDOWN: let them exit cleanly
+        while time.monotonic() < end and any(p.poll() is None for p in group.procs.values()):
+            time.sleep(0.02)
+    return plan.run_dir, finish_summary(plan.run_dir, watch, monitor, sim, schemes, state_file)
 
 
 def read_records(run_dir: Path) -> dict[str, Any]:
