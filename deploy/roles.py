@@ -34,21 +34,6 @@ if TYPE_CHECKING:
 OUTCOME_CODES = {"completed": ExitCode.OK, "safe_stop": ExitCode.SAFE_STOP, "run_failed": ExitCode.RUN_FAILED}
 
 
-def load_run_config(path: str | Path) -> tuple[SimConfig, RuntimeConfig]:
-    run = RunConfig.load(path)
-    return run.sim, run.runtime
-
-
-def load_placement(path: str | Path) -> dict[str, str]:
-    """node → host name, as the launcher wrote it into config.json (empty: all on one host)."""
-    return RunConfig.load(path).placement
-
-
-def load_figures(path: str | Path) -> bool:
-    """Whether the supervisor writes the run's figures (config.json "figures", default true)."""
-    return RunConfig.load(path).figures
-
-
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 _cpu_latency_fd: int | None = None  # held open for the process's lifetime: the request stands
 
@@ -126,7 +111,8 @@ def main(
     # A thread holding the GIL keeps a transport callback waiting up to the switch interval
     # (5 ms by default): far too long for a 2 ms tick.
     sys.setswitchinterval(0.0002)
-    sim, runtime = load_run_config(config_path)
+    run = RunConfig.load(config_path)  # config.json, read once
+    sim, runtime = run.sim, run.runtime
     if links:  # this host's own channels for the CAN links (topology [hosts.H.can])
         import dataclasses
 
@@ -155,8 +141,8 @@ def main(
                 Path(run_dir),
                 trajectory or "T1",
                 schemes or "CT3",
-                load_placement(config_path),
-                figures=load_figures(config_path),
+                run.placement,
+                figures=run.figures,
             )
         node: Any
         if role == "plant":
