@@ -89,3 +89,35 @@ def test_bus_rooms_import_only_the_rooms_below_them():
                 known = (str(path.relative_to(ROOT / "bus")), name) in ROOM_EXCEPTIONS
                 if parts[0] == "bus" and len(parts) > 1 and parts[1] != room and not known:
                     assert parts[1] in BUS_ROOMS[room], f"{path}: bus.{room} imports {name}"
+
+
+#: the packages the size limits hold in (bench/ and tests/ aside)
+PACKAGES = ("bus", "supervisor", "dynamics_server", "joint_controllers", "plant_sim", "deploy", "examples")
+MAX_FUNCTION_LINES = 80
+MAX_CLASS_LINES = 250
+#: argparse tables and figure drawing: long by nature, one flag or one axis after another
+SIZE_EXEMPT = {
+    ("deploy/cli.py", "add_distributed_arguments"),
+    ("deploy/cli.py", "build_parser"),
+    ("supervisor/report.py", "write_figures"),
+}
+
+
+def test_no_function_over_80_lines_no_class_over_250():
+    """Each function (docstring included) ≤ 80 lines and each class ≤ 250 in the packages, but
+    the argparse tables and figure drawing named in SIZE_EXEMPT."""
+    import ast
+
+    too_long = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            where = str(path.relative_to(ROOT))
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                    continue
+                assert node.end_lineno is not None
+                lines = node.end_lineno - node.lineno + 1
+                limit = MAX_CLASS_LINES if isinstance(node, ast.ClassDef) else MAX_FUNCTION_LINES
+                if lines > limit and (where, node.name) not in SIZE_EXEMPT:
+                    too_long.append(f"{where}:{node.lineno} {node.name}: {lines} lines (limit {limit})")
+    assert not too_long, "\n".join(too_long)
