@@ -383,13 +383,13 @@ class RoleNode(Node):
         super().__init__(name, transport, keys)
         self.sim, self.runtime = sim, runtime
         self.deadlines = runtime.deadlines(sim.period)  # torque wait, apply deadline, budget (s)
-        self.heartbeat_period = runtime.beat_period
+        self.heartbeat_period = runtime.heartbeat().period
         self.telemetry_sent: list[str] = []
         self.telemetry_kept: dict[tuple[str, str], bytes] = {}  # (label, file) → TELEMETRY sent
         self._telemetry_pub = transport.publisher(self.keys.telemetry(name), reliable=True)
         # An orphan (its supervisor silent for ORPHAN_TIMEOUT) stops by itself: no host keeps
         # roles running when the launcher and the supervisor die.
-        self.orphan_timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * runtime.watchdog_timeout)
+        self.orphan_timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * runtime.heartbeat().timeout)
         # CLOCK_MONOTONIC s of the supervisor's newest STATUS, or of this role's start: a role that
         # never heard its supervisor (killed before its first beat reached it) is an orphan too
         self.supervisor_seen = time.monotonic()

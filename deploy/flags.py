@@ -169,9 +169,12 @@ RUNTIME_FLAGS = (
          group="faults"),
     Flag("runtime.max_consecutive_misses", "--max-misses", "N deadline misses in a row at a joint → safe "
          "stop (default {default})", int, dest="max_consecutive_misses", group="faults"),
+    Flag("runtime.heartbeat_period", "--heartbeat-period", "every node's heartbeat (STATUS) period "
+         f"(default {ms(_REALTIME.heartbeat().period)} realtime, {ms(_LOCKSTEP.heartbeat().period)} "
+         "lockstep)", parse_duration, group="faults"),
     Flag("runtime.heartbeat_timeout", "--heartbeat-timeout", "a node silent this long with the arm active "
-         f"→ safe stop (default {ms(_REALTIME.watchdog_timeout)} realtime, "
-         f"{_LOCKSTEP.watchdog_timeout:g}s lockstep)", parse_duration, group="faults"),
+         f"→ safe stop (default {ms(_REALTIME.heartbeat().timeout)} realtime, "
+         f"{_LOCKSTEP.heartbeat().timeout:g}s lockstep)", parse_duration, group="faults"),
     Flag("runtime.tracking_error_limit", "--tracking-limit", "|q_d − q| beyond this (rad) → safe stop "
          "(default {default})", float, dest="tracking_error_limit", shown="{:g}".format, group="faults"),
     Flag("runtime.links.fieldbus", "--fieldbus", "auto (default: mq in realtime when every node is on this "

@@ -445,7 +445,7 @@ def watch_group(
     active is the supervisor's to handle (its watchdog stops the arm safely and ends the run):
     LaunchFailed, naming the first, only if the supervisor has not ended the run `grace` s
     later. Ctrl-C (or SIGTERM, raised as KeyboardInterrupt): the e-stop first, then re-raised."""
-    grace = plan.runtime.watchdog_timeout + sim.safety.stop_timeout + 15.0
+    grace = plan.runtime.heartbeat().timeout + sim.safety.stop_timeout + 15.0
     while True:
         try:
             time.sleep(0.02)
@@ -529,7 +529,7 @@ def estop_on_interrupt(
         print(f"ddarm: e-stop {describe_estop(ack)}", file=sys.stderr, flush=True)
     except EstopFailed as e:
         print(f"ddarm: e-stop not acknowledged: {e}", file=sys.stderr, flush=True)
-    grace_end = time.monotonic() + plan.runtime.watchdog_timeout + sim.safety.stop_timeout + 10.0
+    grace_end = time.monotonic() + plan.runtime.heartbeat().timeout + sim.safety.stop_timeout + 10.0
     while group.procs["supervisor"].poll() is None and time.monotonic() < grace_end:
         time.sleep(0.02)
         relay.poll()

@@ -12,7 +12,7 @@ node and the reason. While the arm is active the watchdog is strict, and every t
 safe stop (SafetyStop, a RunFailed), driven by this state machine:
 
     state      event                                                → action, next state
-    WATCHING   a node silent > runtime.watchdog_timeout (150 ms rt) → safe stop  STOPPING
+    WATCHING   a node silent > the heartbeat timeout (150 ms rt) → safe stop  STOPPING
     WATCHING   a joint's STATUS "fault": N deadline misses in a row,
                or tracking error > tracking_error_limit              → safe stop  STOPPING
     WATCHING   a node in ERROR                                       → safe stop  STOPPING
@@ -101,7 +101,7 @@ class SupervisorNode(RoleNode):
     """Drives the other eight nodes through each scheme's run: `pump` is its loop (the watchdog
     and the inbox), the run's steps are its public methods."""
 
-    heartbeat_timeout = 2.0  # s without a STATUS from a node that was seen → the run fails
+    idle_heartbeat_timeout = 2.0  # s without a STATUS from a node seen, the arm at rest → the run fails
     use_inbox = True  # the supervisor runs its own loop (pump), not the callback dispatch
     nodes = NODES
 
@@ -116,10 +116,10 @@ class SupervisorNode(RoleNode):
         live: LiveView | None = None,
     ):
         super().__init__("supervisor", transport, sim, runtime, keys)
-        self.heartbeat_period = max(runtime.beat_period, SUPERVISOR_BEAT_S)
+        self.heartbeat_period = max(runtime.heartbeat().period, SUPERVISOR_BEAT_S)
         self.live = live  # the live view (--live): fed from this loop (supervisor.live)
         self.progress = progress
-        self.watchdog = HeartbeatWatchdog(runtime.beat_period, runtime.watchdog_timeout)
+        self.watchdog = HeartbeatWatchdog(*runtime.heartbeat())
         self.telemetry = TelemetryCollection(telemetry_dir)  # the nodes' files, over the bus
         self.faults = ProcessFaults()  # runtime.process_faults of the scheme being run
         self.clocks = ClockProbes()
@@ -189,9 +189,9 @@ class SupervisorNode(RoleNode):
     def _pump(self, until: Callable[[], bool], timeout: float, what: str) -> None:
         end = time.monotonic() + timeout * self.runtime.timeout_scale
         limit = (
-            self.runtime.watchdog_timeout
+            self.runtime.heartbeat().timeout
             if self.watching
-            else self.heartbeat_timeout * self.runtime.timeout_scale
+            else self.idle_heartbeat_timeout * self.runtime.timeout_scale
         )
         last_check = time.monotonic()
         while not until():

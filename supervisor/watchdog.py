@@ -5,8 +5,9 @@ Each node's STATUS is its heartbeat. A peer is silent when, at a check at `now`,
 
     counted = now − max(last_seen, stall_end) > limit
 
-where `limit` is the caller's timeout (runtime.watchdog_timeout while the arm is active, the
-lenient heartbeat_timeout otherwise) and `stall_end` the end of this process's own latest stall:
+where `limit` is the caller's timeout (the runtime's heartbeat timeout while the arm is active,
+the supervisor's lenient idle_heartbeat_timeout otherwise) and `stall_end` the end of this
+process's own latest stall:
 a gap between two checks of more than limit / 2 means this process stalled (a virtual machine can
 pause whole), not its peers, so their silence is counted from the end of the stall. `wait` tells
 the loop how long it may block: until the first instant a peer not yet lost could pass the limit
@@ -39,9 +40,9 @@ class HeartbeatWatchdog:
     """Which peers are watched (every node heard from, `last_seen`), which are lost, this
     process's own stalls, and the gaps between each peer's heartbeats while the arm is active."""
 
-    def __init__(self, beat_period: float, watchdog_timeout: float):
-        self.beat_period = beat_period  # s between a node's heartbeats (runtime.beat_period)
-        self.watchdog_timeout = watchdog_timeout  # s: the strict limit while the arm is active
+    def __init__(self, heartbeat_period: float, heartbeat_timeout: float):
+        self.heartbeat_period = heartbeat_period  # s between a node's heartbeats
+        self.heartbeat_timeout = heartbeat_timeout  # s: the strict limit while the arm is active
         self.last_seen: dict[str, float] = {}  # node → when its newest heartbeat arrived (s)
         self.lost: set[str] = set()  # nodes declared lost (silent or dead): no longer watched
         self.own_stalls = 0
@@ -93,8 +94,8 @@ class HeartbeatWatchdog:
         period: past the heartbeat that did not come), the limit, and this watchdog's stalls."""
         return {
             "silence_ms": round(silence.silence * 1e3, 1),
-            "detection_latency_ms": round((silence.silence - self.beat_period) * 1e3, 1),
-            "watchdog_timeout_ms": round(silence.limit * 1e3, 1),
+            "detection_latency_ms": round((silence.silence - self.heartbeat_period) * 1e3, 1),
+            "heartbeat_timeout_ms": round(silence.limit * 1e3, 1),
             "watchdog_own_longest_stall_ms": round(self.longest_own_stall * 1e3, 1),
             "watchdog_own_stalls": self.own_stalls,
             "silence_counted_ms": round(silence.counted * 1e3, 1),
@@ -116,8 +117,8 @@ class HeartbeatWatchdog:
                     "max": round(float(g.max()), 1),
                 }
         return {
-            "period_ms": self.beat_period * 1e3,
-            "watchdog_timeout_ms": self.watchdog_timeout * 1e3,
+            "period_ms": self.heartbeat_period * 1e3,
+            "heartbeat_timeout_ms": self.heartbeat_timeout * 1e3,
             "own_stalls": self.own_stalls,
             "own_longest_stall_ms": round(self.longest_own_stall * 1e3, 1),
             "gaps_ms": out,

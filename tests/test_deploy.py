@@ -376,7 +376,7 @@ def test_a_killed_supervisor_leaves_no_role_running_on_any_host(three_hosts, tmp
         up.wait(timeout=10)
         subprocess.run(["kill", "-9", str(supervisor)], timeout=10, check=False)
         killed = time.monotonic()
-        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().watchdog_timeout)
+        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().heartbeat().timeout)
         while ddarm_processes_with(str(out)) and time.monotonic() - killed < timeout + 30:
             time.sleep(0.2)
         assert not ddarm_processes_with(str(out)), ddarm_processes_with(str(out))

@@ -188,9 +188,8 @@ def test_heartbeat_loss_detected_within_the_bound_in_realtime(tmp_path):
     )
     # the bound: the watchdog timeout − the heartbeat period + a 4 ms check, plus the watchdog's
     # own measured stall, which is reported, not counted against the bound
-    allowance = (
-        (runtime.watchdog_timeout - runtime.beat_period) * 1e3 + 10.0 + stop["watchdog_own_longest_stall_ms"]
-    )
+    heartbeat = runtime.heartbeat()
+    allowance = (heartbeat.timeout - heartbeat.period) * 1e3 + 10.0 + stop["watchdog_own_longest_stall_ms"]
     assert stop["detection_latency_ms"] <= allowance, stop
     assert stop["stop_delivery_ms"] >= 0
 
@@ -385,7 +384,7 @@ def test_roles_whose_supervisor_died_stop_by_themselves(tmp_path):
         proc.wait(timeout=30)
         subprocess.run(["kill", "-9", str(pids["supervisor"])], timeout=10, check=False)
         killed = time.monotonic()
-        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().watchdog_timeout)
+        timeout = max(ORPHAN_MIN_S, ORPHAN_FACTOR * RuntimeConfig().heartbeat().timeout)
         while ddarm_processes_with(str(run_dir)) and time.monotonic() - killed < timeout + 30:
             time.sleep(0.2)
         left = ddarm_processes_with(str(run_dir))

@@ -4,7 +4,7 @@ from supervisor.watchdog import WATCH_MARGIN_S, HeartbeatWatchdog
 
 
 def watchdog() -> HeartbeatWatchdog:
-    return HeartbeatWatchdog(beat_period=0.02, watchdog_timeout=0.15)
+    return HeartbeatWatchdog(heartbeat_period=0.02, heartbeat_timeout=0.15)
 
 
 def test_a_peer_is_silent_only_past_the_limit_and_is_then_reported_with_its_latency():
@@ -16,7 +16,7 @@ def test_a_peer_is_silent_only_past_the_limit_and_is_then_reported_with_its_late
     assert s.node == "joint1" and abs(s.silence - 0.2) < 1e-9 and abs(s.counted - 0.2) < 1e-9
     detail = w.detail(s)
     assert detail["silence_ms"] == 200.0 and detail["detection_latency_ms"] == 180.0
-    assert detail["watchdog_timeout_ms"] == 150.0 and detail["watchdog_own_stalls"] == 0
+    assert detail["heartbeat_timeout_ms"] == 150.0 and detail["watchdog_own_stalls"] == 0
 
 
 def test_a_lost_peer_is_no_longer_watched():
@@ -65,6 +65,6 @@ def test_the_report_gives_each_peer_s_gap_percentiles_in_ms():
     for i in range(11):
         w.heard("plant", i * 0.02, watching=True)
     report = w.report()
-    assert report["period_ms"] == 20.0 and report["watchdog_timeout_ms"] == 150.0
+    assert report["period_ms"] == 20.0 and report["heartbeat_timeout_ms"] == 150.0
     assert report["gaps_ms"]["plant"]["n"] == 10 and report["gaps_ms"]["plant"]["p50"] == 20.0
     assert report["own_stalls"] == 0 and report["own_longest_stall_ms"] == 0.0

@@ -44,7 +44,7 @@ def test_the_supervisor_asks_again_for_a_file_not_in_after_the_ack_and_gets_it(t
     monkeypatch.setattr(collection, "TELEMETRY_REASK_S", 0.3)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-telemetry-reask")) as transport:
         sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
-        sup.heartbeat_timeout = 60.0  # this joint3 is a stand-in that sends no heartbeats
+        sup.idle_heartbeat_timeout = 60.0  # this joint3 is a stand-in that sends no heartbeats
         status = transport.publisher("ddarm/status/joint3", reliable=True)
         telemetry = transport.publisher("ddarm/telemetry/joint3", reliable=True)
         rec = Recorder(4, {"q": ()})
@@ -90,7 +90,7 @@ def test_a_status_or_telemetry_naming_another_node_than_its_key_is_dropped_and_c
 
     with InProcTransport(TransportConfig(backend="inproc", hub="test-misattributed")) as transport:
         sup = SupervisorNode(transport, SimConfig(), RuntimeConfig(), tmp_path)
-        sup.heartbeat_timeout = 60.0
+        sup.idle_heartbeat_timeout = 60.0
         as_joint1 = transport.publisher("ddarm/status/joint1", reliable=True)
         files_joint1 = transport.publisher("ddarm/telemetry/joint1", reliable=True)
         rec = Recorder(4, {"q": ()})

@@ -20,7 +20,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 TORQUE_LAWS = ("IJC", "CT", "RCT")
 ACCEL_LAWS = (1, 2, 3)
@@ -261,6 +261,14 @@ class Deadlines:
     dynamics_budget: float
 
 
+class Heartbeat(NamedTuple):
+    """A run's heartbeat, s, resolved for its clock (RuntimeConfig.heartbeat): every node's STATUS
+    period, and the silence after which the supervisor declares a node lost (the arm active)."""
+
+    period: float
+    timeout: float
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     """How the distributed runtime keeps time (the in-process reference has no use for it).
@@ -305,7 +313,7 @@ class RuntimeConfig:
     heartbeat_period, heartbeat_timeout: every node's STATUS period, and the silence after
       which the supervisor's watchdog declares a node lost and stops the arm safely, s (None:
       50 ms and 150 ms in realtime; 100 ms and 2 s in lockstep, whose hosts may be slow — an
-      emulated VM chokes on 800 heartbeats a second: see `beat_period`, `watchdog_timeout`).
+      emulated VM chokes on 800 heartbeats a second: see `heartbeat()`).
       The realtime timeout is three periods so that one late heartbeat is not a loss (the gaps
       seen per node are in summary.json: schemes[].heartbeats; docs/faults-and-safety.md).
     timeout_scale: multiplies every wall-clock timeout of the supervisor (start-up, each step,
@@ -397,7 +405,8 @@ class RuntimeConfig:
             raise ConfigError("dynamics_slow must be a finite time ≥ 0 s")
         if self.max_consecutive_misses < 1:
             raise ConfigError("max_consecutive_misses must be ≥ 1")
-        if not self.watchdog_timeout > self.beat_period > 0:
+        heartbeat = self.heartbeat()
+        if not heartbeat.timeout > heartbeat.period > 0:
             raise ConfigError("heartbeat_timeout must exceed heartbeat_period > 0")
         if not (math.isfinite(self.timeout_scale) and self.timeout_scale >= 1):
             raise ConfigError("timeout_scale must be ≥ 1")
@@ -421,19 +430,16 @@ class RuntimeConfig:
             dynamics_budget=pick(self.dynamics_budget, DYNAMICS_BUDGET_FRACTION),
         )
 
-    @property
-    def beat_period(self) -> float:
-        """Every node's heartbeat (STATUS) period, s (heartbeat_period or its default)."""
-        if self.heartbeat_period is not None:
-            return self.heartbeat_period
-        return 0.05 if self.clock == "realtime" else 0.1
-
-    @property
-    def watchdog_timeout(self) -> float:
-        """The heartbeat silence that declares a node lost, s (heartbeat_timeout or its default)."""
-        if self.heartbeat_timeout is not None:
-            return self.heartbeat_timeout
-        return 0.15 if self.clock == "realtime" else 2.0 * self.timeout_scale
+    def heartbeat(self) -> Heartbeat:
+        """The heartbeat's period and timeout, s: heartbeat_period and heartbeat_timeout, or
+        their defaults for the clock (realtime 50 ms and 150 ms; lockstep 100 ms and
+        2 s · timeout_scale)."""
+        realtime = self.clock == "realtime"
+        period = self.heartbeat_period if self.heartbeat_period is not None else (0.05 if realtime else 0.1)
+        timeout = self.heartbeat_timeout
+        if timeout is None:
+            timeout = 0.15 if realtime else 2.0 * self.timeout_scale
+        return Heartbeat(period, timeout)
 
     def check_links(self, sim: SimConfig) -> None:
         """ConfigError if the sim config needs what a CAN link cannot carry."""
