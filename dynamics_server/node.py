@@ -27,7 +27,7 @@ from bus.transports.transport import Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
     KeySpace,
-    Lost,
+    LostMsg,
     Message,
     MessageType,
     decode_joint_state,
@@ -130,7 +130,7 @@ class DynamicsNode(RoleNode):
         if start is not None and self.base is None:
             self.base = start
             return
-        if isinstance(msg, Lost) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
+        if isinstance(msg, LostMsg) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
             self.counters["lost_inputs"] += 1
             h = msg.header
             q, v, u = self.last_input[h.joint]

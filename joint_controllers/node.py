@@ -53,12 +53,12 @@ from bus.wire.messages import (
     FLAG_SATURATED,
     JOINT_LIVE_DECIMATION,
     KeySpace,
-    Lost,
+    LostMsg,
     Message,
     MessageType,
-    Sample,
+    SampleMsg,
     SegmentMsg,
-    Torque,
+    TorqueMsg,
     encode_command,
     encode_joint_state,
 )
@@ -169,25 +169,25 @@ class JointNode(RoleNode):
             late = self.warm_start.name_start(start)
             if late is not None:
                 self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=late)
-        elif isinstance(msg, Sample):
+        elif isinstance(msg, SampleMsg):
             self._on_sample(msg, recv_ns)
-        elif isinstance(msg, Torque):
+        elif isinstance(msg, TorqueMsg):
             self._on_torque(msg, recv_ns)
-        elif isinstance(msg, Lost):
+        elif isinstance(msg, LostMsg):
             self._on_lost(msg, recv_ns)
 
-    def _on_lost(self, msg: Lost, recv_ns: int) -> None:
+    def _on_lost(self, msg: LostMsg, recv_ns: int) -> None:
         """Lockstep fault injection: a lost sample is run on the filter's prediction; a lost τ(k)
         is a deadline miss (the fallback, at the deadline's simulated time)."""
         h = msg.header
         if msg.lost_type == MessageType.SAMPLE:
             self.counters["lost_samples"] += 1
             nan = (math.nan,) * 6
-            self._on_sample(Sample(h, (0,) * 6, nan, nan), recv_ns)
+            self._on_sample(SampleMsg(h, (0,) * 6, nan, nan), recv_ns)
         elif msg.lost_type == MessageType.TORQUE and self.pending is not None and self.pending[0] == h.k:
             self._fallback()
 
-    def _on_sample(self, msg: Sample, recv_ns: int) -> None:
+    def _on_sample(self, msg: SampleMsg, recv_ns: int) -> None:
         h = msg.header
         overdue = self.runtime.clock == "realtime" and self.schedule.overdue(h.send_ns, h.sample_time)
         base = self.warm_start.base
@@ -220,7 +220,7 @@ class JointNode(RoleNode):
         self.state_pub.put(encode_joint_state(j, h.k, h.sample_time, sim_time, now, st.q, st.v_hat, st.u))
         self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.deadlines.torque_wait * 1e9))
 
-    def _on_torque(self, msg: Torque, recv_ns: int) -> None:
+    def _on_torque(self, msg: TorqueMsg, recv_ns: int) -> None:
         ws, wp = self.warm_start, self.warm_start.pending
         if wp is not None and msg.header.k == wp[0]:  # a warm-start tick's τ
             ws.pending = None
@@ -291,7 +291,7 @@ class JointNode(RoleNode):
             live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
             self.live_pub.put(live)
 
-    def _warm_sample(self, msg: Sample, recv_ns: int) -> None:
+    def _warm_sample(self, msg: SampleMsg, recv_ns: int) -> None:
         """A warm-start sample (module docstring): the loop on a position hold at q(0), with the
         sample's wire tick; nothing recorded."""
         assert self.controller is not None

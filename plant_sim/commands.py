@@ -32,8 +32,8 @@ from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     LATENCY_NOT_MEASURED,
-    Command,
-    Lost,
+    CommandMsg,
+    LostMsg,
     hop_latency_ns,
 )
 from plant_sim.plant import Plant
@@ -52,7 +52,7 @@ def key_joint(key: str) -> int | None:
 
 
 def addressee(
-    key: str, msg: Command | Lost, period: float, base: int, newest_cmd_tick: np.ndarray, k_now: int
+    key: str, msg: CommandMsg | LostMsg, period: float, base: int, newest_cmd_tick: np.ndarray, k_now: int
 ) -> tuple[int, int, bool]:
     """(joint, row tick, corrupt) of a COMMAND or LOST that arrived on `key`, for a plant at row
     k_now whose row 0 is wire tick `base`; newest_cmd_tick: each joint's newest row with an input.
@@ -76,7 +76,7 @@ def addressee(
             due = newest_cmd_tick[j] + base < k_rec <= k_now + base  # a tick it still owes
             if abs(k_rec * period - h.sample_time) <= tol and due:
                 k = k_rec  # k was the damaged field (an exponent flip of sample_time is not)
-    if isinstance(msg, Command) and not (
+    if isinstance(msg, CommandMsg) and not (
         -tol <= h.sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
     ):
         corrupt = True
@@ -107,7 +107,7 @@ class CommandIntake:
 
     def take(
         self,
-        msg: Command | Lost,
+        msg: CommandMsg | LostMsg,
         to: tuple[int, int, bool],
         recv_ns: int,
         k: int,
@@ -126,7 +126,7 @@ class CommandIntake:
             self.counters["stale_commands"] += 1
             return False
         self.newest_cmd_tick[j] = kc
-        if isinstance(msg, Lost):
+        if isinstance(msg, LostMsg):
             self.counters["lost_commands"] += 1
             rec["lost"][kc, j] = 1.0
             return self._hold(j, kc, k, rec)

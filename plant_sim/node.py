@@ -55,8 +55,8 @@ import numpy as np
 from bus.node import Recorder, State
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
-    Command,
-    Lost,
+    CommandMsg,
+    LostMsg,
     Message,
     MessageType,
 )
@@ -123,9 +123,9 @@ class PlantNode(PlantLoop):
     # -- commands ------------------------------------------------------------------------------
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if not isinstance(msg, Command | Lost) or self.state != State.ACTIVE or self.rec is None:
+        if not isinstance(msg, CommandMsg | LostMsg) or self.state != State.ACTIVE or self.rec is None:
             return
-        if isinstance(msg, Lost) and msg.lost_type != MessageType.COMMAND:
+        if isinstance(msg, LostMsg) and msg.lost_type != MessageType.COMMAND:
             return
         if self.stopping:  # the stop's damping drives the amplifiers now
             self.counters["commands_ignored_in_stop"] += 1
@@ -134,7 +134,7 @@ class PlantNode(PlantLoop):
             return
         if self.warming or msg.header.k < self.base:
             self.counters["warm_start_commands"] += 1
-            if isinstance(msg, Command) and self.warming:  # on time? (never taken: the arm is held)
+            if isinstance(msg, CommandMsg) and self.warming:  # on time? (never taken: the arm is held)
                 h, deadline = msg.header, self.deadlines.apply_deadline
                 self.warm.command(key_joint(key), h.joint, h.k, msg.tau, recv_ns, deadline)
             return

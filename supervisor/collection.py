@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bus.wire.messages import Telemetry
+from bus.wire.messages import TelemetryMsg
 from supervisor.failures import StepTimeout
 from supervisor.telemetry import store_telemetry
 
@@ -36,7 +36,7 @@ class TelemetryCollection:
         self.expected: dict[str, list[str]] = {}
         self.received: dict[tuple[str, str], set[str]] = {}
 
-    def store(self, msg: Telemetry) -> None:
+    def store(self, msg: TelemetryMsg) -> None:
         """Write a file that arrived, and note it."""
         store_telemetry(msg, self.telemetry_dir)
         self.received.setdefault((msg.node, msg.label), set()).add(msg.file)

@@ -13,19 +13,19 @@ from bus.transports.transport import ProtocolError, ProtocolVersionError
 from bus.wire.control_plane import Death, Fault
 from bus.wire.messages import (
     ControlMsg,
-    LiveDynamics,
-    LiveJoint,
-    LivePlant,
+    LiveDynamicsMsg,
+    LiveJointMsg,
+    LivePlantMsg,
     Message,
     StatusMsg,
-    Telemetry,
+    TelemetryMsg,
     decode,
 )
 
 if TYPE_CHECKING:
     from supervisor.node import SupervisorNode
 
-_LIVE = (LivePlant, LiveDynamics, LiveJoint)
+_LIVE = (LivePlantMsg, LiveDynamicsMsg, LiveJointMsg)
 
 __all__ = ["InboxHandlers", "death_detail", "fault_message", "read_death", "read_estop"]
 
@@ -83,7 +83,7 @@ class InboxHandlers:
         }
         self._by_type: dict[type, Callable[[str, Any, int], None]] = {
             StatusMsg: self._on_status,
-            Telemetry: self._on_telemetry,
+            TelemetryMsg: self._on_telemetry,
             **{t: self._on_misplaced_live for t in _LIVE},
         }
 
@@ -118,7 +118,7 @@ class InboxHandlers:
         if body.fault is not None:
             self.sup.trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
 
-    def _on_telemetry(self, key: str, msg: Telemetry, recv_ns: int) -> None:
+    def _on_telemetry(self, key: str, msg: TelemetryMsg, recv_ns: int) -> None:
         if key != self.sup.keys.telemetry(msg.node):  # a node's file comes on its own key
             return self.sup.count("misattributed")
         self.sup.telemetry.store(msg)

@@ -55,7 +55,7 @@ from typing import Any
 from bus.model.arm import Link, arm_links
 from bus.model.config import LiveConfig, SimConfig
 from bus.model.segments import SegmentTable
-from bus.wire.messages import LiveDynamics, LiveJoint, LiveMsg, LivePlant
+from bus.wire.messages import LiveDynamicsMsg, LiveJointMsg, LiveMsg, LivePlantMsg
 from supervisor.live_records import (
     HOPS,
     Tick,
@@ -226,7 +226,7 @@ class LiveView:
         self.ticks: dict[int, Tick] = {}
         self.tables: list[SegmentTable] = []  # the trajectory's, per joint: q_d(t)
         self.run_k = 0  # the newest tick of the plant's LIVE (/run)
-        self.joint_newest: list[LiveJoint | None] = [None] * 6  # each joint's newest LIVE
+        self.joint_newest: list[LiveJointMsg | None] = [None] * 6  # each joint's newest LIVE
         self.braked: tuple[bool, ...] = (False,) * 6
         self.received = 0  # LIVE messages handed in
         self._health_due = 0.0
@@ -265,7 +265,7 @@ class LiveView:
 
     def _on_live(self, msg: LiveMsg) -> None:
         self.received += 1
-        if isinstance(msg, LiveJoint):  # not one of the tick's sources: its newest, for the hops
+        if isinstance(msg, LiveJointMsg):  # not one of the tick's sources: its newest, for the hops
             self.joint_newest[msg.header.joint] = msg
             return
         now = time.time_ns()
@@ -275,11 +275,11 @@ class LiveView:
         if tick is None:
             tick = self.ticks[k] = Tick()
         tick.sources.add(msg.node)
-        if isinstance(msg, LivePlant):
+        if isinstance(msg, LivePlantMsg):
             self._on_plant(msg, k, t, now)
             tick.plant = msg
             tick.hops["command"] = [us(ns) for ns in msg.command_latency_ns]
-        elif isinstance(msg, LiveDynamics):
+        elif isinstance(msg, LiveDynamicsMsg):
             tick.hops["state"] = [us(ns) for ns in msg.state_latency_ns]
             tick.dynamics_budget = msg.budget_misses
             tick.v_hat = msg.v_hat
@@ -289,7 +289,7 @@ class LiveView:
             del self.ticks[k]
         self._flush(k - 2 * self.every)
 
-    def _on_plant(self, msg: LivePlant, k: int, t: float, now: int) -> None:
+    def _on_plant(self, msg: LivePlantMsg, k: int, t: float, now: int) -> None:
         self._log_if_watched("/plant", lambda: plant_record(msg, k, t), now)
         self.run_k = k
         if msg.braked != self.braked:

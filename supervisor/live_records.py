@@ -16,7 +16,7 @@ from typing import Any
 
 from bus.model.arm import Link, hinge_rotation
 from bus.model.segments import SegmentTable
-from bus.wire.messages import LiveJoint, LivePlant
+from bus.wire.messages import LiveJointMsg, LivePlantMsg
 
 #: the four hops of /latency: plant → joint, joint → dynamics, dynamics → joint, joint → plant
 HOPS = ("sample", "state", "torque", "command")
@@ -39,14 +39,14 @@ class Tick:
     sources: set[str] = field(default_factory=set)
     hops: dict[str, list[float | None]] = field(default_factory=lambda: {h: [None] * 6 for h in HOPS})
     dynamics_budget: int = 0
-    plant: LivePlant | None = None  # its command hops, fallbacks and late commands
+    plant: LivePlantMsg | None = None  # its command hops, fallbacks and late commands
     v_hat: tuple[float, ...] | None = None  # the dynamics server's inputs of k
 
 
 # -- per tick ----------------------------------------------------------------------------------
 
 
-def plant_record(msg: LivePlant, k: int, t: float) -> dict[str, Any]:
+def plant_record(msg: LivePlantMsg, k: int, t: float) -> dict[str, Any]:
     """/plant at sample k (t s): the true q (rad), v (rad/s), τ taken (N·m; None: not in yet),
     the brakes, the stop flags and the plant's counters."""
     return {
@@ -64,7 +64,7 @@ def plant_record(msg: LivePlant, k: int, t: float) -> dict[str, Any]:
 
 
 def joints_record(
-    k: int, t: float, tick: Tick, tables: Sequence[SegmentTable], joint_newest: Sequence[LiveJoint | None]
+    k: int, t: float, tick: Tick, tables: Sequence[SegmentTable], joint_newest: Sequence[LiveJointMsg | None]
 ) -> dict[str, Any]:
     """/joints at tick k (t s): the plant's side of each joint (its encoder reading q, τ taken
     and flags; tick.plant must be in), v̂ (the dynamics server's of k, else each joint's newest),

@@ -64,9 +64,9 @@ from bus.transports.transport import Transport
 from bus.wire.control_plane import Status
 from bus.wire.messages import (
     KeySpace,
-    LiveDynamics,
-    LiveJoint,
-    LivePlant,
+    LiveDynamicsMsg,
+    LiveJointMsg,
+    LivePlantMsg,
     MessageType,
     encode_json,
 )
@@ -94,7 +94,7 @@ WATCH_POLL_S = 0.004
 #: ≥ bus.node.ORPHAN_MIN_S = 5 s), so it need not beat at the roles' rate; each beat costs every
 #: role a delivery
 SUPERVISOR_BEAT_S = 0.5
-_LIVE = (LivePlant, LiveDynamics, LiveJoint)
+_LIVE = (LivePlantMsg, LiveDynamicsMsg, LiveJointMsg)
 
 
 class SupervisorNode(RoleNode):

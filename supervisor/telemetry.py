@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
-from bus.wire.messages import LATENCY_NOT_MEASURED, Telemetry
+from bus.wire.messages import LATENCY_NOT_MEASURED, TelemetryMsg
 from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
 
 
-def store_telemetry(msg: Telemetry, telemetry_dir: str | Path) -> Path:
+def store_telemetry(msg: TelemetryMsg, telemetry_dir: str | Path) -> Path:
     """Write a received TELEMETRY file to telemetry_dir/label/file (atomically: a reader never
     sees half a file); returns its path. Names are plain (bus.wire.messages.decode checks them)."""
     folder = Path(telemetry_dir) / msg.label

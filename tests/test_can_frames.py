@@ -43,7 +43,7 @@ def test_every_tick_message_survives_its_frames(fd):
     q_meas = [c * ENCODER_RESOLUTION for c in counts]
     ((key, payload),) = roundtrip(codec, m.encode_sample(70000, 0.1, 0.1, 5, counts, q_meas, [math.nan] * 6))
     sample = m.decode(payload)
-    assert key == KEYS.sample and isinstance(sample, m.Sample)
+    assert key == KEYS.sample and isinstance(sample, m.SampleMsg)
     assert sample.counts == tuple(counts) and sample.q_meas == tuple(q_meas)  # encoder angles: lossless
     assert sample.header.k == 70000 % 65536  # a first frame is believed as it is
     assert sample.header.send_ns == 0  # frames carry no time
@@ -59,11 +59,11 @@ def test_every_tick_message_survives_its_frames(fd):
     tau = np.array([150.123, -40.1, 19.9, 0.5, -0.25, 0.0123])
     ((key, payload),) = roundtrip(codec, m.encode_torque(7, 0, 0, 1, tau, 3))
     torque = m.decode(payload)
-    assert key == KEYS.torque and isinstance(torque, m.Torque)
+    assert key == KEYS.torque and isinstance(torque, m.TorqueMsg)
     np.testing.assert_allclose(torque.tau, tau, atol=0.0 if fd else 0.005)
     ((key, payload),) = roundtrip(codec, m.encode_command(5, 7, 0, 0, 1, 0.0987654321, m.FLAG_FALLBACK))
     command = m.decode(payload)
-    assert key == KEYS.command(5) and isinstance(command, m.Command)
+    assert key == KEYS.command(5) and isinstance(command, m.CommandMsg)
     assert command.flags == m.FLAG_FALLBACK
     assert command.tau == (0.0987654321 if fd else float(np.float32(0.0987654321)))
     seg = Segment(1, 0.35, 0.2, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6))

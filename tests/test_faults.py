@@ -92,7 +92,7 @@ def test_decisions_are_seeded_and_independent_of_arrival_order():
     b = decisions(LinkInjector("fieldbus", faults, 7, "joint1", "lockstep", 0.002))
     c = decisions(LinkInjector("fieldbus", faults, 8, "joint1", "lockstep", 0.002))
     assert a == b and a != c
-    lost = sum(1 for _, kind in a if kind == "Lost")
+    lost = sum(1 for _, kind in a if kind == "LostMsg")
     assert 0.035 < lost / 4000 < 0.065  # 5 % ± a few sigma
     dups = len(a) - 4000
     assert 0.01 < dups / 4000 < 0.03
@@ -107,11 +107,11 @@ def test_lockstep_delay_moves_simulated_arrival_and_a_loss_becomes_a_lost_notice
     ((payload, wall_delay),) = inj.receive(KEYS.torque, torque(5))
     msg = m.decode(payload)
     assert wall_delay == 0.0 and msg.header.sim_time == pytest.approx(5 * 0.002 + 0.001)
-    assert isinstance(msg, m.Torque) and msg.tau[0] == 1.0
+    assert isinstance(msg, m.TorqueMsg) and msg.tau[0] == 1.0
     drop_all = LinkInjector("fieldbus", LinkFaults(drop=1.0, delay=0.0005), 0, "joint1", "lockstep", 0.002)
     ((payload, _),) = drop_all.receive(KEYS.torque, torque(5))
     lost = m.decode(payload)
-    assert isinstance(lost, m.Lost) and lost.lost_type == m.MessageType.TORQUE and lost.header.k == 5
+    assert isinstance(lost, m.LostMsg) and lost.lost_type == m.MessageType.TORQUE and lost.header.k == 5
     assert lost.header.sim_time == pytest.approx(0.0105)
     realtime = LinkInjector("fieldbus", LinkFaults(drop=1.0), 0, "joint1", "realtime", 0.002)
     assert realtime.receive(KEYS.torque, torque(5)) == []  # realtime: a loss is silence
@@ -124,7 +124,7 @@ def test_burst_loss_takes_the_following_messages():
     ]
     runs, current = [], 0
     for kind in kinds:
-        if kind == "Lost":
+        if kind == "LostMsg":
             current += 1
         elif current:
             runs.append(current)
@@ -138,7 +138,7 @@ def test_corruption_never_passes_silently():
     for k in range(500):
         ((payload, _),) = inj.receive(KEYS.torque, torque(k))
         msg = m.decode(payload)  # lockstep: what no longer decodes became a LOST notice
-        if isinstance(msg, m.Lost) or payload != torque(k):
+        if isinstance(msg, m.LostMsg) or payload != torque(k):
             changed += 1
     assert changed == 500 and inj.counters.corrupted == 500
 

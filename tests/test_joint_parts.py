@@ -100,6 +100,6 @@ def test_a_row_holds_its_sample_torque_and_command():
     assert row["command_sent_ns"] == 3000 and math.isnan(row["late_torque"])
     assert np.isnan(rec["q"][[0, 2]]).all() and (rec["sample_recv_ns"][[0, 2]] == -1).all()
     live = m.decode(rec.live(0, 1, 0.01, 4000, saturated=False, fallback=True, misses=3))
-    assert isinstance(live, m.LiveJoint) and live.header.k == 1 and live.tau == 0.7 and live.q == 0.1
+    assert isinstance(live, m.LiveJointMsg) and live.header.k == 1 and live.tau == 0.7 and live.q == 0.1
     assert live.fallback and not live.saturated and live.deadline_misses == 3
     assert live.sample_latency_ns == 500 and live.torque_latency_ns == 500

@@ -91,17 +91,17 @@ def live_messages() -> list[bytes]:
 
 def test_live_messages_decode_to_what_was_sent():
     plant, dynamics, joint = (decode(p) for p in live_messages())
-    assert isinstance(plant, m.LivePlant) and plant.node == "plant" and plant.header.k == 40
+    assert isinstance(plant, m.LivePlantMsg) and plant.node == "plant" and plant.header.k == 40
     assert plant.q == (0.1,) * 6 and plant.tau[0] == 1.0 and math.isnan(plant.tau[1])
     assert plant.command_latency_ns == (500, -1, -2, 0, 0, 0)
     assert plant.braked == (True, False, False, False, False, True) and plant.stopping and not plant.done
     assert (plant.late_commands, plant.watchdog_trips) == (3, 1)
     assert plant.q_meas == (0.11,) * 6 and plant.saturated[1] and plant.fallback[2]
     assert sum(plant.saturated) == sum(plant.fallback) == 1 and plant.fallbacks == (0, 1, 2, 3, 4, 5)
-    assert isinstance(dynamics, m.LiveDynamics) and dynamics.node == "dynamics"
+    assert isinstance(dynamics, m.LiveDynamicsMsg) and dynamics.node == "dynamics"
     assert dynamics.state_latency_ns == (100, 200, 300, 400, 500, 600) and dynamics.computed == 41
     assert dynamics.v_hat == (-0.2, 0, 0, 0, 0, 0.3)
-    assert isinstance(joint, m.LiveJoint) and joint.node == "joint2" and joint.header.joint == 1
+    assert isinstance(joint, m.LiveJointMsg) and joint.node == "joint2" and joint.header.joint == 1
     assert (joint.q, joint.q_d, joint.v_hat, joint.tau) == (0.5, 0.51, -0.2, 3.5)
     assert joint.saturated and not joint.fallback and joint.deadline_misses == 4
     assert m.key_kind(KEYS.live("joint2")) == "live"
@@ -330,7 +330,7 @@ def test_with_live_each_node_puts_one_message_every_n_ticks_with_its_record_s_va
         rec = node.rec  # type: ignore[attr-defined]
         for msg in msgs:
             k = msg.header.k
-            if isinstance(msg, m.LiveJoint):
+            if isinstance(msg, m.LiveJointMsg):
                 assert (msg.q, msg.q_d, msg.v_hat, msg.tau) == (
                     rec["q"][k],
                     rec["q_d"][k],
@@ -339,7 +339,7 @@ def test_with_live_each_node_puts_one_message_every_n_ticks_with_its_record_s_va
                 )
                 assert msg.sample_latency_ns == rec["sample_latency_ns"][k] >= 0
                 assert msg.torque_latency_ns == rec["torque_latency_ns"][k] >= 0
-            elif isinstance(msg, m.LivePlant):
+            elif isinstance(msg, m.LivePlantMsg):
                 np.testing.assert_array_equal(msg.q, rec["q"][k])
                 np.testing.assert_array_equal(msg.v, rec["v"][k])
                 np.testing.assert_array_equal(msg.tau, rec["tau"][k])
@@ -350,7 +350,7 @@ def test_with_live_each_node_puts_one_message_every_n_ticks_with_its_record_s_va
                 assert not msg.stopping and msg.braked == (False,) * 6
                 assert msg.done == (k == n_ticks - 1)
             else:
-                assert isinstance(msg, m.LiveDynamics)
+                assert isinstance(msg, m.LiveDynamicsMsg)
                 np.testing.assert_array_equal(msg.state_latency_ns, rec["state_latency_ns"][k])
                 assert msg.computed == k + 1
                 assert msg.v_hat == tuple(nodes[f"joint{j + 1}"].rec["v_hat"][k] for j in range(6))  # type: ignore[attr-defined]

@@ -13,16 +13,16 @@ from bus.wire import messages as m
 def test_every_message_round_trips_exactly():
     q = (0.1, -0.2, 1 / 3, 1e-300, -0.0, math.pi)
     s = m.decode(m.encode_sample(7, 0.014, 0.0145, 123, range(6), q, (math.nan,) * 6))
-    assert isinstance(s, m.Sample) and s.q_meas == q and s.counts == tuple(range(6))
+    assert isinstance(s, m.SampleMsg) and s.q_meas == q and s.counts == tuple(range(6))
     assert s.header == m.Header(m.MessageType.SAMPLE, m.ALL_JOINTS, 7, 0.014, 0.0145, 123)
     assert all(math.isnan(v) for v in s.v_meas)
     js = m.decode(m.encode_joint_state(4, 9, 0.018, 0.018, 5, 1 / 7, 2 / 7, 3 / 7))
     assert isinstance(js, m.JointStateMsg) and (js.q, js.v_hat, js.u) == (1 / 7, 2 / 7, 3 / 7)
     assert js.header.joint == 4
     t = m.decode(m.encode_torque(9, 0.018, 0.018, 5, q, 42))
-    assert isinstance(t, m.Torque) and t.tau == q and t.compute_ns == 42
+    assert isinstance(t, m.TorqueMsg) and t.tau == q and t.compute_ns == 42
     c = m.decode(m.encode_command(5, 9, 0.018, 0.019, 6, -12.5, m.FLAG_FALLBACK | m.FLAG_SATURATED))
-    assert isinstance(c, m.Command) and c.tau == -12.5 and c.flags == 3
+    assert isinstance(c, m.CommandMsg) and c.tau == -12.5 and c.flags == 3
     seg = Segment(2, 0.25, 0.5, (0.0, 1.0, 0.0, 8.0, -8.0, 0.0))
     sm = m.decode(m.encode_segment(seg, 3, 10, 7))
     assert isinstance(sm, m.SegmentMsg) and sm.segment == seg and (sm.index, sm.count) == (3, 10)
@@ -67,7 +67,7 @@ def test_keys_name_joints_from_one():
 def test_telemetry_carries_a_file_and_refuses_paths_and_damaged_bytes():
     data = bytes(range(256)) * 40
     t = m.decode(m.encode_telemetry("joint3", "00-CT3", "joint3.npz", data, 5))
-    assert isinstance(t, m.Telemetry) and (t.node, t.label, t.file, t.data) == (
+    assert isinstance(t, m.TelemetryMsg) and (t.node, t.label, t.file, t.data) == (
         "joint3",
         "00-CT3",
         "joint3.npz",

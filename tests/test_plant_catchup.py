@@ -12,7 +12,7 @@ from bus.node import State
 from bus.transports.inproc import InProcTransport
 from bus.transports.transport import TransportConfig
 from bus.wire.control_plane import Control
-from bus.wire.messages import KeySpace, Sample, decode, encode_command
+from bus.wire.messages import KeySpace, SampleMsg, decode, encode_command
 from plant_sim import node as plant_node
 from plant_sim.node import PlantNode
 
@@ -26,7 +26,7 @@ M = SIM.safety.watchdog_ticks
 def plant(monkeypatch):
     clock = fake_clock.install(monkeypatch, plant_node)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-plant-catchup")) as transport:
-        samples: list[Sample] = []
+        samples: list[SampleMsg] = []
         transport.subscribe(KEYS.sample, lambda key, payload: samples.append(decode(payload)))
         node = PlantNode(transport, SIM, RuntimeConfig(clock="realtime"))
         node.on_configure(Control(command="configure", label="rt", n_ticks=400, q0=(0.0,) * 6))
@@ -39,7 +39,7 @@ def plant(monkeypatch):
         yield node, clock, samples
 
 
-def answer(node, clock, sample: Sample, joints=range(6)):
+def answer(node, clock, sample: SampleMsg, joints=range(6)):
     k = sample.header.k
     for j in joints:
         payload = encode_command(j, k, k * SIM.period, k * SIM.period, clock.ns, 0.0, 0)  # wire tick k

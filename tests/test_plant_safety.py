@@ -21,9 +21,9 @@ from bus.wire.messages import (
     Header,
     KeySpace,
     MessageType,
-    Sample,
+    SampleMsg,
     StatusMsg,
-    Telemetry,
+    TelemetryMsg,
     decode,
     encode_command,
     encode_json,
@@ -164,7 +164,7 @@ class Rig:
             TransportConfig(backend="inproc", hub=f"test-plant-safety-{time.monotonic_ns()}")
         )
         self.node = PlantNode(self.transport, sim, RuntimeConfig(clock="lockstep"))
-        self.samples: list[Sample] = []
+        self.samples: list[SampleMsg] = []
         self.statuses: list[dict] = []
         self.telemetry_dir = (
             tmp_path  # what the plant sends at deactivate is stored here, as the supervisor does
@@ -182,12 +182,12 @@ class Rig:
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         msg = decode(payload)
-        assert isinstance(msg, Sample)
+        assert isinstance(msg, SampleMsg)
         self.samples.append(msg)
 
     def _on_telemetry(self, key: str, payload: bytes) -> None:
         msg = decode(payload)
-        assert isinstance(msg, Telemetry)
+        assert isinstance(msg, TelemetryMsg)
         store_telemetry(msg, self.telemetry_dir)
 
     def _on_status(self, key: str, payload: bytes) -> None:

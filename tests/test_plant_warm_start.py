@@ -16,7 +16,7 @@ from bus.node import State, warm_start_tick
 from bus.transports.inproc import InProcTransport
 from bus.transports.transport import TransportConfig
 from bus.wire.control_plane import Control
-from bus.wire.messages import KeySpace, MessageType, Sample, decode, encode_command, encode_json
+from bus.wire.messages import KeySpace, MessageType, SampleMsg, decode, encode_command, encode_json
 from plant_sim import node as plant_node
 from plant_sim.node import PlantNode
 from plant_sim.warm_start import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, WarmStart
@@ -32,7 +32,7 @@ Q0 = [0.1, -0.2, 0.3, 0.0, 0.5, -0.4]
 def plant(monkeypatch):
     clock = fake_clock.install(monkeypatch, plant_node)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-plant-warm-start")) as transport:
-        samples: list[Sample] = []
+        samples: list[SampleMsg] = []
         statuses: list[dict] = []
         starts: list = []
         transport.subscribe(KEYS.start, lambda key, payload: starts.append((key, payload)))

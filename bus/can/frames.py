@@ -128,14 +128,14 @@ class FrameCodec:
         """The frames of one encoded ddarm message. ValueError for a message CAN does not carry."""
         msg = m.decode(payload)
         tick = msg.header.k % TICK_MODULUS
-        if isinstance(msg, m.Sample):
+        if isinstance(msg, m.SampleMsg):
             return self._per_joint_frames(self.encoder, tick, {"Counts": msg.counts, "VMeas": msg.v_meas})
         if isinstance(msg, m.JointStateMsg):
             j = msg.header.joint
             return [self._encode(self.state[j], {"Tick": tick, "Q": msg.q, "V": msg.v_hat, "U": msg.u})]
-        if isinstance(msg, m.Torque):
+        if isinstance(msg, m.TorqueMsg):
             return self._per_joint_frames(self.torque, tick, {"Tau": msg.tau})
-        if isinstance(msg, m.Command):
+        if isinstance(msg, m.CommandMsg):
             j = msg.header.joint
             values = {
                 "Tick": tick,
@@ -368,14 +368,14 @@ class Quantizer:
         if self.fieldbus is None:
             return tau
         back = m.decode(self._roundtrip(self.fieldbus, m.encode_torque(k, 0, 0, 0, tau, 0)))
-        assert isinstance(back, m.Torque)
+        assert isinstance(back, m.TorqueMsg)
         return np.array(back.tau)
 
     def command(self, j: int, k: int, tau: float) -> float:
         if self.wiring is None:
             return tau
         back = m.decode(self._roundtrip(self.wiring, m.encode_command(j, k, 0, 0, 0, tau, 0)))
-        assert isinstance(back, m.Command)
+        assert isinstance(back, m.CommandMsg)
         return back.tau
 
     def segments(self, segs: Iterable[Segment]) -> list[Segment]:

@@ -148,7 +148,10 @@ class Header(NamedTuple):
     send_ns: int
 
 
-class Sample(NamedTuple):
+# -- decoded messages: one class per MessageType, named <Type>Msg (`decode` returns one) --
+
+
+class SampleMsg(NamedTuple):
     """All six encoder readings of sample k (v_meas NaN when the arm has no velocity sensor)."""
 
     header: Header
@@ -164,13 +167,13 @@ class JointStateMsg(NamedTuple):
     u: float
 
 
-class Torque(NamedTuple):
+class TorqueMsg(NamedTuple):
     header: Header
     tau: tuple[float, ...]
     compute_ns: int
 
 
-class Command(NamedTuple):
+class CommandMsg(NamedTuple):
     header: Header
     tau: float
     flags: int
@@ -201,7 +204,7 @@ class ControlMsg:
 
 
 @dataclass(frozen=True)
-class Lost:
+class LostMsg:
     """In lockstep, the fault layer's stand-in for a message it dropped (bus.transports.faults): delivered on
     the lost message's key with its type, joint and tick, at the simulated time its receiver's
     timeout would notice the loss. A realtime receiver never gets one (a loss is just silence)."""
@@ -211,7 +214,7 @@ class Lost:
 
 
 @dataclass(frozen=True)
-class Telemetry:
+class TelemetryMsg:
     """One telemetry file of one run of a node (label: the run's subfolder, e.g. "00-CT3")."""
 
     header: Header
@@ -222,7 +225,7 @@ class Telemetry:
 
 
 @dataclass(frozen=True)
-class LivePlant:
+class LivePlantMsg:
     """The plant's LIVE of row k (header.k): see the module docstring for the fields' units."""
 
     header: Header
@@ -246,7 +249,7 @@ class LivePlant:
 
 
 @dataclass(frozen=True)
-class LiveDynamics:
+class LiveDynamicsMsg:
     """The dynamics server's LIVE of row k: each joint's state hop latency and v̂, its compute
     time."""
 
@@ -263,7 +266,7 @@ class LiveDynamics:
 
 
 @dataclass(frozen=True)
-class LiveJoint:
+class LiveJointMsg:
     """Joint header.joint's LIVE of row k: its loop's values and the hops it measures."""
 
     header: Header
@@ -282,21 +285,21 @@ class LiveJoint:
         return f"joint{self.header.joint + 1}"
 
 
-LiveMsg = LivePlant | LiveDynamics | LiveJoint
+LiveMsg = LivePlantMsg | LiveDynamicsMsg | LiveJointMsg
 
 Message = (
-    Sample
+    SampleMsg
     | JointStateMsg
-    | Torque
-    | Command
+    | TorqueMsg
+    | CommandMsg
     | SegmentMsg
     | StatusMsg
     | ControlMsg
-    | Lost
-    | Telemetry
-    | LivePlant
-    | LiveDynamics
-    | LiveJoint
+    | LostMsg
+    | TelemetryMsg
+    | LivePlantMsg
+    | LiveDynamicsMsg
+    | LiveJointMsg
 )
 
 
@@ -410,7 +413,7 @@ def encode_telemetry(node: str, label: str, file: str, data: bytes, send_ns: int
     )
 
 
-def _decode_telemetry(head: Header, body: bytes) -> Telemetry:
+def _decode_telemetry(head: Header, body: bytes) -> TelemetryMsg:
     if len(body) < 4:
         raise ProtocolError("TELEMETRY: no metadata length")
     (n,) = struct.unpack_from("<I", body)
@@ -427,7 +430,7 @@ def _decode_telemetry(head: Header, body: bytes) -> Telemetry:
     data = bytes(body[4 + n :])
     if hashlib.sha256(data).hexdigest() != digest:
         raise ProtocolError(f"TELEMETRY: {node}/{label}/{file}: SHA-256 mismatch (damaged in transit)")
-    return Telemetry(head, node, label, file, data)
+    return TelemetryMsg(head, node, label, file, data)
 
 
 def _count(n: int) -> int:
@@ -549,7 +552,7 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
             raise ProtocolError("LIVE JOINT: a non-finite angle, velocity or torque")
         if flags & ~(LIVE_SATURATED | LIVE_FALLBACK):
             raise ProtocolError(f"LIVE JOINT: unknown flags {flags:#x}")
-        return LiveJoint(
+        return LiveJointMsg(
             head,
             q,
             q_d,
@@ -567,7 +570,7 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
         v_hat = tuple(v[9:15])
         if not all(math.isfinite(x) for x in v_hat):
             raise ProtocolError("LIVE DYNAMICS: a non-finite velocity estimate")
-        return LiveDynamics(head, tuple(v[0:6]), v[6], v[7], v[8], v_hat)
+        return LiveDynamicsMsg(head, tuple(v[0:6]), v[6], v[7], v[8], v_hat)
     q, vel, tau, q_meas = tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]), tuple(v[28:34])
     mask, flags, late, trips = v[24:28]
     sat_mask, fallback_mask = v[34:36]
@@ -580,7 +583,7 @@ def _decode_live(head: Header, body: bytes) -> LiveMsg:
         or flags & ~(LIVE_STOPPING | LIVE_DONE)
     ):
         raise ProtocolError(f"LIVE PLANT: unknown bits in braked {mask:#x}, the joints' flags or {flags:#x}")
-    return LivePlant(
+    return LivePlantMsg(
         head,
         q,
         vel,
@@ -650,17 +653,17 @@ def decode(payload: bytes) -> Message:
     v = layout.unpack(body)
     if mtype == MessageType.LOST:
         try:
-            return Lost(head, MessageType(v[0]))
+            return LostMsg(head, MessageType(v[0]))
         except ValueError:
             raise ProtocolError(f"LOST: unknown lost type {v[0]}") from None
     if mtype == MessageType.SAMPLE:
-        return Sample(head, tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]))
+        return SampleMsg(head, tuple(v[0:6]), tuple(v[6:12]), tuple(v[12:18]))
     if mtype == MessageType.JOINT_STATE:
         return JointStateMsg(head, v[0], v[1], v[2])
     if mtype == MessageType.TORQUE:
-        return Torque(head, tuple(v[:6]), v[6])
+        return TorqueMsg(head, tuple(v[:6]), v[6])
     if mtype == MessageType.COMMAND:
-        return Command(head, v[0], v[1])
+        return CommandMsg(head, v[0], v[1])
     seg = Segment(joint, v[2], v[3], tuple(v[4:10]))  # type: ignore[arg-type]
     if not (
         math.isfinite(seg.t_start)
