@@ -23,7 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.config import FIELDBUS, RuntimeConfig, Scheme, SimConfig
 from bus.transports.faults import LinkFaults
 from deploy.launch import LaunchFailed, run_distributed
 from deploy.progress import RunProgress
@@ -73,7 +73,7 @@ def _run_points(
     for i, (noise, loss, latency) in enumerate(grid):
         faults = LinkFaults(delay=latency, drop=loss)
         point_runtime = replace(
-            runtime, clock="lockstep", faults={"fieldbus": faults.to_dict()} if faults.active else {}
+            runtime, clock="lockstep", faults={FIELDBUS: faults.to_dict()} if faults.active else {}
         )
         point_sim = replace(sim, encoder_noise_std=noise)
         label = f"latency {latency * 1e3:g} ms, loss {loss * 100:g} %, noise {noise:g} rad"

@@ -16,7 +16,7 @@ import json
 import sys
 from typing import Any
 
-from bus.model.config import ALL_SCHEMES, ConfigError, RuntimeConfig, Scheme, SimConfig
+from bus.model.config import ALL_SCHEMES, LINKS, ConfigError, RuntimeConfig, Scheme, SimConfig
 from deploy.exit_codes import ExitCode
 from deploy.flags import (
     PRECEDENCE,
@@ -361,7 +361,7 @@ def cmd_role(args: argparse.Namespace) -> int:
         transport_config_from_args(args),
         trajectory=args.trajectory,
         schemes=args.schemes,
-        links={name: getattr(args, name) for name in ("fieldbus", "wiring") if getattr(args, name)},
+        links={name: getattr(args, name) for name in LINKS if getattr(args, name)},
     )
     sys.stdout.flush()
     sys.stderr.flush()

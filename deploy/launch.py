@@ -34,7 +34,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from bus.model.config import RuntimeConfig, Scheme, SimConfig
+from bus.model.config import FIELDBUS, RuntimeConfig, Scheme, SimConfig
 from bus.node import NODE_NAMES
 from bus.transports.transport import TransportConfig, TransportUnavailable
 from bus.wire.security import identity_of
@@ -705,7 +705,7 @@ class CanMonitor:
 
 def link_ticks(link: str, summary: dict[str, Any]) -> int:
     entries = summary.get("schemes", [])
-    if link == "fieldbus":
+    if link == FIELDBUS:
         entries = [e for e in entries if Scheme.parse(e["scheme"]).uses_dynamics_server]
     return sum(int(e["ticks"]) for e in entries)
 

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bus.model.config import ConfigError
+from bus.model.config import LINKS, ConfigError
 from bus.node import NODE_NAMES
 
 #: What a host's workdir (and every path derived from it) may contain: no spaces, no shell syntax.
@@ -173,7 +173,7 @@ def load_topology(path: str | Path) -> Topology:
 def _links(path: str | Path, where: str, table: Any) -> dict[str, str]:
     from bus.transports.can_transport import check_link_spec
 
-    if not isinstance(table, dict) or set(table) - {"fieldbus", "wiring"}:
+    if not isinstance(table, dict) or set(table) - set(LINKS):
         raise ConfigError(f"{path}: [{where}] may set only fieldbus and wiring")
     for name, spec in table.items():
         try:

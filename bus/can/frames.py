@@ -38,6 +38,7 @@ import cantools
 import numpy as np
 
 from bus.errors import ProtocolError
+from bus.model.config import FIELDBUS, WIRING
 from bus.model.segments import Segment
 from bus.wire import messages as m
 
@@ -345,7 +346,7 @@ class Quantizer:
             can = spec.startswith(("can:", "canfd:"))
             return FrameCodec(spec.startswith("canfd:"), period) if can else None
 
-        fieldbus, wiring = codec("fieldbus"), codec("wiring")
+        fieldbus, wiring = codec(FIELDBUS), codec(WIRING)
         return None if fieldbus is None and wiring is None else cls(fieldbus, wiring)
 
     def _roundtrip(self, codec: FrameCodec, payload: bytes) -> bytes:

@@ -28,6 +28,7 @@ from typing import Any
 
 from bus.can.frames import FrameCodec
 from bus.errors import ProtocolError
+from bus.model.config import FIELDBUS, WIRING
 
 NOMINAL_BITRATE = 1_000_000
 DATA_BITRATE = 5_000_000
@@ -54,7 +55,7 @@ def frame_time_s(n: int, fd: bool, nominal: int = NOMINAL_BITRATE, data: int = D
 
 def tick_frames(codec: FrameCodec, link: str, uses_dynamics: bool) -> list[Any]:
     """The DBC messages one tick sends on `link` ("fieldbus" or "wiring")."""
-    if link == "wiring":
+    if link == WIRING:
         return [*codec.encoder, *codec.command]
     return [*codec.state, *codec.torque] if uses_dynamics else []
 
@@ -86,9 +87,9 @@ def budget_table(periods: tuple[float, ...] = (0.002, 0.001)) -> str:
         codec = FrameCodec(fd)
         kind = "CAN FD (BRS 1/5 Mbit/s)" if fd else "classic (1 Mbit/s)"
         for link, uses_dyn, schemes in (
-            ("fieldbus", True, "CT, RCT"),
-            ("fieldbus", False, "IJC"),
-            ("wiring", True, "all"),
+            (FIELDBUS, True, "CT, RCT"),
+            (FIELDBUS, False, "IJC"),
+            (WIRING, True, "all"),
         ):
             b = [budget(codec, link, uses_dyn, p) for p in periods]
             loads = " | ".join(f"{x['load'] * 100:.0f} %" for x in b)

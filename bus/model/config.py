@@ -252,6 +252,12 @@ APPLY_DEADLINE_FRACTION = 0.9
 DYNAMICS_BUDGET_FRACTION = 0.5
 
 
+#: the runtime's two tick links, by name (keys ddarm/{link}/**, RuntimeConfig.links): the
+#: fieldbus (supervisor, dynamics server, joints) and the wiring (joints ↔ plant)
+FIELDBUS, WIRING = "fieldbus", "wiring"
+LINKS = (FIELDBUS, WIRING)
+
+
 @dataclass(frozen=True)
 class Deadlines:
     """A run's deadlines, s, resolved for its period (RuntimeConfig.deadlines)."""
@@ -332,7 +338,7 @@ class RuntimeConfig:
     lockstep_timeout: float = 10.0
     overrun_threshold: float = 0.5
     sim_latency: dict[str, float] = field(default_factory=dict)
-    links: dict[str, str] = field(default_factory=lambda: {"fieldbus": "auto", "wiring": "auto"})
+    links: dict[str, str] = field(default_factory=lambda: dict.fromkeys(LINKS, "auto"))
     faults: dict[str, dict[str, Any]] = field(default_factory=dict)
     fault_seed: int = 0
     dynamics_slow: float = 0.0
@@ -356,10 +362,10 @@ class RuntimeConfig:
                 raise ConfigError(f"sim_latency.{name} must be a finite latency ≥ 0 s")
         if self.sim_latency and any(self.sim_latency.values()) and self.clock == "realtime":
             raise ConfigError("sim_latency applies to the lockstep clock only")
-        unknown_links = set(self.links) - {"fieldbus", "wiring"}
+        unknown_links = set(self.links) - set(LINKS)
         if unknown_links:
             raise ConfigError(f"links: unknown links {sorted(unknown_links)}; links are fieldbus, wiring")
-        object.__setattr__(self, "links", {"fieldbus": "auto", "wiring": "auto", **self.links})
+        object.__setattr__(self, "links", {**dict.fromkeys(LINKS, "auto"), **self.links})
         for name, spec in self.links.items():
             if spec in ("zenoh", "auto", "mq"):
                 continue
@@ -378,7 +384,7 @@ class RuntimeConfig:
         from bus.transports.faults import FaultSpecError, LinkFaults
 
         for name, fault_fields in self.faults.items():
-            if name not in ("fieldbus", "wiring"):
+            if name not in LINKS:
                 raise ConfigError(f"faults: unknown link {name!r}; links are fieldbus, wiring")
             try:
                 LinkFaults(**fault_fields)
@@ -443,7 +449,7 @@ class RuntimeConfig:
 
     def check_links(self, sim: SimConfig) -> None:
         """ConfigError if the sim config needs what a CAN link cannot carry."""
-        wiring = self.links.get("wiring", "auto")
+        wiring = self.links.get(WIRING, "auto")
         if not wiring.startswith(("can:", "canfd:")):  # zenoh and mq carry float64 as they are
             return
         if sim.encoder_bits != 16:

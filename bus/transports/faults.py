@@ -47,6 +47,7 @@ import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
+from bus.model.config import LINKS
 from bus.transports.transport import Callback, InboxClaim, ProtocolError, Publisher, Subscription, Transport
 from bus.wire import messages as m
 
@@ -175,7 +176,7 @@ def _parse_one(
             f"fault {spec!r} is not TARGET:KIND=VALUE,... "
             "(TARGET: fieldbus, wiring, sensor, dynamics, process)"
         )
-    if target in ("fieldbus", "wiring"):
+    if target in LINKS:
         links[target] = LinkFaults.parse(body)
     elif target == "sensor":
         for item in body.split(","):

@@ -36,6 +36,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from bus.model.config import FIELDBUS, WIRING
 from bus.transports.transport import (
     BusError,
     Callback,
@@ -77,7 +78,7 @@ def receivers(key: str) -> tuple[str, ...]:
 
 
 #: the nodes with an inbox on each link
-INBOXES = {"fieldbus": ("dynamics", *JOINTS), "wiring": ("plant", *JOINTS)}
+INBOXES = {FIELDBUS: ("dynamics", *JOINTS), WIRING: ("plant", *JOINTS)}
 #: every node that may have an inbox
 INBOX_NODES = tuple(dict.fromkeys(n for nodes in INBOXES.values() for n in nodes))
 

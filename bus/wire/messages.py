@@ -79,6 +79,7 @@ from enum import IntEnum
 from typing import Any, NamedTuple
 
 from bus.errors import ProtocolError, ProtocolVersionError
+from bus.model.config import LINKS
 from bus.model.segments import Segment
 from bus.wire.control_plane import PLAIN_NAME, Control, Status
 
@@ -751,7 +752,7 @@ def key_kind(key: str) -> str:
     """What a key carries, for counting drops per kind: ddarm/wiring/sample → "sample",
     ddarm/fieldbus/state/3 → "state", ddarm/status/joint1 → "status", ddarm/control → "control"."""
     chunks = key.split("/")
-    if len(chunks) > 2 and chunks[1] in ("wiring", "fieldbus"):
+    if len(chunks) > 2 and chunks[1] in LINKS:
         return chunks[2]
     return chunks[1] if len(chunks) > 1 else "other"
 
