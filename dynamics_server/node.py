@@ -35,19 +35,8 @@ from bus.wire.messages import (
     encode_torque,
     hop_latency_ns,
 )
+from bus.wire.records import DYNAMICS_FIELDS
 from dynamics_server.model import InverseDynamics
-
-DYNAMICS_FIELDS: dict[str, tuple[int, ...]] = {
-    "tau": (6,),
-    "tau_inertial": (6,),
-    "tau_velocity": (6,),
-    "tau_gravity": (6,),
-    "state_latency_ns": (6,),
-    "complete_ns": (),
-    "publish_ns": (),
-    "compute_ns": (),
-}
-
 
 #: an input this many ticks past the newest τ sent is no joint's (counted stray, never held)
 MAX_TICKS_AHEAD = 1000

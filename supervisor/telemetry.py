@@ -28,6 +28,7 @@ import numpy as np
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.wire.messages import LATENCY_NOT_MEASURED, TelemetryMsg
+from bus.wire.records import DYNAMICS_FIELDS
 from supervisor.evaluation import SERIES, SchemeRun
 from supervisor.trajectory import Trajectory
 
@@ -206,12 +207,8 @@ def _fill_missing(files: dict[str, dict[str, np.ndarray]], missing: list[str]) -
             files[name] = {k: _missing_like(v) for k, v in like.items() if not k.startswith("meta_")}
         elif name == "dynamics":
             files[name] = {
-                **{
-                    f: np.full((n_rows, 6), np.nan)
-                    for f in ("tau", "tau_inertial", "tau_velocity", "tau_gravity")
-                },
-                "state_latency_ns": np.full((n_rows, 6), -1),
-                **{f: np.full(n_rows, -1) for f in ("complete_ns", "publish_ns", "compute_ns")},
+                f: np.full((n_rows, *shape), -1 if f.endswith("_ns") else np.nan)
+                for f, shape in DYNAMICS_FIELDS.items()
             }
 
 

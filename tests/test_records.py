@@ -29,3 +29,23 @@ def test_an_atomic_write_leaves_the_old_file_or_the_new_one_and_no_temporary(tmp
     write_atomic(path, "old")
     write_atomic(path, "new")
     assert path.read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["pids.json"]
+
+
+def test_a_lost_dynamics_servers_file_is_stood_in_for_in_its_own_layout():
+    """The supervisor's stand-in for a dynamics server whose file never came has the layout the
+    dynamics server writes (bus.wire.records.DYNAMICS_FIELDS): NaN values, -1 times."""
+    import numpy as np
+
+    from bus.wire.records import DYNAMICS_FIELDS
+    from supervisor.telemetry import _fill_missing
+
+    files = {"plant": {"q": np.zeros((7, 6))}}
+    _fill_missing(files, ["dynamics"])
+    stand_in = files["dynamics"]
+    assert set(stand_in) == set(DYNAMICS_FIELDS)
+    for field, shape in DYNAMICS_FIELDS.items():
+        assert stand_in[field].shape == (7, *shape)
+        if field.endswith("_ns"):
+            assert (stand_in[field] == -1).all()
+        else:
+            assert np.isnan(stand_in[field]).all()
