@@ -23,9 +23,11 @@ from deploy.flags import (
     RUNTIME_FLAGS,
     SIM_FLAGS,
     add_flags,
+    add_transport_flags,
     apply_flags,
     cpu_latency_arg,
     parse_duration,
+    transport_from_flags,
 )
 from deploy.run_config import RunConfig, build
 
@@ -75,13 +77,11 @@ def add_sim_arguments(p: argparse.ArgumentParser, schemes: str = "all") -> None:
 
 def run_config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
     """The RunConfig of a command line: `base` (default: --config's file, else the defaults), then
-    every flag given over it (deploy/flags.py: SIM_FLAGS, RUNTIME_FLAGS, the bus flags)."""
-    from bus.transports.transport import transport_config_from_args
-
+    every flag given over it (deploy/flags.py: SIM_FLAGS, RUNTIME_FLAGS, TRANSPORT_FLAGS)."""
     if base is None:
         base = RunConfig.from_toml(args.config) if getattr(args, "config", None) else RunConfig()
     run = apply_flags(base, args, SIM_FLAGS + RUNTIME_FLAGS)
-    return dataclasses.replace(run, transport=transport_config_from_args(args, run.transport))
+    return dataclasses.replace(run, transport=transport_from_flags(args, run.transport))
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -350,7 +350,6 @@ def cmd_role(args: argparse.Namespace) -> int:
     CI saw it once in a supervisor after an e-stop), which the launcher reads as a crash."""
     import os
 
-    from bus.transports.transport import transport_config_from_args
     from deploy.roles import main as role_main
 
     rc = role_main(
@@ -358,7 +357,7 @@ def cmd_role(args: argparse.Namespace) -> int:
         args.joint,
         args.config,
         args.run_dir,
-        transport_config_from_args(args),
+        transport_from_flags(args),
         trajectory=args.trajectory,
         schemes=args.schemes,
         links={name: getattr(args, name) for name in LINKS if getattr(args, name)},
@@ -371,7 +370,6 @@ def cmd_role(args: argparse.Namespace) -> int:
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """Options of every command that runs the nine processes (ddarm run, ddarm deploy up)."""
     from bus.transports.faults import FAULT_HELP
-    from bus.transports.transport import add_bus_arguments
 
     groups = {
         "links": p.add_argument_group(
@@ -403,7 +401,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "--fault", action="append", default=[], metavar="SPEC", help="a fault, see above"
     )
     add_flags(p, RUNTIME_FLAGS, groups)
-    add_bus_arguments(p)
+    add_transport_flags(p)
     p.add_argument("--out", default="runs", help="base folder of run directories (default ./runs)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the table")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures (faster)")
@@ -416,8 +414,6 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bus.transports.transport import add_bus_arguments
-
     parser = argparse.ArgumentParser(
         prog="ddarm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -528,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--schemes", help="supervisor: comma-separated schemes")
     p.add_argument("--fieldbus", metavar="LINK", help="this process's fieldbus channel (over config.json's)")
     p.add_argument("--wiring", metavar="LINK", help="this process's wiring channel (over config.json's)")
-    add_bus_arguments(p)
+    add_transport_flags(p)
     p.set_defaults(func=cmd_role)
     return parser
 

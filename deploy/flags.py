@@ -26,6 +26,7 @@ from bus.model.config import (
     ConfigError,
     RuntimeConfig,
 )
+from bus.transports.transport import BACKENDS, TransportConfig
 from deploy.run_config import RunConfig, build
 
 PRECEDENCE = "a flag given on the command line overrides the file, which overrides the default"
@@ -190,6 +191,31 @@ RUNTIME_FLAGS = (
          group="live view", extra={"metavar": "PORT"}),
 )  # fmt: skip
 
+#: the bus flags of every process entry point (`ddarm run`, `ddarm role`, …): RunConfig.transport
+TRANSPORT_FLAGS = (
+    # (no "can" backend: CAN binds per link, --fieldbus and --wiring)
+    Flag("transport.backend", "--transport", "backend (default {default})", dest="transport", group="bus",
+         extra={"choices": sorted(b for b in BACKENDS if b != "can")}),
+    Flag("transport.connect", "--connect", "endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+         value=tuple, group="bus", extra={"action": "append", "metavar": "ENDPOINT"}),
+    Flag("transport.listen", "--listen", "endpoint to listen on (repeatable; default for a peer: "
+         "tcp/127.0.0.1:0)", value=tuple, group="bus", extra={"action": "append", "metavar": "ENDPOINT"}),
+    Flag("transport.config_file", "--zenoh-config", "zenoh JSON5 config to start from", dest="zenoh_config",
+         group="bus", extra={"metavar": "FILE"}),
+    Flag("transport.express", "--no-express", "let zenoh batch messages", switch=False, group="bus"),
+    Flag("transport.realtime_priority", "--no-realtime-priority",
+         "publish with zenoh's default priority instead of REAL_TIME", switch=False, group="bus"),
+    Flag("transport.low_latency", "--low-latency",
+         "zenoh transport/unicast/lowlatency (disables QoS; every process must agree)", switch=True,
+         group="bus"),
+    Flag("transport.tls_dir", "--tls-dir", "mutual TLS: folder of deploy/certs.sh", group="bus"),
+    Flag("transport.tls_identity", "--tls-identity", "this peer's certificate name", group="bus"),
+    Flag("transport.access_control", "--access-control", "accept puts only from the roles "
+         "bus/wire/security.py allows (needs --tls-dir)", switch=True, group="bus"),
+    Flag("transport.drop_when_congested", "--reliable", "tick-path publishers wait instead of dropping "
+         "under congestion (lockstep runs need it)", switch=False, group="bus"),
+)  # fmt: skip
+
 
 def add_flags(
     parser: argparse.ArgumentParser, flags: Iterable[Flag], groups: dict[str, argparse._ArgumentGroup]
@@ -197,6 +223,20 @@ def add_flags(
     """Add `flags` to `parser`, each in the group its `group` names (created by the caller)."""
     for flag in flags:
         flag.add_to(groups[flag.group] if flag.group else parser)
+
+
+def add_transport_flags(parser: argparse.ArgumentParser) -> None:
+    """The bus flags (TRANSPORT_FLAGS) in a group "bus" of their own."""
+    add_flags(parser, TRANSPORT_FLAGS, {"bus": parser.add_argument_group("bus")})
+
+
+def transport_from_flags(args: argparse.Namespace, base: TransportConfig | None = None) -> TransportConfig:
+    """The TransportConfig the bus flags given in `args` describe, over `base` (default: defaults)."""
+    run = RunConfig(transport=base if base is not None else TransportConfig())
+    data = run.to_dict()
+    for flag in TRANSPORT_FLAGS:
+        flag.write(data, args)
+    return build(RunConfig, data, "", "").transport
 
 
 def apply_flags(run: RunConfig, args: argparse.Namespace, flags: Iterable[Flag]) -> RunConfig:

@@ -16,7 +16,8 @@ from bus.model.config import (
     RuntimeConfig,
     SimConfig,
 )
-from deploy.cli import build_parser, config_from_args, runtime_from_args
+from bus.transports.transport import TransportConfig
+from deploy.cli import build_parser, config_from_args, run_config_from_args, runtime_from_args
 
 COMMANDS_THAT_RUN = ("reference", "run", "deploy", "faults")
 RUNTIME_COMMANDS = ("run", "deploy", "faults")
@@ -39,9 +40,10 @@ DOCUMENTED = {
     "tracking_error_limit": f"{RuntimeConfig.tracking_error_limit:g}",
     "live_host": LiveConfig.host,
     "live_port": str(LiveConfig.port),
+    "transport": TransportConfig.backend,
 }
 #: defaults that are not a configuration's (the kernel's, the CLI's own), as their help names them
-NOT_A_CONFIG = {"timer_slack_ns", "fieldbus", "transport", "listen", "realtime_priority", "out", "periods"}
+NOT_A_CONFIG = {"timer_slack_ns", "fieldbus", "listen", "realtime_priority", "out", "periods"}
 
 
 def subparsers() -> dict[str, argparse.ArgumentParser]:
@@ -59,6 +61,8 @@ def test_flags_left_out_give_the_configuration_s_defaults(command):
     assert config_from_args(args) == SimConfig()
     if command in RUNTIME_COMMANDS:
         assert runtime_from_args(args) == RuntimeConfig()
+    if command == "run":  # the one with the bus flags
+        assert run_config_from_args(args).transport == TransportConfig()
 
 
 @pytest.mark.parametrize("command", sorted(subparsers()))

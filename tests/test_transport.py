@@ -24,11 +24,10 @@ from bus.transports.transport import (
     ProtocolVersionError,
     TransportConfig,
     TransportUnavailable,
-    add_bus_arguments,
     check_key_expr,
     open_transport,
-    transport_config_from_args,
 )
+from deploy.flags import add_transport_flags, transport_from_flags
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -98,13 +97,13 @@ def test_config_defaults_and_validation():
 
 def test_bus_arguments():
     parser = argparse.ArgumentParser()
-    add_bus_arguments(parser)
-    assert transport_config_from_args(parser.parse_args([])) == TransportConfig()
+    add_transport_flags(parser)
+    assert transport_from_flags(parser.parse_args([])) == TransportConfig()
     args = parser.parse_args(
         "--transport inproc --connect tcp/127.0.0.1:1 --connect tcp/127.0.0.1:2 --listen tcp/127.0.0.1:0 "
         "--zenoh-config z.json5 --no-express --no-realtime-priority --low-latency".split()
     )
-    assert transport_config_from_args(args) == TransportConfig(
+    assert transport_from_flags(args) == TransportConfig(
         backend="inproc",
         connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"),
         listen=("tcp/127.0.0.1:0",),
@@ -114,7 +113,7 @@ def test_bus_arguments():
         low_latency=True,
     )
     base = TransportConfig(express=False, hub="h", connect=("tcp/127.0.0.1:9",))
-    assert transport_config_from_args(parser.parse_args([]), base) == base
+    assert transport_from_flags(parser.parse_args([]), base) == base
     with pytest.raises(SystemExit):
         parser.parse_args(["--transport", "bogus"])
 

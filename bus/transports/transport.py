@@ -32,8 +32,6 @@ opened, so a missing optional dependency (say, eclipse-zenoh) breaks only its ow
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import importlib
 import logging
 import threading
@@ -41,7 +39,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import Self, TypeVar
 
 from bus.errors import BusError as BusError  # (the transports raise them; re-exported)
 from bus.errors import ProtocolError as ProtocolError
@@ -505,102 +503,3 @@ def open_transport(config: TransportConfig) -> Transport:
         ) from None
     transport: Transport = cls(config)
     return transport
-
-
-# ----------------------------------------------------------------------------------- command line
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the shared transport flags of every process entry point (see `transport_config_from_args`)."""
-    group = parser.add_argument_group("bus")
-    group.add_argument(
-        "--transport",
-        choices=sorted(b for b in BACKENDS if b != "can"),  # CAN binds per link: --fieldbus, --wiring
-        default=None,
-        help="backend (default: zenoh)",
-    )
-    group.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    group.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        action="append",
-        default=None,
-        help="endpoint to listen on (repeatable; default for a peer: tcp/127.0.0.1:0)",
-    )
-    group.add_argument(
-        "--zenoh-config", metavar="FILE", default=None, help="zenoh JSON5 config to start from"
-    )
-    group.add_argument(
-        "--no-express", dest="express", action="store_false", default=None, help="let zenoh batch messages"
-    )
-    group.add_argument(
-        "--no-realtime-priority",
-        dest="realtime_priority",
-        action="store_false",
-        default=None,
-        help="publish with zenoh's default priority instead of REAL_TIME",
-    )
-    group.add_argument(
-        "--low-latency",
-        dest="low_latency",
-        action="store_true",
-        default=None,
-        help="zenoh transport/unicast/lowlatency (disables QoS; every process must agree)",
-    )
-    group.add_argument(
-        "--tls-dir", dest="tls_dir", default=None, help="mutual TLS: folder of deploy/certs.sh"
-    )
-    group.add_argument(
-        "--tls-identity", dest="tls_identity", default=None, help="this peer's certificate name"
-    )
-    group.add_argument(
-        "--access-control",
-        dest="access_control",
-        action="store_true",
-        default=None,
-        help="accept puts only from the roles bus/wire/security.py allows (needs --tls-dir)",
-    )
-    group.add_argument(
-        "--reliable",
-        dest="drop_when_congested",
-        action="store_false",
-        default=None,
-        help="tick-path publishers wait instead of dropping under congestion (lockstep runs need it)",
-    )
-
-
-def transport_config_from_args(
-    args: argparse.Namespace, base: TransportConfig | None = None
-) -> TransportConfig:
-    """The TransportConfig the flags of `add_bus_arguments` describe, over `base` (default: defaults).
-
-    A flag that was not given leaves the value of `base`.
-    """
-    changes: dict[str, Any] = {}
-    if getattr(args, "transport", None) is not None:
-        changes["backend"] = args.transport
-    if getattr(args, "connect", None):
-        changes["connect"] = tuple(args.connect)
-    if getattr(args, "listen", None):
-        changes["listen"] = tuple(args.listen)
-    if getattr(args, "zenoh_config", None) is not None:
-        changes["config_file"] = args.zenoh_config
-    for name in (
-        "express",
-        "realtime_priority",
-        "low_latency",
-        "drop_when_congested",
-        "tls_dir",
-        "tls_identity",
-        "access_control",
-    ):
-        value = getattr(args, name, None)
-        if value is not None:
-            changes[name] = value
-    return dataclasses.replace(base if base is not None else TransportConfig(), **changes)
