@@ -323,7 +323,19 @@ def encode_sample(
 ) -> bytes:
     return _header(MessageType.SAMPLE, ALL_JOINTS, k, sample_time, sim_time, send_ns) + PAYLOADS[
         MessageType.SAMPLE
-    ].pack(*(int(c) for c in counts), *(float(x) for x in q_meas), *(float(x) for x in v_meas))
+    ].pack(*_ints(counts), *_floats(q_meas), *_floats(v_meas))
+
+
+def _floats(values: Any) -> list[float]:
+    """A sequence of numbers as Python floats: an array's own tolist (one C call, the same values)."""
+    return values.tolist() if hasattr(values, "tolist") else [float(x) for x in values]
+
+
+def _ints(values: Any) -> list[int]:
+    """A sequence of integers as Python ints: an integer array's own tolist."""
+    if getattr(values, "dtype", None) is not None and values.dtype.kind in "iu":
+        return values.tolist()
+    return [int(x) for x in values]
 
 
 def encode_joint_state(
