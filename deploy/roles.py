@@ -13,6 +13,7 @@ closes its bus session on exit, including on SIGTERM and Ctrl-C.
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -118,6 +119,7 @@ def main(
 
         runtime = dataclasses.replace(runtime, links={**runtime.links, **links})
     node_name = f"joint{joint}" if role == "joint" else role
+    freeze_startup_heap()
     applied = apply_knobs(runtime.knobs, node_name, runtime.clock)
     if applied:
         print(f"{node_name}: real-time knobs: {applied}", file=sys.stderr, flush=True)
@@ -165,6 +167,17 @@ def main(
             return ExitCode.BAD_INPUT
         _serve_profiled(node, node_name)
     return ExitCode.OK
+
+
+def freeze_startup_heap() -> int:
+    """Move every object this process holds now into the collector's permanent generation
+    (gc.freeze) and return how many: its imports' ~100 000 objects and, in a forked role, the
+    launcher's whole heap. A full collection then never walks them, nor writes to their pages:
+    in a forked child the first one would copy the inherited heap page by page (copy-on-write)
+    and stall the role for tens of ms, heartbeat thread included, at a moment the collector
+    picks (bench/gc_fork.py measures both). Objects made later are collected as always."""
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 PROFILE_ENV = "DDARM_PROFILE"

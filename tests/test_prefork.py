@@ -61,3 +61,23 @@ def test_prefork_run_equals_the_reference_and_each_role_has_its_command_line(tmp
     assert np.abs(dist["q"] - ref["q"]).max() <= 1e-9
     assert summary["outcome"] == "completed" and summary["deadline_misses"] == 0
     assert not ddarm_processes_with(str(run_dir))
+
+
+def test_a_role_freezes_the_heap_it_starts_with():
+    """freeze_startup_heap moves what exists into the permanent generation (a full collection no
+    longer walks it); what is made afterwards is collected as always."""
+    import gc
+
+    from deploy.roles import freeze_startup_heap
+
+    gc.unfreeze()
+    try:
+        before = len(gc.get_objects())
+        frozen = freeze_startup_heap()
+        assert frozen >= before > 0 and len(gc.get_objects()) < before
+        cycle: list = []
+        cycle.append(cycle)  # a cycle made after the freeze: still garbage the collector finds
+        del cycle
+        assert gc.collect() >= 1
+    finally:
+        gc.unfreeze()
