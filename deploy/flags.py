@@ -239,6 +239,22 @@ def transport_from_flags(args: argparse.Namespace, base: TransportConfig | None 
     return build(RunConfig, data, "", "").transport
 
 
+def transport_switches(transport: TransportConfig, leave: tuple[str, ...] = ()) -> list[str]:
+    """The bus switches (the TRANSPORT_FLAGS without an argument, but those in `leave`) that give
+    `transport` its values: each one whose field holds its switch value, not the default. The
+    reverse of `transport_from_flags` for the switches, written from the same table."""
+    default = TransportConfig()
+    given = []
+    for flag in TRANSPORT_FLAGS:
+        field_name = flag.path.split(".", 1)[1]
+        if flag.switch is _UNSET or flag.option in leave:
+            continue
+        value = getattr(transport, field_name)
+        if value == flag.switch and value != getattr(default, field_name):
+            given.append(flag.option)
+    return given
+
+
 def apply_flags(run: RunConfig, args: argparse.Namespace, flags: Iterable[Flag]) -> RunConfig:
     """`run` with every flag of `flags` given in `args` written over it (in the table's order: a
     later flag on the same field wins, e.g. --exact-model over --mismatch), and the --fault

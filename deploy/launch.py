@@ -39,6 +39,7 @@ from bus.node import NODE_NAMES
 from bus.transports.transport import TransportConfig, TransportUnavailable
 from bus.wire.security import identity_of
 from deploy.exit_codes import ExitCode
+from deploy.flags import transport_switches
 from deploy.prefork import ForkedProcess, Prefork, PreforkUnsafe
 from deploy.progress import RunProgress, SupervisorLog
 from deploy.run_config import RunConfig
@@ -254,14 +255,8 @@ def plan_run(
     )
     proto = "tls" if transport.tls_dir else "tcp"
     hub = f"{proto}/{sup_host.address}:{topology.zenoh_port or free_port()}"
-    common = []
-    if not transport.express:
-        common.append("--no-express")
-    if not transport.realtime_priority:
-        common.append("--no-realtime-priority")
-    if transport.low_latency:
-        common.append("--low-latency")
-    if runtime.clock == "lockstep" or not transport.drop_when_congested:
+    common = transport_switches(transport, leave=("--access-control",))  # (role_commands: per role)
+    if runtime.clock == "lockstep" and "--reliable" not in common:
         common.append("--reliable")  # lockstep stalls on a lost message: never drop one
     return RunPlan(run_dir, runtime, staging, sup_host, trajectory_file, hub, proto, common)
 

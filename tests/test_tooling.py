@@ -97,7 +97,6 @@ MAX_FUNCTION_LINES = 80
 MAX_CLASS_LINES = 250
 #: argparse tables and figure drawing: long by nature, one flag or one axis after another
 SIZE_EXEMPT = {
-    ("deploy/cli.py", "add_distributed_arguments"),
     ("deploy/cli.py", "build_parser"),
     ("supervisor/report.py", "write_figures"),
 }

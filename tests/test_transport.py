@@ -593,3 +593,21 @@ def test_zenoh_close_and_callback_errors(caplog):
         bus.close()
         with pytest.raises(BusError):
             pub2.put(b"3")
+
+
+def test_the_bus_switches_a_launcher_writes_read_back_as_its_transport():
+    """transport_switches (what the launcher puts on each role's command line) and
+    transport_from_flags (how the role reads them) are each other's reverse."""
+    from deploy.flags import transport_switches
+
+    parser = argparse.ArgumentParser()
+    add_transport_flags(parser)
+    for changed in (
+        {},
+        {"express": False},
+        {"realtime_priority": False, "low_latency": True},
+        {"drop_when_congested": False, "access_control": True},
+    ):
+        transport = TransportConfig(**changed)
+        args = parser.parse_args(transport_switches(transport))
+        assert transport_from_flags(args) == transport
