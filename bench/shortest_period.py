@@ -157,16 +157,16 @@ def _compute_dynamics(base: int) -> None:
 
     model = InverseDynamics()
     s = _socket(base + 7)
-    got: dict[int, list[np.ndarray]] = {}
+    got: dict[int, tuple[np.ndarray, int]] = {}  # tick → (rows q, v̂, u of the six joints, how many in)
     while True:
         k, j, q, v, u = STATE.unpack(s.recv(64))
         if k == STOP:
             os._exit(0)
-        qvu = got.setdefault(k, [np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(1)])
-        qvu[0][j - 1], qvu[1][j - 1], qvu[2][j - 1] = q, v, u
-        qvu[3][0] += 1
-        if qvu[3][0] == 6:
-            del got[k]
+        qvu, n = got.pop(k, None) or (np.zeros((3, 6)), 0)
+        qvu[:, j - 1] = q, v, u
+        if n + 1 < 6:
+            got[k] = (qvu, n + 1)
+        else:
             tau = model.torque("CT", qvu[0], qvu[1], qvu[2])
             for i in range(1, 7):
                 s.sendto(STATE.pack(k, 1, float(tau[i - 1]), 0.0, 0.0), ("127.0.0.1", base + i))

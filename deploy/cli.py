@@ -11,7 +11,6 @@ Run `ddarm COMMAND --help` for each command's options.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from typing import Any
@@ -22,6 +21,7 @@ from deploy.flags import (
     PRECEDENCE,
     RUNTIME_FLAGS,
     SIM_FLAGS,
+    TRANSPORT_FLAGS,
     add_flags,
     add_transport_flags,
     apply_flags,
@@ -80,8 +80,7 @@ def run_config_from_args(args: argparse.Namespace, base: RunConfig | None = None
     every flag given over it (deploy/flags.py: SIM_FLAGS, RUNTIME_FLAGS, TRANSPORT_FLAGS)."""
     if base is None:
         base = RunConfig.from_toml(args.config) if getattr(args, "config", None) else RunConfig()
-    run = apply_flags(base, args, SIM_FLAGS + RUNTIME_FLAGS)
-    return dataclasses.replace(run, transport=transport_from_flags(args, run.transport))
+    return apply_flags(base, args, SIM_FLAGS + RUNTIME_FLAGS + TRANSPORT_FLAGS)
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:

@@ -126,7 +126,7 @@ class Flag:
 def _cap_substep(data: dict[str, Any], period: float) -> None:
     """--period P also caps physics_substep at P (the substep must divide the period)."""
     sim = data["sim"]
-    sim["physics_substep"] = min(sim.get("physics_substep", 0.0005), period)
+    sim["physics_substep"] = min(sim["physics_substep"], period)
 
 
 SIM_FLAGS = (
@@ -233,10 +233,7 @@ def add_transport_flags(parser: argparse.ArgumentParser) -> None:
 def transport_from_flags(args: argparse.Namespace, base: TransportConfig | None = None) -> TransportConfig:
     """The TransportConfig the bus flags given in `args` describe, over `base` (default: defaults)."""
     run = RunConfig(transport=base if base is not None else TransportConfig())
-    data = run.to_dict()
-    for flag in TRANSPORT_FLAGS:
-        flag.write(data, args)
-    return build(RunConfig, data, "", "").transport
+    return apply_flags(run, args, TRANSPORT_FLAGS).transport
 
 
 def transport_switches(transport: TransportConfig, leave: tuple[str, ...] = ()) -> list[str]:
