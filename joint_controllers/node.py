@@ -41,83 +41,21 @@ This module is the process shell; its pure parts, each without transport: the al
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
-from bus.model.config import RuntimeConfig, Scheme, SimConfig
-from bus.node import RoleNode, State, warm_start_tick
-from bus.transports.transport import Transport
+from bus.model.config import Scheme
+from bus.node import State, warm_start_tick
 from bus.wire.control_plane import Control
-from bus.wire.messages import (
-    FLAG_FALLBACK,
-    FLAG_SATURATED,
-    JOINT_LIVE_DECIMATION,
-    KeySpace,
-    LostMsg,
-    Message,
-    MessageType,
-    SampleMsg,
-    SegmentMsg,
-    TorqueMsg,
-    encode_command,
-    encode_joint_state,
-)
+from bus.wire.messages import LostMsg, Message, MessageType, SampleMsg, SegmentMsg, TorqueMsg
 from joint_controllers.controller import JointController
-from joint_controllers.misses import MissRow, PlantSchedule
+from joint_controllers.loop import JointLoop
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
-from joint_controllers.warm_start import WarmStart
-
-#: what a joint counts (besides bus.node's drops), zeroed at each configure
-JOINT_COUNTERS = (
-    "deadline_misses",
-    "late_torques",
-    "samples",
-    "stray",
-    "lost_samples",
-    "stall_misses",
-    "stale_samples",
-    "bad_torques",
-    "warmup_misses",
-    "warm_start_samples",
-    "warm_start_misses",
-)
 
 
-class JointNode(RoleNode):
-    """Joint `joint` (0-based) as a bus node."""
-
-    def __init__(
-        self,
-        joint: int,
-        transport: Transport,
-        sim: SimConfig,
-        runtime: RuntimeConfig,
-        keys: KeySpace | None = None,
-    ):
-        super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
-        self.joint = joint
-        self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.wire.messages: LIVE)
-        self.state_pub = transport.publisher(self.keys.joint_state(joint))
-        self.command_pub = transport.publisher(self.keys.command(joint))
-        for key in (self.keys.sample, self.keys.torque, self.keys.segment(joint), self.keys.start):
-            self.listen(key)  # (start: the warm start's start tick, realtime)
-        self.trajectory = TrajectorySegments(joint)  # this joint's segments, before activate
-        self.controller: JointController | None = None
-        self.rec: JointRecorder | None = None
-        self.counters.update(dict.fromkeys(JOINT_COUNTERS, 0))
-        self._new_run()
-
-    def _new_run(self) -> None:
-        """The per-run state of the tick, as before a run's first sample."""
-        lockstep = self.runtime.clock == "lockstep"
-        self.warm_start = WarmStart(lockstep)  # where row 0 is on the wire; warm-start ticks
-        self.misses = MissRow(warm=lockstep)  # the misses-in-a-row stop's count and warm-up
-        self.schedule = PlantSchedule(self.runtime.overrun_threshold, self.sim.period)  # realtime
-        self.pending: tuple[int, float, float, int] | None = None  # k, sample_time, sim_time, deadline_ns
-        self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
-        self.last_k = -1  # the newest row whose sample was handled
-        self.fault: dict[str, Any] | None = None
+class JointNode(JointLoop):
+    """Joint `joint` (0-based) as a bus node: the lifecycle and the messages off the tick (the
+    tick itself: joint_controllers.loop.JointLoop)."""
 
     def on_configure(self, body: Control) -> None:
         assert body.label and body.scheme and body.n_ticks and body.q0 and body.segments  # (CONTROL_NEEDS)
@@ -149,14 +87,6 @@ class JointNode(RoleNode):
             extra["fault"] = self.fault
         return extra
 
-    def _raise_fault(self, kind: str, k: int, **detail: Any) -> None:
-        """Ask the supervisor for a safe stop (once per run): a STATUS with "fault" at once."""
-        if self.fault is None:
-            self.fault = {"kind": kind, "joint": self.joint + 1, "tick": k, **detail}
-            self.publish_status(**self.status_extra())
-
-    # -- the tick ------------------------------------------------------------------------------
-
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
         if isinstance(msg, SegmentMsg):
             if self.state == State.INACTIVE and self.trajectory.add(msg):  # complete: say so at once
@@ -170,9 +100,11 @@ class JointNode(RoleNode):
             if late is not None:
                 self._raise_fault("warm_start_late", 0, start_tick=start, handled_tick=late)
         elif isinstance(msg, SampleMsg):
-            self._on_sample(msg, recv_ns)
+            h, j = msg.header, self.joint
+            self._on_sample(h.k, h.sample_time, h.sim_time, h.send_ns, msg.q_meas[j], msg.v_meas[j], recv_ns)
         elif isinstance(msg, TorqueMsg):
-            self._on_torque(msg, recv_ns)
+            h = msg.header
+            self._on_torque(h.k, h.sim_time, h.send_ns, msg.tau[self.joint], recv_ns)
         elif isinstance(msg, LostMsg):
             self._on_lost(msg, recv_ns)
 
@@ -182,155 +114,6 @@ class JointNode(RoleNode):
         h = msg.header
         if msg.lost_type == MessageType.SAMPLE:
             self.counters["lost_samples"] += 1
-            nan = (math.nan,) * 6
-            self._on_sample(SampleMsg(h, (0,) * 6, nan, nan), recv_ns)
+            self._on_sample(h.k, h.sample_time, h.sim_time, h.send_ns, math.nan, math.nan, recv_ns)
         elif msg.lost_type == MessageType.TORQUE and self.pending is not None and self.pending[0] == h.k:
             self._fallback()
-
-    def _on_sample(self, msg: SampleMsg, recv_ns: int) -> None:
-        h = msg.header
-        overdue = self.runtime.clock == "realtime" and self.schedule.overdue(h.send_ns, h.sample_time)
-        base = self.warm_start.base
-        if base is None or h.k < base:
-            self._warm_sample(msg, recv_ns)
-            return
-        k = h.k - base
-        if not 0 <= k < self.n_ticks or self.controller is None or self.rec is None:
-            self.counters["stray"] += 1
-            return
-        if k <= self.last_k:  # a tick handled already (replayed or duplicated): never twice
-            self.counters["stale_samples"] += 1
-            return
-        self.last_k = k
-        if self.pending is not None:  # the previous tick never got its torque: fall back now
-            self._fallback(host_stalled=self.pending_overdue or overdue)
-        self.pending_overdue = overdue
-        self.counters["samples"] += 1
-        self.misses.sampled(recv_ns)
-        j = self.joint
-        v_meas = None if math.isnan(msg.v_meas[j]) else msg.v_meas[j]
-        st = self.controller.update(k, msg.q_meas[j], v_meas)
-        if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
-            self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
-        self.rec.sample(k, st, recv_ns, h.send_ns)
-        if not self.scheme.uses_dynamics_server:
-            self._command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0, k)
-            return
-        sim_time, now = h.sim_time + self.runtime.latency("state"), time.monotonic_ns()
-        self.state_pub.put(encode_joint_state(j, h.k, h.sample_time, sim_time, now, st.q, st.v_hat, st.u))
-        self.pending = (k, h.sample_time, h.sim_time, recv_ns + round(self.deadlines.torque_wait * 1e9))
-
-    def _on_torque(self, msg: TorqueMsg, recv_ns: int) -> None:
-        ws, wp = self.warm_start, self.warm_start.pending
-        if wp is not None and msg.header.k == wp[0]:  # a warm-start tick's τ
-            ws.pending = None
-            tau = msg.tau[self.joint]
-            self._command(wp[0], wp[1], msg.header.sim_time, tau if math.isfinite(tau) else wp[4], 0)
-            return
-        if ws.base is None or msg.header.k < ws.base:
-            return  # a warm-start tick's τ after its deadline
-        k = msg.header.k - ws.base
-        if self.pending is None or self.pending[0] != k:
-            self.counters["late_torques"] += 1
-            if self.rec is not None and 0 <= k < self.n_ticks:
-                self.rec["late_torque"][k] = 1.0
-            return
-        _, sample_time, _, _ = self.pending
-        assert self.rec is not None
-        self.rec.torque(k, recv_ns, msg.header.send_ns)
-        deadline_sim = sample_time + self.deadlines.torque_wait
-        if self.runtime.clock == "lockstep" and msg.header.sim_time > deadline_sim + 1e-12:
-            self.rec["late_torque"][k] = 1.0
-            self._fallback()
-            return
-        tau = msg.tau[self.joint]
-        if not math.isfinite(tau):  # a corrupt τ: never to the amplifier; the fallback instead
-            self.counters["bad_torques"] += 1
-            self._fallback()
-            return
-        self.pending = None
-        self.misses.on_time()
-        self._command(msg.header.k, sample_time, msg.header.sim_time, tau, 0, k)
-
-    def _fallback(self, host_stalled: bool = False) -> None:
-        """No τ(k) by the deadline: apply the declared fallback τ = J u (IJC), counted. A row of
-        max_consecutive_misses asks for a safe stop; a miss while cold, or because a host stalled
-        (host_stalled: the joint woke a period past its deadline, or the sample of the tick or
-        the next came out overdue: PlantSchedule), is counted apart, not in the row (MissRow)."""
-        base = self.warm_start.base
-        assert self.pending is not None and self.rec is not None and base is not None
-        k, sample_time, sample_sim_time, _ = self.pending
-        self.pending = None
-        self.counters["deadline_misses"] += 1
-        apart = self.misses.miss(time.monotonic_ns(), host_stalled)
-        if apart is not None:
-            self.counters[apart] += 1
-        elif self.misses.consecutive >= self.runtime.max_consecutive_misses:
-            self._raise_fault("deadline_misses", k, consecutive=self.misses.consecutive)
-        at = max(sample_sim_time, sample_time + self.deadlines.torque_wait)  # the deadline's sim time
-        self._command(k + base, sample_time, at, float(self.rec["tau_ijc"][k]), FLAG_FALLBACK, k)
-
-    def _command(
-        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int, k: int | None = None
-    ) -> None:
-        """COMMAND τ (clamped to the limit) for wire tick wire_k. Of row k (wire tick k + base):
-        recorded, then LIVE of the row if due; k None (a warm-start tick): nothing recorded."""
-        assert self.controller is not None and self.rec is not None
-        tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
-        if saturated:
-            flags |= FLAG_SATURATED
-        now = time.monotonic_ns()
-        sim_time += self.runtime.latency("command")
-        self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
-        if k is None:
-            return
-        fallback = bool(flags & FLAG_FALLBACK)
-        self.rec.command(k, tau, fallback, saturated, now)
-        if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
-            misses = self.counters["deadline_misses"]
-            live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
-            self.live_pub.put(live)
-
-    def _warm_sample(self, msg: SampleMsg, recv_ns: int) -> None:
-        """A warm-start sample (module docstring): the loop on a position hold at q(0), with the
-        sample's wire tick; nothing recorded."""
-        assert self.controller is not None
-        h = msg.header
-        if not self.warm_start.take(h.k):  # handled already
-            self.counters["stale_samples"] += 1
-            return
-        if self.warm_start.pending is not None:  # the previous warm tick's τ never came
-            self._warm_fallback()
-        self.counters["warm_start_samples"] += 1
-        j = self.joint
-        st = self.controller.hold(msg.q_meas[j], None if math.isnan(msg.v_meas[j]) else msg.v_meas[j])
-        if not self.scheme.uses_dynamics_server:
-            self._command(h.k, h.sample_time, h.sim_time, st.tau_ijc, 0)
-            return
-        now = time.monotonic_ns()
-        self.state_pub.put(encode_joint_state(j, h.k, h.sample_time, h.sim_time, now, st.q, st.v_hat, st.u))
-        deadline = recv_ns + round(self.deadlines.torque_wait * 1e9)
-        self.warm_start.pending = (h.k, h.sample_time, h.sim_time, deadline, st.tau_ijc)
-
-    def _warm_fallback(self) -> None:
-        assert self.warm_start.pending is not None
-        k, sample_time, sim_time, _, tau_ijc = self.warm_start.pending
-        self.warm_start.pending = None
-        self.counters["warm_start_misses"] += 1
-        self._command(k, sample_time, sim_time + self.deadlines.torque_wait, tau_ijc, FLAG_FALLBACK)
-
-    def next_timeout(self) -> float:
-        if self.runtime.clock != "realtime":
-            return 0.05
-        pending = self.pending or self.warm_start.pending  # (the row's tick first)
-        return 0.05 if pending is None else (pending[3] - time.monotonic_ns()) / 1e9
-
-    def on_timeout(self) -> None:
-        now = time.monotonic_ns()
-        if self.state != State.ACTIVE or self.controller is None or self.runtime.clock != "realtime":
-            return
-        if self.warm_start.pending is not None and now >= self.warm_start.pending[3]:
-            self._warm_fallback()
-        if self.pending is not None and now >= self.pending[3]:
-            stalled = now - self.pending[3] > self.sim.period * 1e9  # this host stalled us
-            self._fallback(host_stalled=stalled or self.pending_overdue)

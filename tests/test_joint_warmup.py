@@ -11,7 +11,7 @@ from bus.model.segments import Segment
 from bus.transports.inproc import InProcTransport
 from bus.transports.transport import TransportConfig
 from bus.wire import messages as m
-from joint_controllers import node as joint_node
+from joint_controllers import loop as joint_loop
 from joint_controllers.misses import WARM_MAX_S, WARM_ON_TIME
 from joint_controllers.node import JointNode
 
@@ -22,7 +22,7 @@ N_TICKS = 400
 
 @pytest.fixture
 def joint(monkeypatch):
-    clock = fake_clock.install(monkeypatch, joint_node)
+    clock = fake_clock.install(monkeypatch, joint_loop)
     with InProcTransport(TransportConfig(backend="inproc", hub="test-joint-warmup")) as transport:
         node = JointNode(0, transport, SIM, RuntimeConfig(clock="realtime", max_consecutive_misses=5))
         control = {
