@@ -52,7 +52,7 @@ def key_joint(key: str) -> int | None:
 
 
 def addressee(
-    key: str, msg: CommandMsg | LostMsg, period: float, base: int, newest_cmd_tick: np.ndarray, k_now: int
+    key: str, msg: CommandMsg | LostMsg, period: float, base: int, newest_cmd_tick: list[int], k_now: int
 ) -> tuple[int, int, bool]:
     """(joint, row tick, corrupt) of a COMMAND or LOST that arrived on `key`, for a plant at row
     k_now whose row 0 is wire tick `base`; newest_cmd_tick: each joint's newest row with an input.
@@ -100,9 +100,10 @@ class CommandIntake:
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
         self.pending: list[list[tuple[int, float]]] = [[] for _ in range(6)]  # (absolute substep, τ)
-        self.got = np.zeros(6, dtype=bool)  # joint j's input of the current tick is in
-        self.newest_cmd_tick = np.full(6, -1)  # newest tick with a command or LOST (dups are stale)
-        self.last_tau = np.zeros(6)  # the torque each amplifier last took, N·m
+        # per joint, as Python lists (read and written six times a tick: a numpy scalar costs more)
+        self.got = [False] * 6  # joint j's input of the current tick is in
+        self.newest_cmd_tick = [-1] * 6  # newest tick with a command or LOST (dups are stale)
+        self.last_tau = [0.0] * 6  # the torque each amplifier last took, N·m
         self.fallbacks_per_joint = np.zeros(6, dtype=np.int64)  # fallback commands taken, by joint
 
     def take(
@@ -179,12 +180,12 @@ class CommandIntake:
     def _taken(self, j: int, kc: int, k: int) -> bool:
         if kc == k and not self.got[j]:
             self.got[j] = True
-            return bool(self.got.all())
+            return all(self.got)
         return False
 
     def new_tick(self) -> None:
         """The current tick's sample is out: no input of it is in (braked axes' neither)."""
-        self.got[:] = False
+        self.got[:] = (False,) * 6
 
     def events(self, k: int) -> list[list[tuple[int, float]]]:
         """Period k's amplifier events, (substep within the period, τ) per joint, taken out of

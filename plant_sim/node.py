@@ -59,6 +59,7 @@ from bus.wire.messages import (
     LostMsg,
     Message,
     MessageType,
+    decode_command,
 )
 from plant_sim.commands import addressee, key_joint
 from plant_sim.loop import COUNTERS, PlantLoop
@@ -121,6 +122,16 @@ class PlantNode(PlantLoop):
         self.end_of_activity()
 
     # -- commands ------------------------------------------------------------------------------
+
+    def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """A COMMAND (six a tick) on its fast path (bus.wire.messages.decode_command: one unpack,
+        the same CommandMsg as `decode`'s); anything else through Node.handle."""
+        if key in self.command_keys:
+            msg = decode_command(payload)
+            if msg is not None:
+                self.on_message(key, msg, recv_ns)
+                return
+        super().handle(key, payload, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
         if not isinstance(msg, CommandMsg | LostMsg) or self.state != State.ACTIVE or self.rec is None:

@@ -88,6 +88,7 @@ class Plant:
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         self.tau_max = arm_limits(model_path).tau_max
+        self._tau_max_floats = self.tau_max.tolist()  # (clamp_one: a float, not a numpy scalar)
         self.resolution = 2 * math.pi / (1 << config.encoder_bits) if config.encoder_bits else 0.0
         self.k = 0
         self._tau_held = np.zeros(6)
@@ -164,7 +165,7 @@ class Plant:
 
     def clamp_one(self, joint: int, tau: float) -> float:
         """One amplifier's limit: clip(τ, −tau_max[j], tau_max[j]); non-finite → 0 N·m."""
-        lim = float(self.tau_max[joint])
+        lim = self._tau_max_floats[joint]
         return min(max(tau, -lim), lim) if math.isfinite(tau) else 0.0
 
     # -- brakes and the stop damping -------------------------------------------------------------

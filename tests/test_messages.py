@@ -94,7 +94,8 @@ def test_a_joints_reader_takes_what_decode_takes_with_the_same_values_and_nothin
     q, v = (0.1, -0.2, 1 / 3, 1e-300, -0.0, math.pi), (1.5, math.nan, -2.0, 0.0, 7.0, -1e9)
     sample = m.encode_sample(7, 0.014, 0.0145, 123, range(6), q, v)
     torque = m.encode_torque(9, 0.018, 0.0185, 5, q, 42)
-    variants = [sample, torque, sample[:-1], torque + b"\0", b"", m.encode_lost(m.decode(sample).header, 0.0, 1)]
+    lost = m.encode_lost(m.decode(sample).header, 0.0, 1)
+    variants = [sample, torque, sample[:-1], torque + b"\0", b"", lost]
     for base in (sample, torque):
         for i in range(len(base)):
             variants.append(base[:i] + bytes([base[i] ^ 0x41]) + base[i + 1 :])
@@ -114,8 +115,26 @@ def test_a_joints_reader_takes_what_decode_takes_with_the_same_values_and_nothin
                 assert got_sample is None
             if isinstance(msg, m.TorqueMsg):
                 h = msg.header
-                assert got_torque is not None and repr(got_torque) == repr((h.k, h.sim_time, h.send_ns, msg.tau[j]))
+                want_torque = (h.k, h.sim_time, h.send_ns, msg.tau[j])
+                assert got_torque is not None and repr(got_torque) == repr(want_torque)
             else:
                 assert got_torque is None
     with pytest.raises(ValueError):
         m.JointReader(6)
+
+
+def test_the_plants_command_reader_takes_what_decode_takes_as_decode_does():
+    """decode_command (the plant's fast path) against decode, every byte of a COMMAND flipped."""
+    command = m.encode_command(3, 9, 0.018, 0.0191, 6, -12.5, m.FLAG_FALLBACK)
+    variants = [command, command[:-1], command + b"\0", m.encode_torque(9, 0.0, 0.0, 5, [0.0] * 6, 1)]
+    variants += [command[:i] + bytes([command[i] ^ 0x41]) + command[i + 1 :] for i in range(len(command))]
+    for payload in variants:
+        try:
+            msg = m.decode(payload)
+        except (ProtocolError, ProtocolVersionError):
+            msg = None
+        got = m.decode_command(payload)
+        if isinstance(msg, m.CommandMsg):
+            assert repr(got) == repr(msg) and type(got.header.type) is m.MessageType  # type: ignore[union-attr]
+        else:
+            assert got is None

@@ -402,7 +402,20 @@ class JointReader:
         return k, sim_time, send_ns, tau
 
 
-_SAMPLE, _TORQUE = int(MessageType.SAMPLE), int(MessageType.TORQUE)
+_SAMPLE, _TORQUE, _COMMAND = int(MessageType.SAMPLE), int(MessageType.TORQUE), int(MessageType.COMMAND)
+_COMMAND_MESSAGE = struct.Struct("<BBHIddqdB")
+
+
+def decode_command(payload: bytes) -> CommandMsg | None:
+    """Fast path for the plant's hot input (six a tick): the CommandMsg `decode` returns for a
+    well-formed COMMAND of this protocol version, from one unpack; None for anything else (then
+    use `decode`, which says why)."""
+    if len(payload) != _COMMAND_MESSAGE.size:
+        return None
+    ver, t, joint, k, sample_time, sim_time, send_ns, tau, flags = _COMMAND_MESSAGE.unpack(payload)
+    if ver != PROTOCOL_VERSION or t != _COMMAND or joint >= 6:
+        return None
+    return CommandMsg(Header(MessageType.COMMAND, joint, k, sample_time, sim_time, send_ns), tau, flags)
 
 
 def encode_torque(
