@@ -10,7 +10,9 @@ Budget: τ(k) must be published within `dynamics_budget` (1 ms, the Marinco's) o
 being complete; the time from completion to publication (decode of the last input excluded,
 inverse dynamics and encode included) is measured every tick and a miss is counted. Ticks whose
 inputs never complete are dropped when a newer tick completes (counted as incomplete). The torque
-split (inertial, velocity, gravity) is logged here, where it is computed, not sent.
+split (inertial, velocity, gravity) is logged here, where it is computed, not sent: the tick
+records τ(k) and its inputs q, v̂, and the parts are computed from them at deactivate
+(`_fill_parts`: the same model, the same values, off the tick).
 In lockstep the output's sim_time is the latest input's sim_time plus the torque hop's latency.
 """
 
@@ -74,7 +76,7 @@ class DynamicsNode(RoleNode):
         self.counters.update(
             computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
         )
-        self.last_input = np.zeros((6, 3))  # (q, v̂, u) of each joint's newest input
+        self.last_input = [(0.0, 0.0, 0.0)] * 6  # (q, v̂, u) of each joint's newest input
 
     def on_configure(self, body: Control) -> None:
         assert body.label and body.scheme and body.n_ticks  # (CONTROL_NEEDS)
@@ -87,10 +89,11 @@ class DynamicsNode(RoleNode):
         self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
-        self.last_input = np.zeros((6, 3))
+        self.last_input = [(0.0, 0.0, 0.0)] * 6
 
     def on_deactivate(self, body: Control) -> None:
         if self.rec is not None:
+            self._fill_parts(self.rec)
             self.send_telemetry(
                 self.run_label,
                 "dynamics.npz",
@@ -162,6 +165,15 @@ class DynamicsNode(RoleNode):
         if all(slot.have):
             self._compute(k, slot, recv_ns, row)
 
+    def _fill_parts(self, rec: Recorder) -> None:
+        """The parts of every recorded τ(k) (tau_inertial, tau_velocity, tau_gravity:
+        InverseDynamics.parts at the row's q, v̂ and τ), rows without a τ left NaN."""
+        law, tau = self.scheme.torque_law, rec["tau"]
+        for row in np.flatnonzero(np.isfinite(tau[:, 0])).tolist():
+            inertial, velocity, gravity = self.model.parts(law, rec["q"][row], rec["v_hat"][row], tau[row])
+            rec["tau_inertial"][row], rec["tau_velocity"][row] = inertial, velocity
+            rec["tau_gravity"][row] = gravity
+
     def _compute(self, k: int, slot: _Slot, complete_ns: int, row: int | None) -> None:
         """τ(k) for wire tick k, published; recorded in `row` (None: a warm-start tick, computed
         and sent all the same, not recorded nor counted)."""
@@ -182,9 +194,7 @@ class DynamicsNode(RoleNode):
         publish_ns = time.monotonic_ns()
         if row is not None:
             rec = self.rec
-            inertial, velocity, gravity = self.model.parts(self.scheme.torque_law, q, v, tau)
-            rec["tau"][row], rec["tau_inertial"][row] = tau, inertial
-            rec["tau_velocity"][row], rec["tau_gravity"][row] = velocity, gravity
+            rec["tau"][row], rec["q"][row], rec["v_hat"][row] = tau, q, v  # (its parts: _fill_parts)
             rec["complete_ns"][row], rec["publish_ns"][row], rec["compute_ns"][row] = (
                 complete_ns,
                 publish_ns,
