@@ -124,31 +124,39 @@ def _open(name: str) -> Any:
 
 
 class MqPublisher(Publisher):
+    """Sends to the inbox of every node that reads `key`. Unreliable (tick data): through
+    descriptors opened O_NONBLOCK, so a full inbox fails at once (a counted drop) with no
+    timeout to compute (mq_send ~0.6 µs a message here, mq_timedsend ~0.95); reliable: waits up
+    to RELIABLE_WAIT_S for room, then counts a drop."""
+
     def __init__(self, transport: MqTransport, key: str, reliable: bool) -> None:
+        import posix_ipc
+
         super().__init__(key)
         self.transport = transport
         self.names = receivers(key)
-        self.targets: list[Any] = [transport.queue_to(node) for node in self.names]  # None: not yet
+        self.blocking = reliable
+        self.targets: list[Any] = [transport.queue_to(node, reliable) for node in self.names]  # None: not yet
         self.link = key.split("/")[1]
         self.prefix = key.encode() + b"\0"
-        self.timeout = RELIABLE_WAIT_S if reliable else 0.0
+        self.timeout = RELIABLE_WAIT_S if reliable else None
+        self._busy = posix_ipc.BusyError
 
     def put(self, payload: bytes) -> None:
-        import posix_ipc
-
         if self._closed:
             raise BusError(f"{self!r} is closed")
-        message = self.prefix + payload
-        for i, (node, queue) in enumerate(zip(self.names, self.targets, strict=True)):
+        message, timeout = self.prefix + payload, self.timeout
+        for i, queue in enumerate(self.targets):
             if queue is None:  # its owner has not created it (yet), or has gone: a drop
-                queue = self.targets[i] = self.transport.queue_to(node)
+                node = self.names[i]
+                queue = self.targets[i] = self.transport.queue_to(node, self.blocking)
                 if queue is None:
                     self.transport.count_drop(self.link, node)
                     continue
             try:
-                queue.send(message, timeout=self.timeout)
-            except posix_ipc.BusyError:
-                self.transport.count_drop(self.link, node)
+                queue.send(message, timeout)
+            except self._busy:
+                self.transport.count_drop(self.link, self.names[i])
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
 
@@ -163,30 +171,36 @@ class MqTransport(Transport):
         self.links = (links,) if isinstance(links, str) else tuple(links)
         self.node = config.mq_node
         self.drops: dict[str, dict[str, int]] = {link: {} for link in self.links}
-        self._queues: dict[str, Any] = {}
+        self._queues: dict[tuple[str, bool], Any] = {}  # (node, blocking) → its inbox, opened
         self._subs = Subscribers()
         self._stop = threading.Event()
         _register(self.namespace, self.links)
         has_inbox = any(self.node in INBOXES[link] for link in self.links)
         self._inbox = _open(queue_name(self.namespace, self.node)) if has_inbox else None
+        import posix_ipc  # (here, not at each receive: _open has loaded it)
+
+        self._busy, self._gone = posix_ipc.BusyError, (posix_ipc.ExistentialError, posix_ipc.PermissionsError)
         self._rx: threading.Thread | None = None
         if self._inbox is not None:
             self._rx = threading.Thread(target=self._receive, name="mq-rx", daemon=True)
             self._rx.start()
 
-    def queue_to(self, node: str) -> Any:
+    def queue_to(self, node: str, blocking: bool = True) -> Any:
         """`node`'s inbox, opened (never created: only its owner creates it, and unlinks it when it
-        closes, so no queue outlives its node), or None while it does not exist."""
+        closes, so no queue outlives its node), or None while it does not exist. blocking=False:
+        a descriptor of its own, O_NONBLOCK (a send into a full inbox fails at once)."""
         import posix_ipc
 
-        queue = self._queues.get(node)
+        queue = self._queues.get((node, blocking))
         if queue is None:
-            if node == self.node and self._inbox is not None:
+            if node == self.node and self._inbox is not None and blocking:
                 return self._inbox
             try:
-                queue = self._queues[node] = posix_ipc.MessageQueue(queue_name(self.namespace, node))
+                queue = posix_ipc.MessageQueue(queue_name(self.namespace, node))
             except posix_ipc.ExistentialError:
                 return None
+            queue.block = blocking
+            self._queues[(node, blocking)] = queue
         return queue
 
     def count_drop(self, link: str, node: str) -> None:
@@ -208,14 +222,12 @@ class MqTransport(Transport):
         """Wait up to `timeout` s (0: do not wait) for one message in this node's inbox and run
         the subscriptions it matches, in the calling thread. True if a message came (a wake-up
         counts), False if none did, None once the inbox is gone (the transport closed)."""
-        import posix_ipc
-
         assert self._inbox is not None
         try:
             message, _ = self._inbox.receive(timeout)
-        except posix_ipc.BusyError:
+        except self._busy:
             return False
-        except (posix_ipc.ExistentialError, posix_ipc.PermissionsError):
+        except self._gone:
             return None  # unlinked and closed under us: the transport is closing
         key_bytes, sep, payload = message.partition(b"\0")
         if sep and key_bytes:
