@@ -142,17 +142,17 @@ class JointLoop(RoleNode):
         self.counters["samples"] += 1
         self.misses.sampled(recv_ns)
         st = self.controller.update(k, q, None if math.isnan(v) else v)
+        if self.scheme.uses_dynamics_server:  # the state out first: the records are off its path
+            state_sim_time, now = sim_time + self.runtime.latency("state"), time.monotonic_ns()
+            self.state_pub.put(
+                encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
+            )
+            self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
+        self.rec.sample(k, st, recv_ns, send_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
-        self.rec.sample(k, st, recv_ns, send_ns)
         if not self.scheme.uses_dynamics_server:
             self._command(wire_k, sample_time, sim_time, st.tau_ijc, 0, k)
-            return
-        state_sim_time, now = sim_time + self.runtime.latency("state"), time.monotonic_ns()
-        self.state_pub.put(
-            encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
-        )
-        self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
 
     def _on_torque(self, wire_k: int, sim_time: float, send_ns: int, tau: float, recv_ns: int) -> None:
         """τ(wire_k) for this joint, N·m, with the header's sim_time (s) and send_ns, received at
