@@ -134,7 +134,7 @@ class PlantNode(PlantLoop):
         super().handle(key, payload, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if not isinstance(msg, CommandMsg | LostMsg) or self.state != State.ACTIVE or self.rec is None:
+        if not isinstance(msg, (CommandMsg, LostMsg)) or self.state != State.ACTIVE or self.rec is None:
             return
         if isinstance(msg, LostMsg) and msg.lost_type != MessageType.COMMAND:
             return

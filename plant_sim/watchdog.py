@@ -28,10 +28,11 @@ class AmplifierWatchdog:
 
     def __init__(self, watchdog_ticks: int):
         self.m = watchdog_ticks
-        self.newest_usable = np.full(6, -1)  # newest tick with a usable command, per axis
+        # per axis, as Python lists (written from the tick path: a numpy scalar costs more)
+        self.newest_usable = [-1] * 6  # newest tick with a usable command, per axis
         self.on_time_samples: list[int] = []  # realtime: samples 0..k published on time, at k
-        self.tick_unusable = np.zeros(6, dtype=bool)  # lockstep: tick k's input was LOST or bad
-        self.missing_run = np.zeros(6, dtype=int)  # lockstep: consecutive unusable ticks
+        self.tick_unusable = [False] * 6  # lockstep: tick k's input was LOST or bad
+        self.missing_run = [0] * 6  # lockstep: consecutive unusable ticks
         self.trips: dict[str, int] = {}  # "joint number" → tick its watchdog tripped
 
     def usable(self, j: int, k: int) -> None:
@@ -44,7 +45,7 @@ class AmplifierWatchdog:
 
     def new_tick(self) -> None:
         """Lockstep: the current tick's sample is out; no input of it has arrived yet."""
-        self.tick_unusable[:] = False
+        self.tick_unusable[:] = (False,) * 6
 
     def sample(self, on_time: bool) -> None:
         """Realtime: the next sample (k = the number of samples so far) was published, on time or
@@ -74,7 +75,7 @@ class AmplifierWatchdog:
         now = on_time[k] if k < len(on_time) else k + 1
         out = []
         for j in range(6):
-            newest = int(self.newest_usable[j])
+            newest = self.newest_usable[j]
             since = now - (on_time[newest] if 0 <= newest < len(on_time) else newest + 1)
             if not braked[j] and since > self.m:
                 out.append(j)
