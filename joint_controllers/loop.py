@@ -53,6 +53,7 @@ class JointLoop(RoleNode):
     set by the lifecycle (JointNode.on_configure)."""
 
     scheme: Scheme
+    with_dynamics: bool  # the scheme's τ comes from the dynamics server (CT, RCT)
     n_ticks: int
     run_label: str
 
@@ -70,6 +71,8 @@ class JointLoop(RoleNode):
         self.sample_key, self.torque_key = self.keys.sample, self.keys.torque
         self.realtime = runtime.clock == "realtime"
         self.torque_wait_ns = round(self.deadlines.torque_wait * 1e9)
+        # the simulated latency of the state's and the command's hops (lockstep; s)
+        self.state_latency, self.command_latency = runtime.latency("state"), runtime.latency("command")
         self.joint_live_every = JOINT_LIVE_DECIMATION * self.live_every  # (bus.wire.messages: LIVE)
         self.state_pub = transport.publisher(self.keys.joint_state(joint))
         self.command_pub = transport.publisher(self.keys.command(joint))
@@ -142,8 +145,8 @@ class JointLoop(RoleNode):
         self.counters["samples"] += 1
         self.misses.sampled(recv_ns)
         st = self.controller.update(k, q, None if math.isnan(v) else v)
-        if self.scheme.uses_dynamics_server:  # the state out first: the records are off its path
-            state_sim_time, now = sim_time + self.runtime.latency("state"), time.monotonic_ns()
+        if self.with_dynamics:  # the state out first: the records are off its path
+            state_sim_time, now = sim_time + self.state_latency, time.monotonic_ns()
             self.state_pub.put(
                 encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
             )
@@ -151,7 +154,7 @@ class JointLoop(RoleNode):
         self.rec.sample(k, st, recv_ns, send_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
-        if not self.scheme.uses_dynamics_server:
+        if not self.with_dynamics:
             self._command(wire_k, sample_time, sim_time, st.tau_ijc, 0, k)
 
     def _on_torque(self, wire_k: int, sim_time: float, send_ns: int, tau: float, recv_ns: int) -> None:
@@ -214,7 +217,7 @@ class JointLoop(RoleNode):
         if saturated:
             flags |= FLAG_SATURATED
         now = time.monotonic_ns()
-        sim_time += self.runtime.latency("command")
+        sim_time += self.command_latency
         self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
         if k is None:
             return

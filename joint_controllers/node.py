@@ -61,6 +61,7 @@ class JointNode(JointLoop):
         assert body.label and body.scheme and body.n_ticks and body.q0 and body.segments  # (CONTROL_NEEDS)
         self.run_label = body.label
         self.scheme = Scheme.parse(body.scheme)
+        self.with_dynamics = self.scheme.uses_dynamics_server
         self.n_ticks = body.n_ticks
         self.q0 = body.q0[self.joint]
         self.trajectory = TrajectorySegments(self.joint, body.segments[self.joint])

@@ -86,6 +86,11 @@ def set_timer_slack(ns: int) -> bool:
         return False
 
 
+#: v_meas of a sample without a velocity sensor (read-only: encode_sample only reads it)
+NO_VELOCITY = np.full(6, math.nan)
+NO_VELOCITY.flags.writeable = False
+
+
 class PlantLoop(RoleNode):
     """The plant's run state and its tick under either clock (module docstring); the handlers
     that feed it are PlantNode's (plant_sim.node)."""
@@ -166,19 +171,21 @@ class PlantLoop(RoleNode):
                 rec["v_meas"][k] = s.v_meas
         sample_time = (k + self.base) * self.sim.period  # of the wire tick
         sim_time = sample_time + self.runtime.latency("sample")
-        v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
-        now = time.monotonic_ns()
-        # the tick's bookkeeping before the put: a transport may deliver answers within it
-        self.sample_out, self.last_publish_ns = True, now
+        v_meas = s.v_meas if s.v_meas is not None else NO_VELOCITY
+        # the tick's bookkeeping before the put (a transport may deliver answers within it), and
+        # the publish instant (the sample's send_ns, where sample → applied starts) last
+        if stop is None:
+            self.intake.new_tick()  # lockstep: every joint's input of tick k, braked axes' too
+            self.watchdog.new_tick()
+        live = self._live(k, (sample_time, s.q, s.v))
         self.wait_started = time.monotonic()
+        now = time.monotonic_ns()
+        self.sample_out, self.last_publish_ns = True, now
         if stop is not None:
             stop.record_publish(k, now)
         else:
             assert self.rec is not None
             self.rec["publish_ns"][k] = now
-            self.intake.new_tick()  # lockstep: every joint's input of tick k, braked axes' too
-            self.watchdog.new_tick()
-        live = self._live(k, (sample_time, s.q, s.v))
         self.sample_pub.put(
             encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
         )

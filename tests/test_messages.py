@@ -138,3 +138,19 @@ def test_the_plants_command_reader_takes_what_decode_takes_as_decode_does():
             assert repr(got) == repr(msg) and type(got.header.type) is m.MessageType  # type: ignore[union-attr]
         else:
             assert got is None
+
+
+def test_the_whole_message_layouts_are_the_header_and_the_payload():
+    """The one-pack layouts of the tick messages (encode and the fast readers) are byte for byte
+    HEADER followed by the type's payload layout."""
+    for whole, mtype in (
+        (m._SAMPLE_MESSAGE, m.MessageType.SAMPLE),
+        (m._STATE_MESSAGE, m.MessageType.JOINT_STATE),
+        (m._TORQUE_MESSAGE, m.MessageType.TORQUE),
+        (m._COMMAND_MESSAGE, m.MessageType.COMMAND),
+    ):
+        assert whole.format == m.HEADER.format + m.PAYLOADS[mtype].format[1:]
+    payload = m.encode_command(2, 9, 0.018, 0.0191, 6, -1.5, 3)
+    assert payload == m.HEADER.pack(1, m.MessageType.COMMAND, 2, 9, 0.018, 0.0191, 6) + m.PAYLOADS[
+        m.MessageType.COMMAND
+    ].pack(-1.5, 3)

@@ -321,9 +321,18 @@ def _header(t: MessageType, joint: int, k: int, sample_time: float, sim_time: fl
 def encode_sample(
     k: int, sample_time: float, sim_time: float, send_ns: int, counts: Any, q_meas: Any, v_meas: Any
 ) -> bytes:
-    return _header(MessageType.SAMPLE, ALL_JOINTS, k, sample_time, sim_time, send_ns) + PAYLOADS[
-        MessageType.SAMPLE
-    ].pack(*_ints(counts), *_floats(q_meas), *_floats(v_meas))
+    return _SAMPLE_MESSAGE.pack(
+        PROTOCOL_VERSION,
+        MessageType.SAMPLE,
+        ALL_JOINTS,
+        k,
+        sample_time,
+        sim_time,
+        send_ns,
+        *_ints(counts),
+        *_floats(q_meas),
+        *_floats(v_meas),
+    )
 
 
 def _floats(values: Any) -> list[float]:
@@ -341,13 +350,17 @@ def _ints(values: Any) -> list[int]:
 def encode_joint_state(
     j: int, k: int, sample_time: float, sim_time: float, send_ns: int, q: float, v_hat: float, u: float
 ) -> bytes:
-    return _header(MessageType.JOINT_STATE, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
-        MessageType.JOINT_STATE
-    ].pack(q, v_hat, u)
+    return _STATE_MESSAGE.pack(
+        PROTOCOL_VERSION, MessageType.JOINT_STATE, j, k, sample_time, sim_time, send_ns, q, v_hat, u
+    )
 
 
+# Each tick message whole, header and payload in one layout (one pack or unpack a message);
+# tests/test_messages.py holds them to HEADER + PAYLOADS.
+_SAMPLE_MESSAGE = struct.Struct("<BBHIddq6q6d6d")
 _TORQUE_MESSAGE = struct.Struct("<BBHIddq6dq")
 _STATE_MESSAGE = struct.Struct("<BBHIddqddd")
+_COMMAND_MESSAGE = struct.Struct("<BBHIddqdB")
 
 
 def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
@@ -403,7 +416,6 @@ class JointReader:
 
 
 _SAMPLE, _TORQUE, _COMMAND = int(MessageType.SAMPLE), int(MessageType.TORQUE), int(MessageType.COMMAND)
-_COMMAND_MESSAGE = struct.Struct("<BBHIddqdB")
 
 
 def decode_command(payload: bytes) -> CommandMsg | None:
@@ -443,9 +455,9 @@ def encode_torque(
 def encode_command(
     j: int, k: int, sample_time: float, sim_time: float, send_ns: int, tau: float, flags: int
 ) -> bytes:
-    return _header(MessageType.COMMAND, j, k, sample_time, sim_time, send_ns) + PAYLOADS[
-        MessageType.COMMAND
-    ].pack(tau, flags)
+    return _COMMAND_MESSAGE.pack(
+        PROTOCOL_VERSION, MessageType.COMMAND, j, k, sample_time, sim_time, send_ns, tau, flags
+    )
 
 
 def encode_segment(seg: Segment, index: int, count: int, send_ns: int) -> bytes:
