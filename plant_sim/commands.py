@@ -22,6 +22,7 @@ When a usable command takes effect (an event (absolute substep, τ) in `pending`
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -43,6 +44,7 @@ from plant_sim.watchdog import AmplifierWatchdog
 MAX_COMMAND_LATENCY = 1.0
 
 
+@functools.lru_cache(maxsize=64)  # (six keys a run; a bound against keys a hostile peer makes up)
 def key_joint(key: str) -> int | None:
     """The 0-based joint a command key names (…/command/{j}, 1-based), None if it names none."""
     try:
@@ -142,16 +144,13 @@ class CommandIntake:
             return self._hold(j, kc, k, rec)
         self.counters["commands"] += 1
         self.watchdog.usable(j, kc)
-        rec["fallback"][kc, j] = 1.0 if msg.flags & FLAG_FALLBACK else 0.0
-        if msg.flags & FLAG_FALLBACK:
-            self.fallbacks_per_joint[j] += 1  # the joint's deadline misses, as the live view shows them
-        rec["saturated"][kc, j] = 1.0 if msg.flags & FLAG_SATURATED else 0.0
+        flags = msg.flags
         if self.plant.is_braked(j):  # the amplifier is off for good this run
             self.counters["commands_to_braked"] += 1
             rec["tau"][kc, j] = 0.0
+            self._record_flags(j, kc, rec, flags)
             return self._taken(j, kc, k)
         tau = self.plant.clamp_one(j, msg.tau)
-        rec["tau"][kc, j] = tau
         h = msg.header
         if lockstep:
             t_apply = max(h.sim_time, h.sample_time + self.sim.compute_delay)
@@ -160,15 +159,27 @@ class CommandIntake:
         else:
             offset_ns = recv_ns - last_publish_ns
             substep = k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
-            late = (recv_ns - int(rec["publish_ns"][kc])) > apply_deadline * 1e9
+            published_ns = last_publish_ns if kc == k else int(rec["publish_ns"][kc])
+            late = (recv_ns - published_ns) > apply_deadline * 1e9
+        self.pending[j].append((substep, tau))  # taken: the amplifier holds τ from `substep` on
+        self.last_tau[j] = tau
+        rec["applied_ns"][kc, j] = recv_ns if lockstep else now_ns()  # (its records after)
+        rec["tau"][kc, j] = tau
         rec["apply_substep"][kc, j] = substep - kc * self.n_sub
-        rec["applied_ns"][kc, j] = recv_ns if lockstep else now_ns()
         rec["late"][kc, j] = 1.0 if late else 0.0
         if late:
             self.counters["late_commands"] += 1
-        self.pending[j].append((substep, tau))
-        self.last_tau[j] = tau
+        self._record_flags(j, kc, rec, flags)
         return self._taken(j, kc, k)
+
+    def _record_flags(self, j: int, kc: int, rec: dict[str, np.ndarray], flags: int) -> None:
+        """The flags of joint j's usable command of tick kc: fallback (counted per joint, as the
+        live view shows them), saturated."""
+        fallback = flags & FLAG_FALLBACK
+        rec["fallback"][kc, j] = 1.0 if fallback else 0.0
+        if fallback:
+            self.fallbacks_per_joint[j] += 1
+        rec["saturated"][kc, j] = 1.0 if flags & FLAG_SATURATED else 0.0
 
     def _hold(self, j: int, kc: int, k: int, rec: dict[str, np.ndarray]) -> bool:
         """Joint j's input of tick kc is unusable (LOST or non-finite): the amplifier holds."""
