@@ -33,7 +33,8 @@ Nor do the misses of a host stall add to it (`stall_misses`): the joint woke a p
 deadline, or the plant published the tick's sample (or the next) overdue, catching up after its
 own host stalled (every process of the host frozen for tens of ms, then a burst of samples).
 
-This module is the process shell; its pure parts, each without transport: the algorithm
+This module (the lifecycle, the messages off the tick) and joint_controllers.loop (the tick) are
+the process shell; its pure parts, each without transport: the algorithm
 (joint_controllers.controller), the rows it records (.records), the trajectory as it arrives
 (.trajectory), the warm start's bookkeeping (.warm_start) and the misses' (.misses).
 """

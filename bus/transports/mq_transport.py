@@ -177,7 +177,7 @@ class MqTransport(Transport):
         _register(self.namespace, self.links)
         has_inbox = any(self.node in INBOXES[link] for link in self.links)
         self._inbox = _open(queue_name(self.namespace, self.node)) if has_inbox else None
-        import posix_ipc  # (here, not at each receive: _open has loaded it)
+        import posix_ipc  # (once here, not at each receive)
 
         self._busy, self._gone = posix_ipc.BusyError, (posix_ipc.ExistentialError, posix_ipc.PermissionsError)
         self._rx: threading.Thread | None = None

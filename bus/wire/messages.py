@@ -376,7 +376,7 @@ def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, flo
 
 
 class JointReader:
-    """Fast paths for joint j's two tick inputs (joint_controllers.node: JointNode.handle): one
+    """Fast paths for joint j's two tick inputs (joint_controllers.loop: JointLoop.handle): one
     struct.unpack of the header and joint j's own fields, nothing else read or built.
 
     sample(payload) → (k, sample_time, sim_time, send_ns, q_meas[j], v_meas[j]) of a SAMPLE;
