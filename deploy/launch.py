@@ -411,7 +411,8 @@ class Watch:
     kill_after done; finished: roles that exited cleanly (told to SHUT DOWN); exits: each role
     that died, in order ({"node", "pid", "exit", "after_s"}); reported: each role's own pid from
     roles.json; interrupted: Ctrl-C or SIGTERM came (terminated: it was SIGTERM); reporters: the
-    threads telling the supervisor of a death; rc: the supervisor's exit code once it exited."""
+    threads telling the supervisor of a death, until `ended` (the watch is over); rc: the
+    supervisor's exit code once it exited."""
 
     started: float
     killed: bool = False
@@ -421,6 +422,7 @@ class Watch:
     interrupted: bool = False
     terminated: bool = False
     reporters: list[threading.Thread] = dataclasses.field(default_factory=list)
+    ended: threading.Event = dataclasses.field(default_factory=threading.Event)
     rc: int | None = None
 
 
@@ -498,7 +500,7 @@ def note_death(group: ProcessGroup, watch: Watch, hub: str, transport: Transport
     print(f"ddarm: process {name} {describe_exit(code)}", file=sys.stderr, flush=True)
     reporter = threading.Thread(
         target=report_death,
-        args=(hub, name, describe_exit(code), transport, time.monotonic_ns()),
+        args=(hub, name, describe_exit(code), transport, time.monotonic_ns(), watch.ended),
         name=f"report death of {name}",
         daemon=True,
     )
@@ -626,6 +628,7 @@ def run_distributed(
         # the death reporters' zenoh sessions must be closed before this process may exit (an
         # interpreter finalized under zenoh's native threads aborts: SIGABRT)
         leaving.callback(_join_all, watch.reporters, ESTOP_CONNECT_S + 2.0)
+        leaving.callback(watch.ended.set)  # (first: the reporters stop telling, then are joined)
 
         def on_sigterm(signum: int, frame: Any) -> None:  # as Ctrl-C: the e-stop first
             watch.terminated = True
@@ -754,6 +757,8 @@ class EstopFailed(Exception):
 
 
 ESTOP_CONNECT_S = 1.0  # to reach the supervisor
+DEATH_REPORT_S = 30.0  # a death is told again until the run ends, at most this long (report_death)
+DEATH_REPORT_EVERY_S = 0.1
 ESTOP_ANSWER_S = 1.0  # for its acknowledgement, once reached
 
 
@@ -817,12 +822,20 @@ def send_estop(hub: str, reason: str, transport: TransportConfig | None = None) 
 
 
 def report_death(
-    hub: str, node: str, exit_text: str, transport: TransportConfig | None = None, seen_ns: int = 0
+    hub: str,
+    node: str,
+    exit_text: str,
+    transport: TransportConfig | None = None,
+    seen_ns: int = 0,
+    until: threading.Event | None = None,
 ) -> bool:
     """Tell the supervisor at `hub` that `node`'s process died (key `died`, with the operator's
     certificate in a secured run): it stops the arm at once, or fails the run naming the step,
-    instead of waiting for its heartbeat watchdog. Best effort (a dead supervisor cannot hear
-    it); True when a peer was reached and the word was put."""
+    instead of waiting for its heartbeat watchdog. Said again every DEATH_REPORT_EVERY_S until
+    `until` is set (the launcher's watch is over: the supervisor has ended the run) or
+    DEATH_REPORT_S have passed: a supervisor still starting may reach its peers before it
+    subscribes to `died`, and would miss one word (the supervisor takes a death once). Best
+    effort (a dead supervisor cannot hear it); True when a peer was reached and the word put."""
 
     from bus.transports.transport import open_transport
     from bus.wire.messages import KeySpace, MessageType, encode_json
@@ -832,16 +845,15 @@ def report_death(
     try:
         with open_transport(config) as bus:
             pub = bus.publisher(KeySpace().died, reliable=True)
-            end = time.monotonic() + ESTOP_CONNECT_S
-            while not bus.peer_count() and time.monotonic() < end:
-                time.sleep(0.01)
-            if not bus.peer_count():
-                return False
             body = {"node": node, "exit": exit_text, "seen_ns": seen_ns}  # a STATUS body, of `node`
-            for _ in range(3):  # a put may race the link's set-up
-                pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
-                time.sleep(0.05)
-            return True
+            stop = until or threading.Event()
+            end, put = time.monotonic() + DEATH_REPORT_S, False
+            while not stop.is_set() and time.monotonic() < end:
+                if bus.peer_count():
+                    pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
+                    put = True
+                stop.wait(DEATH_REPORT_EVERY_S if put else 0.01)
+            return put
     except Exception:  # the run is failing already; the launcher's own grace still ends it
         return False
 

@@ -130,3 +130,36 @@ if __name__ == "__main__":  # the table of docs/runtime.md
         )
         cells = [role, phase, clock, r["exit"], by, decision, r["kill_to_end_s"], len(r["left"])]
         print("| " + " | ".join(str(c) for c in cells) + " |", flush=True)
+
+
+@pytest.mark.timeout(60)
+def test_a_death_is_told_again_until_the_run_ends_so_a_supervisor_subscribing_late_hears_it():
+    """report_death against a hub that subscribes to `died` only 1.5 s after the word first went
+    out (a supervisor still starting when a role died, as in a loaded CI run): it still hears the
+    death, and the reporter stops once the launcher's watch is over."""
+    import queue
+    import socket
+    import threading
+
+    from bus.transports.transport import TransportConfig, open_transport
+    from bus.wire.messages import KeySpace
+    from deploy.launch import report_death
+    from supervisor.inbox import read_death
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        hub = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    heard: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    ended = threading.Event()
+    with open_transport(TransportConfig(backend="zenoh", listen=(hub,))) as supervisor:
+        reporter = threading.Thread(
+            target=report_death, args=(hub, "joint3", "was killed by SIGKILL", None, 1, ended), daemon=True
+        )
+        reporter.start()
+        time.sleep(1.5)  # the word is out (and lost) before the supervisor subscribes
+        supervisor.subscribe(KeySpace().died, lambda key, payload: heard.put(payload))
+        death = read_death(heard.get(timeout=10))
+        assert (death.node, death.exit) == ("joint3", "was killed by SIGKILL")
+        ended.set()
+        reporter.join(timeout=5)
+        assert not reporter.is_alive()
