@@ -847,13 +847,14 @@ def report_death(
             pub = bus.publisher(KeySpace().died, reliable=True)
             body = {"node": node, "exit": exit_text, "seen_ns": seen_ns}  # a STATUS body, of `node`
             stop = until or threading.Event()
-            end, put = time.monotonic() + DEATH_REPORT_S, False
-            while not stop.is_set() and time.monotonic() < end:
-                if bus.peer_count():
-                    pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
-                    put = True
-                stop.wait(DEATH_REPORT_EVERY_S if put else 0.01)
-            return put
+            end = time.monotonic() + DEATH_REPORT_S
+            while not bus.peer_count():  # (asked until a peer is there, not at every word)
+                if stop.wait(0.01) or time.monotonic() >= end:
+                    return False
+            while True:
+                pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
+                if stop.wait(DEATH_REPORT_EVERY_S) or time.monotonic() >= end:
+                    return True
     except Exception:  # the run is failing already; the launcher's own grace still ends it
         return False
 

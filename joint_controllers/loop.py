@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
@@ -67,8 +68,11 @@ class JointLoop(RoleNode):
     ):
         super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
         self.joint = joint
-        self.reader = JointReader(joint)  # the tick's SAMPLE and TORQUE, on their fast paths
-        self.sample_key, self.torque_key = self.keys.sample, self.keys.torque
+        reader = JointReader(joint)  # the tick's SAMPLE and TORQUE, on their fast paths (handle)
+        self.tick_inputs: dict[str, tuple[Callable[[bytes], tuple[Any, ...] | None], Callable[..., None]]] = {
+            self.keys.sample: (reader.sample, self._on_sample),
+            self.keys.torque: (reader.torque, self._on_torque),
+        }
         self.realtime = runtime.clock == "realtime"
         self.torque_wait_ns = round(self.deadlines.torque_wait * 1e9)
         # the simulated latency of the state's and the command's hops (lockstep; s)
@@ -103,21 +107,21 @@ class JointLoop(RoleNode):
 
     # -- the tick ------------------------------------------------------------------------------
 
+    def ticking(self) -> bool:
+        """ACTIVE with a controller and records: the tick's messages are handled (else ignored)."""
+        return self.state == State.ACTIVE and self.controller is not None and self.rec is not None
+
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """The tick's SAMPLE and τ(k) straight to their handlers (one unpack: JointReader, the
-        same values as `decode`'s); anything else, or what the reader does not take, through
-        Node.handle (decode, its counted drops, on_message)."""
-        if key == self.sample_key:
-            sample = self.reader.sample(payload)
-            if sample is not None:
-                if self.state == State.ACTIVE and self.controller is not None and self.rec is not None:
-                    self._on_sample(*sample, recv_ns)
-                return
-        elif key == self.torque_key:
-            torque = self.reader.torque(payload)
-            if torque is not None:
-                if self.state == State.ACTIVE and self.controller is not None and self.rec is not None:
-                    self._on_torque(*torque, recv_ns)
+        """The tick's SAMPLE and τ(k) straight to their handlers (`tick_inputs`: one unpack by
+        JointReader, the same values as `decode`'s); anything else, or what the reader does not
+        take, through Node.handle (decode, its counted drops, on_message)."""
+        tick_input = self.tick_inputs.get(key)
+        if tick_input is not None:
+            read, on_input = tick_input
+            values = read(payload)
+            if values is not None:
+                if self.ticking():
+                    on_input(*values, recv_ns)
                 return
         super().handle(key, payload, recv_ns)
 

@@ -94,7 +94,7 @@ class JointNode(JointLoop):
             if self.state == State.INACTIVE and self.trajectory.add(msg):  # complete: say so at once
                 self.publish_status(**self.status_extra())
             return
-        if self.state != State.ACTIVE or self.controller is None or self.rec is None:
+        if not self.ticking():
             return
         start = warm_start_tick(key, msg, self.keys)
         if start is not None:

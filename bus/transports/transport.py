@@ -338,12 +338,7 @@ class Subscribers:
             hit = key, self._matching(key)
             if len(self._by_bytes) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
                 self._by_bytes[key_bytes] = hit
-        key, subs = hit
-        for sub in subs:  # (_call's loop, inlined: this runs for every same-host message)
-            try:
-                sub.callback(key, payload)
-            except Exception:
-                log.exception("subscription %r callback failed", sub)
+        self._call(hit[0], hit[1], payload)
 
     def _matching(self, key: str) -> tuple[ListedSubscription, ...]:
         """The subscriptions a concrete key matches (remembered, up to MAX_MATCH_CACHE keys)."""

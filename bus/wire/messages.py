@@ -355,12 +355,15 @@ def encode_joint_state(
     )
 
 
-# Each tick message whole, header and payload in one layout (one pack or unpack a message);
-# tests/test_messages.py holds them to HEADER + PAYLOADS.
-_SAMPLE_MESSAGE = struct.Struct("<BBHIddq6q6d6d")
-_TORQUE_MESSAGE = struct.Struct("<BBHIddq6dq")
-_STATE_MESSAGE = struct.Struct("<BBHIddqddd")
-_COMMAND_MESSAGE = struct.Struct("<BBHIddqdB")
+def _whole(t: MessageType) -> struct.Struct:
+    """Message type t whole, HEADER then its payload, in one layout (one pack or unpack a message)."""
+    return struct.Struct(HEADER.format + PAYLOADS[t].format.lstrip("<"))
+
+
+_SAMPLE_MESSAGE = _whole(MessageType.SAMPLE)
+_TORQUE_MESSAGE = _whole(MessageType.TORQUE)
+_STATE_MESSAGE = _whole(MessageType.JOINT_STATE)
+_COMMAND_MESSAGE = _whole(MessageType.COMMAND)
 
 
 def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
