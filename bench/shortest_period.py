@@ -33,7 +33,9 @@ The CPU latency knob (bus.model.config.RealtimeKnobs.cpu_latency_us, on by defau
 instead of halting) is held by this process for the whole benchmark, so the floors run
 under the same idle states as the runs (`--cpu-latency-us off`: neither holds it); and the
 floor's eight processes run under the runs' scheduler (RealtimeKnobs.sched_fifo, SCHED_FIFO at
-one priority by default; `--sched-fifo 0`: the normal scheduler for both).
+one priority by default; `--sched-fifo 0`: the normal scheduler for both) and on the runs' CPUs
+(RealtimeKnobs.pin_cpus: each of the floor's processes pinned where the run's node in its place
+is; `--no-pin-cpus`: neither pinned).
 
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
@@ -68,7 +70,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.model.config import ConfigError, LiveConfig, RealtimeKnobs, RuntimeConfig, Scheme, SimConfig  # noqa: E402
+from bus.model.config import (  # noqa: E402
+    ConfigError,
+    LiveConfig,
+    RealtimeKnobs,
+    RuntimeConfig,
+    Scheme,
+    SimConfig,
+    pinned_cpu,
+)
 from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
@@ -94,6 +104,15 @@ def set_fifo(priority: int) -> None:
         os.sched_setscheduler(0, policy, os.sched_param(priority))
     except PermissionError:
         pass
+
+
+def pin_to_cpu(node: str, pin: bool) -> None:
+    """With `pin`, this process on the CPU the runs' `node` is pinned to (RealtimeKnobs.pin_cpus:
+    bus.model.config.pinned_cpu of the CPUs it may use), so the floor's processes sit where the
+    runs' do; without, or on one CPU, as it is."""
+    cpu = pinned_cpu(node, os.sched_getaffinity(0)) if pin else None
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
 
 
 def _floor_joint(base: int, j: int) -> None:
@@ -216,10 +235,16 @@ def stop_client(client: subprocess.Popen) -> int:
 
 
 def floor(
-    period: float, seconds: float, sched_fifo: int = 0, stream: bool = False, compute: bool = False
+    period: float,
+    seconds: float,
+    sched_fifo: int = 0,
+    stream: bool = False,
+    compute: bool = False,
+    pin: bool = False,
 ) -> dict[str, float]:
     """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
-    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler). With `compute`, the
+    its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler) and, with `pin`,
+    each on the CPU of the runs' node in its place (`pin_to_cpu`). With `compute`, the
     joints and the dynamics server do our critical path's compute and only that (`_compute_joint`,
     `_compute_dynamics`): what is left between it and a run is the runtime's. With `stream`, the
     live view's floor runs beside it (bench/live_stream_floor.py and a client subscribed to it);
@@ -248,6 +273,7 @@ def floor(
         if pid == 0:
             try:
                 set_fifo(sched_fifo)
+                pin_to_cpu(f"joint{role[1]}" if role[0] == "joint" else "dynamics", pin)
                 if compute:
                     _compute_joint(base, role[1], period) if role[0] == "joint" else _compute_dynamics(base)
                 else:
@@ -257,8 +283,10 @@ def floor(
         kids.append(pid)
     s = _socket(base)
     s.setblocking(False)
+    cpus = os.sched_getaffinity(0)
     try:
         set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
+        pin_to_cpu("plant", pin)
         time.sleep(1.0 if compute else 0.3)  # (the compute floor's models built)
         n = int(seconds / period)
         period_ns = round(period * 1e9)
@@ -293,6 +321,7 @@ def floor(
         cpu = cpu_of(measured) + time.process_time() - cpu0
     finally:
         set_fifo(0)
+        os.sched_setaffinity(0, cpus)
         for p in range(1, 8):
             s.sendto(STATE.pack(STOP, 0, 0.0, 0.0, 0.0), ("127.0.0.1", base + p))
         s.close()
@@ -367,15 +396,17 @@ def ours(
     live: bool = False,
     cpu_latency_us: int | None = RealtimeKnobs.cpu_latency_us,
     sched_fifo: int = RealtimeKnobs.sched_fifo,
+    pin_cpus: bool = RealtimeKnobs.pin_cpus,
 ) -> dict:
     """`runs` realtime CT3 runs on `trajectory` at `period`, default options but both links on
     `link` (module docstring, 2); with `live`, each with the live view on and a client watching;
-    cpu_latency_us, sched_fifo: the knobs (bus.model.config.RealtimeKnobs), the defaults unless told."""
+    cpu_latency_us, sched_fifo, pin_cpus: the knobs (bus.model.config.RealtimeKnobs), the defaults
+    unless told."""
     sim = SimConfig(period=period)
     runtime = RuntimeConfig(
         clock="realtime",
         links={"fieldbus": link, "wiring": link},
-        knobs=RealtimeKnobs(cpu_latency_us=cpu_latency_us, sched_fifo=sched_fifo),
+        knobs=RealtimeKnobs(cpu_latency_us=cpu_latency_us, sched_fifo=sched_fifo, pin_cpus=pin_cpus),
     )
     completed, outcomes = 0, []
     to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
@@ -500,6 +531,13 @@ def main(argv: list[str] | None = None) -> int:
         help="the knob sched_fifo for the runs, and the floor's processes' SCHED_FIFO priority "
         "(0: the normal scheduler for both; default %(default)s, the runtime's default)",
     )
+    p.add_argument(
+        "--no-pin-cpus",
+        dest="pin_cpus",
+        action="store_false",
+        help="the knob pin_cpus off for the runs, and the floor's processes unpinned too (default: "
+        "both pinned, each process to its node's CPU, the runtime's default)",
+    )
     args = p.parse_args(argv)
     try:
         RealtimeKnobs(sched_fifo=args.sched_fifo)
@@ -515,7 +553,8 @@ def main(argv: list[str] | None = None) -> int:
         f"shortest period, realtime CT3 on {args.trajectories}, {args.link} on every link"
         f"{', live view on, a client watching' if args.live else ''}; {when}; {os.cpu_count()} cores; "
         f"CPU latency limit (floor and runs): {held}; SCHED_FIFO (floor and runs): "
-        f"{args.sched_fifo or 'off'}",
+        f"{args.sched_fifo or 'off'}; processes pinned to CPUs (floor and runs): "
+        f"{'yes' if args.pin_cpus else 'no'}",
         flush=True,
     )
     results = []
@@ -523,19 +562,23 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
-        fl: dict[str, Any] = dict(floor(period, args.floor_seconds, args.sched_fifo))
+        fl: dict[str, Any] = dict(floor(period, args.floor_seconds, args.sched_fifo, pin=args.pin_cpus))
         print(
             f"  T = {period * 1e3:g} ms: the floor with our critical path's compute in it …",
             file=sys.stderr,
             flush=True,
         )
-        fl["with_compute"] = floor(period, args.floor_seconds, args.sched_fifo, compute=True)
+        fl["with_compute"] = floor(
+            period, args.floor_seconds, args.sched_fifo, compute=True, pin=args.pin_cpus
+        )
         if args.live:
             print(
                 f"  T = {period * 1e3:g} ms: the floor with the live view's floor beside it …",
                 file=sys.stderr,
             )
-            fl["with_stream"] = floor(period, args.floor_seconds, args.sched_fifo, stream=True)
+            fl["with_stream"] = floor(
+                period, args.floor_seconds, args.sched_fifo, stream=True, pin=args.pin_cpus
+            )
         for trajectory in args.trajectories.split(","):
             print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
             ran = ours(
@@ -547,6 +590,7 @@ def main(argv: list[str] | None = None) -> int:
                 live=args.live,
                 cpu_latency_us=cpu_latency,
                 sched_fifo=args.sched_fifo,
+                pin_cpus=args.pin_cpus,
             )
             results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
     print(format_table(results))
@@ -583,6 +627,7 @@ def main(argv: list[str] | None = None) -> int:
                     "live": args.live,
                     "cpu_latency": held,
                     "sched_fifo": args.sched_fifo,
+                    "pin_cpus": args.pin_cpus,
                     "results": results,
                 },
                 indent=2,

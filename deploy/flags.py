@@ -160,6 +160,9 @@ RUNTIME_FLAGS = (
     Flag("runtime.knobs.sched_fifo", "--sched-fifo", "realtime: every process runs SCHED_FIFO at this "
          "priority (root only; default {default}; 0 = the normal scheduler); lockstep never does", int,
          extra={"metavar": "PRIO"}),
+    Flag("runtime.knobs.pin_cpus", "--no-pin-cpus", "realtime: leave every process free to run on any "
+         "CPU (default: each pinned to one, the nodes spread over the CPUs: RealtimeKnobs.pin_cpus)",
+         switch=False),
     Flag("runtime.knobs.timer_slack_ns", "--timer-slack-ns", "prctl(PR_SET_TIMERSLACK) for every process "
          "(kernel default 50000)", int),
     Flag("runtime.knobs.cpu_latency_us", "--cpu-latency-us", "every process holds this CPU wake-up latency "

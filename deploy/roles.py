@@ -63,15 +63,16 @@ def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
 
 
 def apply_knobs(knobs: Any, node: str, clock: str) -> dict[str, str]:
-    """Apply CPU affinity, SCHED_FIFO (realtime only), timer slack and the CPU latency limit to
-    this process (before it starts threads: they inherit the policy); say what took effect."""
+    """Apply CPU affinity (cpu_affinity; in realtime the pin_cpus layout), SCHED_FIFO (realtime
+    only), timer slack and the CPU latency limit to this process (before it starts threads:
+    they inherit the policy); say what took effect."""
     import ctypes
     import os
 
     applied = {}
     if knobs.cpu_latency_us is not None:
         applied["cpu_latency"] = hold_cpu_latency(knobs.cpu_latency_us)
-    cpus = knobs.cpus_for(node)
+    cpus = knobs.cpus_for(node, clock, os.sched_getaffinity(0))
     if cpus:
         try:
             os.sched_setaffinity(0, set(cpus))

@@ -21,7 +21,8 @@ def test_the_default_holds_zero_in_every_node_and_off_holds_nothing(monkeypatch)
     monkeypatch.setattr(roles, "hold_cpu_latency", lambda us: held.append(us) or f"{us} us")
     assert roles.apply_knobs(RealtimeKnobs(), "joint1", "lockstep") == {"cpu_latency": "0 us"}
     assert roles.apply_knobs(RealtimeKnobs(), "supervisor", "lockstep") == {"cpu_latency": "0 us"}
-    assert roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None, sched_fifo=0), "plant", "realtime") == {}
+    unpinned = RealtimeKnobs(cpu_latency_us=None, sched_fifo=0, pin_cpus=False)
+    assert roles.apply_knobs(unpinned, "plant", "realtime") == {}
     assert held == [0, 0]
 
 

@@ -19,7 +19,8 @@ def _policy_after(knobs: RealtimeKnobs, clock: str) -> tuple[dict[str, str], int
     said, the child's policy and priority afterwards."""
     code = (
         "import os, sys; from bus.model.config import RealtimeKnobs; from deploy.roles import apply_knobs; "
-        f"said = apply_knobs(RealtimeKnobs(sched_fifo={knobs.sched_fifo}, cpu_latency_us=None), "
+        f"said = apply_knobs(RealtimeKnobs(sched_fifo={knobs.sched_fifo}, cpu_latency_us=None, "
+        "pin_cpus=False), "
         f"'joint1', {clock!r}); "
         "print(repr(said), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"
     )
@@ -45,7 +46,7 @@ def test_without_the_right_it_says_so_and_goes_on(monkeypatch):
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refused)
-    said = roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None), "plant", "realtime")
+    said = roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None, pin_cpus=False), "plant", "realtime")
     assert said["sched_fifo"].startswith("not applied: ")
 
 

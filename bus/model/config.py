@@ -514,6 +514,12 @@ class LiveConfig:
 #: real-time priorities (the kernel's own threaded IRQs run at 50)
 DEFAULT_SCHED_FIFO = 10
 
+#: realtime, RealtimeKnobs.pin_cpus: the nodes pinned one to a CPU in this order, round-robin
+#: over the CPUs a process may use (the supervisor beside the plant): on 2 CPUs the plant and
+#: joints 1, 3, 5 on the first, the dynamics server and joints 2, 4, 6 on the second, so each of
+#: the tick's two fan-outs splits evenly over the CPUs and no process leaves its CPU's caches
+PIN_ORDER = ("plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+
 #: the largest CPU latency limit PM QoS takes (its "no limit", /dev/cpu_dma_latency reads it back), µs
 CPU_LATENCY_MAX_US = 2_000_000_000
 
@@ -523,7 +529,13 @@ class RealtimeKnobs:
     """Operating-system knobs for the realtime clock, applied by each process at start.
 
     cpu_affinity: node name (plant, dynamics, supervisor, joint1..joint6) or "joints" → CPUs it
-      may run on; unnamed nodes keep the default (all CPUs).
+      may run on; it wins over pin_cpus for the nodes it names.
+    pin_cpus: realtime: each node pinned to one CPU of those it may use, in PIN_ORDER round-robin
+      (`pinned_cpu`). Unpinned, the scheduler moves a node between ticks to whichever CPU is
+      free, where its code and data are not in the caches (its tick then costs ~1.5× its CPU),
+      and may queue a fan-out's handlers on one CPU; pinned, CT3 at 2 ms measured p50 sample →
+      applied ~305 µs instead of ~390 and 22–24 % CPU instead of 25–29 % (2026-12-17,
+      docs/realtime.md). Lockstep never pins (its processes run one after another).
     gc_mode: "default", or "freeze": gc.freeze() + gc.disable() while ACTIVE (a full collection
       here takes 4-150 ms), collected and re-enabled at deactivate.
     sched_fifo: SCHED_FIFO priority (1-99) of every node in realtime (root only), 0 = the normal
@@ -546,6 +558,7 @@ class RealtimeKnobs:
     cpu_affinity: dict[str, list[int]] = field(default_factory=dict)
     gc_mode: str = "default"
     sched_fifo: int = DEFAULT_SCHED_FIFO
+    pin_cpus: bool = True
     timer_slack_ns: int | None = None
     cpu_latency_us: int | None = 0
 
@@ -559,9 +572,32 @@ class RealtimeKnobs:
                 f"cpu_latency_us must be None (the kernel's default) or 0..{CPU_LATENCY_MAX_US} µs"
             )
 
-    def cpus_for(self, node: str) -> list[int] | None:
+    def cpus_for(
+        self, node: str, clock: str = "lockstep", available: set[int] | None = None
+    ) -> list[int] | None:
+        """The CPUs `node` is to run on: cpu_affinity's for it, else in realtime with pin_cpus
+        the one `pinned_cpu` picks from `available` (the CPUs the process may use), else None
+        (the process keeps what it has)."""
         if node in self.cpu_affinity:
             return self.cpu_affinity[node]
         if node.startswith("joint") and "joints" in self.cpu_affinity:
             return self.cpu_affinity["joints"]
+        if self.pin_cpus and clock == "realtime" and available:
+            cpu = pinned_cpu(node, available)
+            return None if cpu is None else [cpu]
         return None
+
+
+def pinned_cpu(node: str, available: set[int]) -> int | None:
+    """The CPU of `available` that `node` is pinned to (RealtimeKnobs.pin_cpus): PIN_ORDER's
+    slot of the node (the supervisor takes the plant's) modulo how many there are, counted in
+    ascending CPU number; None for one CPU (nothing to spread) or a node not in PIN_ORDER."""
+    slot = (
+        PIN_ORDER.index("plant" if node == "supervisor" else node)
+        if node in (*PIN_ORDER, "supervisor")
+        else -1
+    )
+    if slot < 0 or len(available) < 2:
+        return None
+    cpus = sorted(available)
+    return cpus[slot % len(cpus)]
