@@ -192,6 +192,7 @@ class DynamicsNode(RoleNode):
         compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
+        self.yield_cpu()  # the joints' τ handlers on this CPU: before the records
         if row is not None:
             rec = self.rec
             rec["tau"][row], rec["q"][row], rec["v_hat"][row] = tau, q, v  # (its parts: _fill_parts)

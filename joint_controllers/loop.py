@@ -155,6 +155,7 @@ class JointLoop(RoleNode):
                 encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
             )
             self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
+            self.yield_cpu()  # the other joints' samples, the dynamics server: before the records
         self.rec.sample(k, st, recv_ns, send_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
@@ -223,6 +224,7 @@ class JointLoop(RoleNode):
         now = time.monotonic_ns()
         sim_time += self.command_latency
         self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
+        self.yield_cpu()  # the other joints' τ, the plant: before the records
         if k is None:
             return
         fallback = bool(flags & FLAG_FALLBACK)

@@ -189,6 +189,7 @@ class PlantLoop(RoleNode):
         self.sample_pub.put(
             encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
         )
+        self.yield_cpu()  # the joints' sample handlers on this CPU: before the rest
         if live is not None and self.live_pub is not None:  # after the sample: off its path
             self.live_pub.put(live)
         if stop is not None:

@@ -536,6 +536,12 @@ class RealtimeKnobs:
       and may queue a fan-out's handlers on one CPU; pinned, CT3 at 2 ms measured p50 sample →
       applied ~305 µs instead of ~390 and 22–24 % CPU instead of 25–29 % (2026-12-17,
       docs/realtime.md). Lockstep never pins (its processes run one after another).
+    yield_after_send: realtime: a node that has put a message of the tick's critical path (a
+      joint's state and command, the dynamics server's τ, the plant's sample) yields its CPU
+      (sched_yield) before its bookkeeping (records, its next deadline), so the processes that
+      message or an earlier one woke on that CPU run their critical part first: a fan-out's
+      handlers then follow one another by the time to their send, not by their whole tick
+      (`RoleNode.yield_cpu`). Lockstep never yields.
     gc_mode: "default", or "freeze": gc.freeze() + gc.disable() while ACTIVE (a full collection
       here takes 4-150 ms), collected and re-enabled at deactivate.
     sched_fifo: SCHED_FIFO priority (1-99) of every node in realtime (root only), 0 = the normal
@@ -559,6 +565,7 @@ class RealtimeKnobs:
     gc_mode: str = "default"
     sched_fifo: int = DEFAULT_SCHED_FIFO
     pin_cpus: bool = True
+    yield_after_send: bool = True
     timer_slack_ns: int | None = None
     cpu_latency_us: int | None = 0
 
