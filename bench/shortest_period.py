@@ -37,6 +37,12 @@ one priority by default; `--sched-fifo 0`: the normal scheduler for both) and on
 (RealtimeKnobs.pin_cpus: each of the floor's processes pinned where the run's node in its place
 is; `--no-pin-cpus`: neither pinned).
 
+The targets (`targets`, printed under the table and saved in --json) are computed from the same
+invocation: p50 sample → applied ≤ 1.5 × the floor's p50 + our critical path's compute measured
+alone (`compute_alone`: a joint's update, the ID, a joint's clamp, back to back in this
+process; the same after a sleep of T each is printed beside it), late share ≤ 2 × the floor's +
+0.5 %, CPU ≤ the floor's + 20 points, ≥ 9 of 10 runs complete.
+
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
 run directories are kept under --out. Figures are of this machine on this day only (the date
@@ -189,6 +195,98 @@ def _compute_dynamics(base: int) -> None:
             tau = model.torque("CT", qvu[0], qvu[1], qvu[2])
             for i in range(1, 7):
                 s.sendto(STATE.pack(k, 1, float(tau[i - 1]), 0.0, 0.0), ("127.0.0.1", base + i))
+
+
+def compute_alone(period: float, calls: int = 3000, gap_calls: int = 500) -> dict[str, float]:
+    """Our critical path's compute measured alone, in this process (median µs of `calls` calls
+    each, back to back: warm): a joint's JointController.update on its sample (the Kalman filter
+    and the CT3 law), the dynamics server's InverseDynamics.torque (CT), a joint's clamp of its τ
+    (torque_command); `critical_path_us` = their sum, the compute a tick's sample → applied
+    waits for once (the limit of `targets`). `critical_path_gap_us`: the same sum with a sleep of
+    one period before each of `gap_calls` calls, as in the loop (a CPU back from a wait finds
+    its caches cold: bench/joint_tick.py), for comparison."""
+    from bus.model.config import Scheme, SimConfig
+    from bus.model.segments import Segment, SegmentTable
+    from dynamics_server.model import InverseDynamics
+    from joint_controllers.controller import JointController
+
+    hold = SegmentTable([Segment(0, 0.0, 1e6, (0.0,) * 6)])
+    ctl = JointController(1, Scheme.parse("CT3"), SimConfig(period=period), hold, 0.0)
+    model = InverseDynamics()
+    q, v, u = np.full(6, 0.1), np.full(6, 0.2), np.full(6, 0.3)
+
+    row = 0
+
+    def update(_: int) -> None:
+        nonlocal row
+        ctl.update(row, 1e-4 * math.sin(row / 50))
+        row += 1
+
+    def median_us(call: Any, n: int, gap: bool) -> float:
+        times = []
+        for i in range(n):
+            if gap:
+                time.sleep(period)
+            t0 = time.perf_counter_ns()
+            call(i)
+            times.append(time.perf_counter_ns() - t0)
+        return float(np.median(times)) / 1e3
+
+    parts = {
+        "update": update,
+        "inverse_dynamics": lambda i: model.torque("CT", q, v, u),
+        "clamp": lambda i: ctl.torque_command(0.1 * (i % 7)),
+    }
+    warm = {name: median_us(call, calls, False) for name, call in parts.items()}
+    cold = {name: median_us(call, gap_calls, True) for name, call in parts.items()}
+    return {
+        **{f"{name}_us": round(us, 2) for name, us in warm.items()},
+        "critical_path_us": round(sum(warm.values()), 2),
+        **{f"{name}_gap_us": round(us, 2) for name, us in cold.items()},
+        "critical_path_gap_us": round(sum(cold.values()), 2),
+    }
+
+
+def targets(floor_: dict, ours_: dict, compute_us: float) -> dict[str, dict[str, Any]]:
+    """The issue's limits from this invocation's floor and compute, each with the run's figure and
+    whether it is met: p50 sample → applied ≤ 1.5 × floor p50 + the critical path's compute alone;
+    late share ≤ 2 × the floor's + 0.5 %; CPU ≤ the floor's + 20 points; ≥ 9 of 10 complete."""
+    limits = {
+        "completes": (ours_["completed"], 0.9 * ours_["runs"], ">="),
+        "p50_us": (ours_["sample_to_applied_p50_us"], 1.5 * floor_["p50_us"] + compute_us, "<="),
+        "late_share": (ours_["late_share"], 2 * floor_["late_share"] + 0.005, "<="),
+        "cpu_share": (ours_["cpu_share"], floor_["cpu_share"] + 0.20, "<="),
+    }
+    return {
+        name: {
+            "value": value,
+            "limit": round(limit, 4),
+            "met": value >= limit if op == ">=" else value <= limit,
+        }
+        for name, (value, limit, op) in limits.items()
+    }
+
+
+def format_targets(results: list[dict]) -> str:
+    """The targets of each row (`targets`), a line each: value / limit, met or not."""
+    lines = [
+        "| trajectory | T (ms) | completed (≥ 9/10) | p50 sample → applied: ours / limit (µs) "
+        "| late share: ours / limit | CPU: ours / limit |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+
+    def cell(t: dict[str, dict[str, Any]], name: str, fmt: str) -> str:
+        mark = "met" if t[name]["met"] else "**not met**"
+        return f"{fmt.format(t[name]['value'])} / {fmt.format(t[name]['limit'])} {mark}"
+
+    for r in results:
+        t = r["targets"]
+        lines.append(
+            f"| {r['trajectory']} | {r['period_ms']:g} | {r['ours']['completed']}/{r['ours']['runs']} "
+            f"{'met' if t['completes']['met'] else '**not met**'} | {cell(t, 'p50_us', '{:.0f}')} "
+            f"| {cell(t, 'late_share', '{:.4f}')} | {cell(t, 'cpu_share', '{:.3f}')} |"
+        )
+    return "\n".join(lines)
 
 
 def cpu_of(pids: list[int]) -> float:
@@ -559,6 +657,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     results = []
     for period in periods:
+        compute = compute_alone(period)
         print(
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
@@ -592,8 +691,29 @@ def main(argv: list[str] | None = None) -> int:
                 sched_fifo=args.sched_fifo,
                 pin_cpus=args.pin_cpus,
             )
-            results.append({"trajectory": trajectory, "period_ms": period * 1e3, "floor": fl, "ours": ran})
+            results.append(
+                {
+                    "trajectory": trajectory,
+                    "period_ms": period * 1e3,
+                    "floor": fl,
+                    "compute_alone": compute,
+                    "ours": ran,
+                    "targets": targets(fl, ran, compute["critical_path_us"]),
+                }
+            )
     print(format_table(results))
+    print(
+        "\nthe targets (limits from this invocation's floor and our critical path's compute alone: "
+        + ", ".join(
+            f"{r['period_ms']:g} ms {r['compute_alone']['critical_path_us']:.1f} µs = update "
+            f"{r['compute_alone']['update_us']:.1f} + ID {r['compute_alone']['inverse_dynamics_us']:.1f} + "
+            f"clamp {r['compute_alone']['clamp_us']:.1f} back to back; "
+            f"{r['compute_alone']['critical_path_gap_us']:.1f} µs after a sleep of T each"
+            for r in results[:: len(args.trajectories.split(","))]
+        )
+        + "):"
+    )
+    print(format_targets(results))
     if args.live:
         print(
             "\nthe floor alone → with the live view's floor beside it (a Foxglove server, no code "
