@@ -18,6 +18,12 @@ When a usable command takes effect (an event (absolute substep, τ) in `pending`
             apply_deadline after its sample.
   realtime  at the substep of its arrival after the published sample; late if it arrived more
             than apply_deadline after its sample was published.
+
+What is taken is recorded in the plant record's COMMAND_FIELDS: the current tick's row in Python
+lists (`row_of`; six commands a tick then cost no numpy element writes, ~0.5 µs each on the
+cold caches of a realtime tick), written into the record in one go per field when the next
+tick begins or the run ends (`flush`); an input of an older tick (a late command) straight into
+its row of the record.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +49,25 @@ from plant_sim.watchdog import AmplifierWatchdog
 
 #: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
 MAX_COMMAND_LATENCY = 1.0
+
+#: the plant record's per-joint fields (plant_sim.node.PLANT_FIELDS) that the intake writes
+COMMAND_FIELDS = (
+    "cmd_recv_ns",
+    "cmd_latency_ns",
+    "applied_ns",
+    "tau",
+    "apply_substep",
+    "late",
+    "fallback",
+    "saturated",
+    "lost",
+    "bad",
+)
+
+
+def blank_row() -> dict[str, list[float] | list[int]]:
+    """A tick's COMMAND_FIELDS as the Recorder leaves them unfilled: -1 for *_ns, else NaN."""
+    return {f: [-1] * 6 if f.endswith("_ns") else [math.nan] * 6 for f in COMMAND_FIELDS}
 
 
 @functools.lru_cache(maxsize=64)  # (six keys a run; a bound against keys a hostile peer makes up)
@@ -107,6 +133,25 @@ class CommandIntake:
         self.newest_cmd_tick = [-1] * 6  # newest tick with a command or LOST (dups are stale)
         self.last_tau = [0.0] * 6  # the torque each amplifier last took, N·m
         self.fallbacks_per_joint = np.zeros(6, dtype=np.int64)  # fallback commands taken, by joint
+        self.row_k = -1  # the tick whose inputs `row` holds (new_tick)
+        self.row = blank_row()  # its COMMAND_FIELDS, per joint, until `flush`
+        self._row_written = False
+
+    def row_of(self, kc: int, rec: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Where tick kc's inputs are recorded: the current tick's `row` (its lists), or for an
+        older tick its rows of `rec` (numpy views: written through)."""
+        if kc == self.row_k:
+            self._row_written = True
+            return self.row
+        return {f: rec[f][kc] for f in COMMAND_FIELDS}
+
+    def flush(self, rec: dict[str, np.ndarray]) -> None:
+        """Write the current tick's `row` into `rec` (one write per field), if anything is in it;
+        later inputs of that tick go straight into `rec` (until new_tick names the next)."""
+        if self._row_written and 0 <= self.row_k < len(rec["tau"]):
+            for field, values in self.row.items():
+                rec[field][self.row_k] = values
+        self.row, self._row_written, self.row_k = blank_row(), False, -1
 
     def take(
         self,
@@ -129,26 +174,27 @@ class CommandIntake:
             self.counters["stale_commands"] += 1
             return False
         self.newest_cmd_tick[j] = kc
+        row = self.row_of(kc, rec)
         if isinstance(msg, LostMsg):
             self.counters["lost_commands"] += 1
-            rec["lost"][kc, j] = 1.0
-            return self._hold(j, kc, k, rec)
-        rec["cmd_recv_ns"][kc, j] = recv_ns
+            row["lost"][j] = 1.0
+            return self._hold(j, kc, k, row)
+        row["cmd_recv_ns"][j] = recv_ns
         latency = hop_latency_ns(recv_ns, msg.header.send_ns)
-        rec["cmd_latency_ns"][kc, j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
+        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
         if corrupt or not math.isfinite(msg.tau):
             self.counters["bad_commands"] += 1
             if corrupt:
                 self.counters["corrupt_commands"] += 1
-            rec["bad"][kc, j] = 1.0
-            return self._hold(j, kc, k, rec)
+            row["bad"][j] = 1.0
+            return self._hold(j, kc, k, row)
         self.counters["commands"] += 1
         self.watchdog.usable(j, kc)
         flags = msg.flags
         if self.plant.is_braked(j):  # the amplifier is off for good this run
             self.counters["commands_to_braked"] += 1
-            rec["tau"][kc, j] = 0.0
-            self._record_flags(j, kc, rec, flags)
+            row["tau"][j] = 0.0
+            self._record_flags(j, row, flags)
             return self._taken(j, kc, k)
         tau = self.plant.clamp_one(j, msg.tau)
         h = msg.header
@@ -163,27 +209,27 @@ class CommandIntake:
             late = (recv_ns - published_ns) > apply_deadline * 1e9
         self.pending[j].append((substep, tau))  # taken: the amplifier holds τ from `substep` on
         self.last_tau[j] = tau
-        rec["applied_ns"][kc, j] = recv_ns if lockstep else now_ns()  # (its records after)
-        rec["tau"][kc, j] = tau
-        rec["apply_substep"][kc, j] = substep - kc * self.n_sub
-        rec["late"][kc, j] = 1.0 if late else 0.0
+        row["applied_ns"][j] = recv_ns if lockstep else now_ns()  # (its records after)
+        row["tau"][j] = tau
+        row["apply_substep"][j] = substep - kc * self.n_sub
+        row["late"][j] = 1.0 if late else 0.0
         if late:
             self.counters["late_commands"] += 1
-        self._record_flags(j, kc, rec, flags)
+        self._record_flags(j, row, flags)
         return self._taken(j, kc, k)
 
-    def _record_flags(self, j: int, kc: int, rec: dict[str, np.ndarray], flags: int) -> None:
-        """The flags of joint j's usable command of tick kc: fallback (counted per joint, as the
-        live view shows them), saturated."""
+    def _record_flags(self, j: int, row: dict[str, Any], flags: int) -> None:
+        """The flags of joint j's usable command in its tick's `row`: fallback (counted per
+        joint, as the live view shows them), saturated."""
         fallback = flags & FLAG_FALLBACK
-        rec["fallback"][kc, j] = 1.0 if fallback else 0.0
+        row["fallback"][j] = 1.0 if fallback else 0.0
         if fallback:
             self.fallbacks_per_joint[j] += 1
-        rec["saturated"][kc, j] = 1.0 if flags & FLAG_SATURATED else 0.0
+        row["saturated"][j] = 1.0 if flags & FLAG_SATURATED else 0.0
 
-    def _hold(self, j: int, kc: int, k: int, rec: dict[str, np.ndarray]) -> bool:
+    def _hold(self, j: int, kc: int, k: int, row: dict[str, Any]) -> bool:
         """Joint j's input of tick kc is unusable (LOST or non-finite): the amplifier holds."""
-        rec["tau"][kc, j] = 0.0 if self.plant.is_braked(j) else self.last_tau[j]
+        row["tau"][j] = 0.0 if self.plant.is_braked(j) else self.last_tau[j]
         if kc == k:
             self.watchdog.unusable(j)
         return self._taken(j, kc, k)
@@ -194,8 +240,11 @@ class CommandIntake:
             return all(self.got)
         return False
 
-    def new_tick(self) -> None:
-        """The current tick's sample is out: no input of it is in (braked axes' neither)."""
+    def new_tick(self, k: int, rec: dict[str, np.ndarray]) -> None:
+        """Tick k's sample goes out: the last tick's row into `rec` (`flush`); no input of tick k
+        is in (braked axes' neither)."""
+        self.flush(rec)
+        self.row_k = k
         self.got[:] = (False,) * 6
 
     def events(self, k: int) -> list[list[tuple[int, float]]]:

@@ -175,8 +175,11 @@ class PlantLoop(RoleNode):
         # the tick's bookkeeping before the put (a transport may deliver answers within it), and
         # the publish instant (the sample's send_ns, where sample → applied starts) last
         if stop is None:
-            self.intake.new_tick()  # lockstep: every joint's input of tick k, braked axes' too
+            assert self.rec is not None
+            self.intake.new_tick(k, self.rec.arrays)  # lockstep: every input of tick k, braked axes' too
             self.watchdog.new_tick()
+        elif self.rec is not None:
+            self.intake.flush(self.rec.arrays)  # (the inputs taken before the stop began)
         live = self._live(k, (sample_time, s.q, s.v))
         self.wait_started = time.monotonic()
         now = time.monotonic_ns()
@@ -214,6 +217,8 @@ class PlantLoop(RoleNode):
                 self._trip(j, self.k)
         if self.k >= self.n_ticks:
             self.done = True
+            assert self.rec is not None
+            self.intake.flush(self.rec.arrays)  # the last tick's inputs
             live = self._live(self.k)
             if live is not None and self.live_pub is not None:  # the last row, if it is one
                 self.live_pub.put(live)

@@ -115,6 +115,7 @@ class PlantNode(PlantLoop):
     def on_deactivate(self, body: Control) -> None:
         label = getattr(self, "run_label", "unconfigured")
         if self.rec is not None:
+            self.intake.flush(self.rec.arrays)  # the inputs of the tick the run ended in
             rows = self.stop.k0 + 1 if self.stop is not None else self.k
             self.send_telemetry(label, "plant.npz", self.rec, ticks=rows, **self.activity_meta())
         if self.stop is not None and self.stop.rec is not None:
