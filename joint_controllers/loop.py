@@ -27,7 +27,7 @@ from bus.wire.messages import (
     encode_command,
     encode_joint_state,
 )
-from joint_controllers.controller import JointController
+from joint_controllers.controller import JointController, JointState
 from joint_controllers.misses import MissRow, PlantSchedule
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
@@ -97,6 +97,9 @@ class JointLoop(RoleNode):
         self.pending: tuple[int, float, float, int] | None = None  # k, sample_time, sim_time, deadline_ns
         self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
         self.last_k = -1  # the newest row whose sample was handled
+        # the pending tick's sample and τ arrival, recorded once its command is out (`_write_rows`)
+        self.sample_row: tuple[int, JointState, int, int] | None = None
+        self.torque_row: tuple[int, int, int] | None = None
         self.fault: dict[str, Any] | None = None
 
     def _raise_fault(self, kind: str, k: int, **detail: Any) -> None:
@@ -155,8 +158,10 @@ class JointLoop(RoleNode):
                 encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
             )
             self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
-            self.yield_cpu()  # the other joints' samples, the dynamics server: before the records
-        self.rec.sample(k, st, recv_ns, send_ns)
+            self.yield_cpu()  # the other joints' samples, the dynamics server: before the rest
+            self.sample_row = (k, st, recv_ns, send_ns)  # recorded after the command (_write_rows)
+        else:
+            self.rec.sample(k, st, recv_ns, send_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
         if not self.with_dynamics:
@@ -180,7 +185,7 @@ class JointLoop(RoleNode):
             return
         _, sample_time, _, _ = self.pending
         assert self.rec is not None
-        self.rec.torque(k, recv_ns, send_ns)
+        self.torque_row = (k, recv_ns, send_ns)  # recorded after the command (_write_rows)
         deadline_sim = sample_time + self.deadlines.torque_wait
         if not self.realtime and sim_time > deadline_sim + 1e-12:
             self.rec["late_torque"][k] = 1.0
@@ -201,6 +206,7 @@ class JointLoop(RoleNode):
         the next came out overdue: PlantSchedule), is counted apart, not in the row (MissRow)."""
         base = self.warm_start.base
         assert self.pending is not None and self.rec is not None and base is not None
+        self._write_rows()  # (the fallback τ = J u is the sample's row's)
         k, sample_time, sample_sim_time, _ = self.pending
         self.pending = None
         self.counters["deadline_misses"] += 1
@@ -227,12 +233,25 @@ class JointLoop(RoleNode):
         self.yield_cpu()  # the other joints' τ, the plant: before the records
         if k is None:
             return
+        self._write_rows()
         fallback = bool(flags & FLAG_FALLBACK)
         self.rec.command(k, tau, fallback, saturated, now)
         if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
             misses = self.counters["deadline_misses"]
             live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
             self.live_pub.put(live)
+
+    def _write_rows(self) -> None:
+        """Record the pending tick's sample and τ arrival, held while its command was due (with
+        the dynamics server, a joint's records wait until its command is out: on the tick's path
+        they would hold up the joints and the dynamics server queued behind this joint's CPU)."""
+        assert self.rec is not None
+        if self.sample_row is not None:
+            self.rec.sample(*self.sample_row)
+            self.sample_row = None
+        if self.torque_row is not None:
+            self.rec.torque(*self.torque_row)
+            self.torque_row = None
 
     def _warm_sample(
         self, wire_k: int, sample_time: float, sim_time: float, q: float, v: float, recv_ns: int

@@ -77,6 +77,7 @@ class JointNode(JointLoop):
 
     def on_deactivate(self, body: Control) -> None:
         if self.rec is not None:
+            self._write_rows()  # a last tick whose command never went out
             self.send_telemetry(self.run_label, f"{self.name}.npz", self.rec, **self.activity_meta())
         self.end_of_activity()
         self.controller = None

@@ -1,5 +1,6 @@
 """The knob yield_after_send: in realtime a joint yields its CPU (sched_yield) right after its
-state and its command go out, before it records them; lockstep, or the knob off, never yields."""
+state and its command go out, before its records (which wait until the command is out);
+lockstep, or the knob off, never yields."""
 
 import math
 import os
@@ -64,8 +65,9 @@ def test_a_joint_yields_after_each_send_and_before_its_records():
         node.handle(node.keys.sample, sample, 1_000)
         assert seen == [(["state"], False, False)]  # the state out, the sample not yet recorded
         node.handle(node.keys.torque, m.encode_torque(0, 0.0, 0.0, 2, [0.1] * 6, 0), 2_000)
-        assert seen[1] == (["state", "command"], True, False)  # the command out, not yet recorded
-        assert len(seen) == 2 and int(rec["command_sent_ns"][0]) > 0  # and recorded after
+        assert seen[1] == (["state", "command"], False, False)  # the command out, nothing recorded yet
+        assert len(seen) == 2 and int(rec["command_sent_ns"][0]) > 0  # and both recorded after
+        assert int(rec["sample_recv_ns"][0]) == 1_000 and int(rec["torque_recv_ns"][0]) == 2_000
     finally:
         node.close()
 
