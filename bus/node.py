@@ -71,6 +71,10 @@ class Node(RoleHooks):
     use_inbox = False
     #: "default", or "freeze"/"disable": gc.freeze() + gc.disable() while ACTIVE (set by deploy).
     gc_mode = "default"
+    #: serve() on a claimed inbox: after a message, take up to this many more that are in
+    #: already before it computes its next deadline again (the plant's six commands come in a
+    #: burst; a node whose messages come one at a time would only pay a failed receive each)
+    drain_inbox = 0
 
     def __init__(self, name: str, transport: Transport, keys: KeySpace | None = None):
         self.name = name
@@ -208,6 +212,10 @@ class Node(RoleHooks):
                 wait = 0.0 if remaining <= self.spin_below else min(remaining - self.spin_below, INBOX_POLL_S)
                 came = receive_one(wait)  # its handlers take the lock themselves
                 self._wake_at = math.inf  # (a stale read elsewhere only costs a spare wake-up)
+                for _ in range(self.drain_inbox if came else 0):
+                    came = receive_one(0.0)  # what is in already, without waiting
+                    if not came:
+                        break
                 if came is None:  # the transport closed under us
                     return
         finally:

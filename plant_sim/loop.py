@@ -96,6 +96,7 @@ class PlantLoop(RoleNode):
     that feed it are PlantNode's (plant_sim.node)."""
 
     spin_below = 0.0  # the sample instants are the kernel timer's, with PLANT_TIMER_SLACK_NS
+    drain_inbox = 5  # the tick's six commands: the other five taken as they are in (Node.serve)
 
     def __init__(
         self, transport: Transport, sim: SimConfig, runtime: RuntimeConfig, keys: KeySpace | None = None

@@ -191,3 +191,43 @@ def test_the_heartbeat_beats_at_the_period_set_after_construction_until_stopped(
     beats = len(seen)
     time.sleep(0.05)
     assert len(seen) == beats  # none after stop
+
+
+class DrainingProbe(Probe):
+    """A Probe whose serve loop takes up to 5 more messages after one (the plant's setting)."""
+
+    drain_inbox = 5
+
+    def __init__(self, transport):
+        super().__init__(transport)
+        self.deadlines = 0
+
+    def next_timeout(self):
+        self.deadlines += 1
+        return 0.01
+
+
+@pytest.mark.parametrize("drain", [5, 0])
+def test_a_burst_in_the_inbox_is_taken_whole_before_the_deadline_is_computed_again(bus, drain):
+    node = DrainingProbe(bus)
+    node.drain_inbox = drain
+    node.state = State.ACTIVE
+    inbox = [encode_command(j % 6, 1, 0.002, 0.002, 0, 0.1, 0) for j in range(7)]
+    waits = []
+
+    def receive_one(timeout):  # an inbox as the mq transport's: one message a call, in this thread
+        waits.append(timeout)
+        if inbox:
+            node._deliver("ddarm/wiring/command/1", inbox.pop(0))
+            return True
+        if timeout > 0:  # the burst is in and handled: end the loop
+            node.state = State.FINALIZED
+        return False
+
+    node._serve_inbox(receive_one, lambda: None)
+    assert len(node.messages) == 7  # every message handled, in order, either way
+    if drain:  # a wait, the five others of the burst without one, a wait for the seventh, a look
+        assert waits == [0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.01, 0.0, 0.01]
+        assert node.deadlines == 3
+    else:
+        assert waits == [0.01] * 8 and node.deadlines == 8
