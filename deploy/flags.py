@@ -161,11 +161,11 @@ RUNTIME_FLAGS = (
          "priority (root only; default {default}; 0 = the normal scheduler); lockstep never does", int,
          extra={"metavar": "PRIO"}),
     Flag("runtime.knobs.pin_cpus", "--no-pin-cpus", "realtime: leave every process free to run on any "
-         "CPU (default: each pinned to one, the nodes spread over the CPUs: RealtimeKnobs.pin_cpus)",
+         "CPU; without it each is pinned to one, the nodes spread over the CPUs (RealtimeKnobs.pin_cpus)",
          switch=False),
     Flag("runtime.knobs.yield_after_send", "--no-yield-after-send", "realtime: a node goes on with its "
-         "bookkeeping after a tick message goes out (default: it yields its CPU to the processes the message "
-         "woke first: RealtimeKnobs.yield_after_send)", switch=False),
+         "bookkeeping after a tick message goes out; without it the node first yields its CPU to the "
+         "processes the message woke (RealtimeKnobs.yield_after_send)", switch=False),
     Flag("runtime.knobs.timer_slack_ns", "--timer-slack-ns", "prctl(PR_SET_TIMERSLACK) for every process "
          "(kernel default 50000)", int),
     Flag("runtime.knobs.cpu_latency_us", "--cpu-latency-us", "every process holds this CPU wake-up latency "
