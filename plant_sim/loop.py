@@ -163,6 +163,8 @@ class PlantLoop(RoleNode):
         s = self.plant.sample()
         if stop is not None:
             stop.record_sample(k, s.q, s.v, s.q_meas)
+            if self.rec is not None:
+                self.intake.flush(self.rec.arrays)  # (the inputs taken before the stop began)
         else:
             rec = self.rec
             assert rec is not None
@@ -170,17 +172,13 @@ class PlantLoop(RoleNode):
             rec["braked"][k] = self.plant.braked
             if s.v_meas is not None:
                 rec["v_meas"][k] = s.v_meas
+            self.intake.new_tick(k, rec.arrays)  # lockstep: every input of tick k, braked axes' too
+            self.watchdog.new_tick()
         sample_time = (k + self.base) * self.sim.period  # of the wire tick
         sim_time = sample_time + self.runtime.latency("sample")
         v_meas = s.v_meas if s.v_meas is not None else NO_VELOCITY
         # the tick's bookkeeping before the put (a transport may deliver answers within it), and
         # the publish instant (the sample's send_ns, where sample → applied starts) last
-        if stop is None:
-            assert self.rec is not None
-            self.intake.new_tick(k, self.rec.arrays)  # lockstep: every input of tick k, braked axes' too
-            self.watchdog.new_tick()
-        elif self.rec is not None:
-            self.intake.flush(self.rec.arrays)  # (the inputs taken before the stop began)
         live = self._live(k, (sample_time, s.q, s.v))
         self.wait_started = time.monotonic()
         now = time.monotonic_ns()
