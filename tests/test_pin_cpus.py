@@ -1,5 +1,5 @@
 """The knob pin_cpus: in realtime each node runs on one CPU, the nodes spread over the CPUs in
-PIN_ORDER (the supervisor beside the plant); cpu_affinity wins; lockstep never pins; the flag
+PIN_ORDER (the supervisor beside the dynamics server); cpu_affinity wins; lockstep never pins; the flag
 and the run-config file turn it off."""
 
 import os
@@ -15,10 +15,10 @@ from deploy.run_config import RunConfig
 NODES = ("supervisor", *PIN_ORDER)
 
 
-def test_on_two_cpus_each_fan_out_splits_evenly_and_the_supervisor_sits_with_the_plant():
+def test_on_two_cpus_each_fan_out_splits_evenly_and_the_supervisor_is_off_the_plants_cpu():
     on = {node: pinned_cpu(node, {0, 1}) for node in NODES}
     assert on == {
-        "supervisor": 0,
+        "supervisor": 1,
         "plant": 0,
         "dynamics": 1,
         "joint1": 0,

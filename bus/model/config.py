@@ -515,9 +515,10 @@ class LiveConfig:
 DEFAULT_SCHED_FIFO = 10
 
 #: realtime, RealtimeKnobs.pin_cpus: the nodes pinned one to a CPU in this order, round-robin
-#: over the CPUs a process may use (the supervisor beside the plant): on 2 CPUs the plant and
-#: joints 1, 3, 5 on the first, the dynamics server and joints 2, 4, 6 on the second, so each of
-#: the tick's two fan-outs splits evenly over the CPUs and no process leaves its CPU's caches
+#: over the CPUs a process may use (the supervisor beside the dynamics server): on 2 CPUs the
+#: plant and joints 1, 3, 5 on the first, the dynamics server, the supervisor and joints 2, 4, 6
+#: on the second, so each of the tick's two fan-outs splits evenly over the CPUs, no process
+#: leaves its CPU's caches, and the supervisor's heartbeats do not delay the plant's clock
 PIN_ORDER = ("plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
 
 #: the largest CPU latency limit PM QoS takes (its "no limit", /dev/cpu_dma_latency reads it back), µs
@@ -597,10 +598,10 @@ class RealtimeKnobs:
 
 def pinned_cpu(node: str, available: set[int]) -> int | None:
     """The CPU of `available` that `node` is pinned to (RealtimeKnobs.pin_cpus): PIN_ORDER's
-    slot of the node (the supervisor takes the plant's) modulo how many there are, counted in
+    slot of the node (the supervisor takes the dynamics server's) modulo how many there are, counted in
     ascending CPU number; None for one CPU (nothing to spread) or a node not in PIN_ORDER."""
     slot = (
-        PIN_ORDER.index("plant" if node == "supervisor" else node)
+        PIN_ORDER.index("dynamics" if node == "supervisor" else node)
         if node in (*PIN_ORDER, "supervisor")
         else -1
     )
