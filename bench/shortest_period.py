@@ -205,7 +205,6 @@ def compute_alone(period: float, calls: int = 3000, gap_calls: int = 500) -> dic
     waits for once (the limit of `targets`). `critical_path_gap_us`: the same sum with a sleep of
     one period before each of `gap_calls` calls, as in the loop (a CPU back from a wait finds
     its caches cold: bench/joint_tick.py), for comparison."""
-    from bus.model.config import Scheme, SimConfig
     from bus.model.segments import Segment, SegmentTable
     from dynamics_server.model import InverseDynamics
     from joint_controllers.controller import JointController

@@ -402,12 +402,12 @@ class RoleNode(Node):
         # never heard its supervisor (killed before its first beat reached it) is an orphan too
         self.supervisor_seen = time.monotonic()
         transport.subscribe(self.keys.status("supervisor"), self._supervisor_alive)
-        # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
-        # is declared and the tick path pays one test of live_pub (bus.model.config.LiveConfig).
         # realtime: after a message of the tick's critical path goes out, the CPU to the process
         # it (or an earlier one) woke, before this one's bookkeeping (RealtimeKnobs.yield_after_send)
         yields = runtime.clock == "realtime" and runtime.knobs.yield_after_send
         self.yield_cpu: Callable[[], None] = os.sched_yield if yields else _stay
+        # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
+        # is declared and the tick path pays one test of live_pub (bus.model.config.LiveConfig).
         self.live_every = runtime.live.every(sim.period)
         self.live_pub: Publisher | None = None
         if runtime.live.enabled and name != "supervisor":
