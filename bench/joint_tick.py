@@ -43,10 +43,14 @@ from joint_controllers.node import JointNode  # noqa: E402
 TORQUE_AFTER_S = 0.0003  # the wait for τ(k) after the sample in the loop (a CT tick's p50 or so)
 
 
-def _joint(period: float, n_ticks: int) -> JointNode:
-    """Joint 1, configured and active for CT3 on a hold at 0 rad, its warm start over at tick 0."""
-    transport = InProcTransport(TransportConfig(backend="inproc", hub="bench-joint-tick"))
-    node = JointNode(0, transport, SimConfig(period=period), RuntimeConfig(clock="realtime"))
+def active_joint(
+    period: float, n_ticks: int, runtime: RuntimeConfig | None = None, hub: str = "bench-joint-tick"
+) -> JointNode:
+    """Joint 1 on an inproc bus (`hub`), configured and active for CT3 on a hold at 0 rad for
+    n_ticks rows, its warm start over at tick 0; `runtime` defaults to the realtime clock's
+    (tests/test_yield_after_send.py drives it too)."""
+    transport = InProcTransport(TransportConfig(backend="inproc", hub=hub))
+    node = JointNode(0, transport, SimConfig(period=period), runtime or RuntimeConfig(clock="realtime"))
     control = {"label": "00-CT3", "scheme": "CT3", "n_ticks": n_ticks, "q0": [0.0] * 6, "segments": [1] * 6}
     node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "configure", **control}, 0), 0)
     node.handle("s", m.encode_segment(Segment(0, 0.0, 1e6, (0.0,) * 6), 0, 1, 0), 0)
@@ -59,7 +63,7 @@ def _joint(period: float, n_ticks: int) -> JointNode:
 def measure(period: float, ticks: int, rounds: int, gap: bool) -> float:
     """Median over `rounds` of the mean thread CPU (µs) of one tick's two handlers."""
     n_ticks = (rounds + 1) * ticks
-    node = _joint(period, n_ticks)
+    node = active_joint(period, n_ticks)
     keys = node.keys
     samples = [
         m.encode_sample(k, k * period, k * period, 0, [0] * 6, [1e-4 * math.sin(k / 50)] * 6, [math.nan] * 6)

@@ -7,10 +7,8 @@ import os
 
 import pytest
 
-from bus.model.config import RealtimeKnobs, RuntimeConfig, SimConfig
-from bus.model.segments import Segment
-from bus.transports.inproc import InProcTransport
-from bus.transports.transport import TransportConfig
+from bench.joint_tick import active_joint
+from bus.model.config import RealtimeKnobs, RuntimeConfig
 from bus.wire import messages as m
 from deploy.cli import build_parser, runtime_from_args
 from joint_controllers.node import JointNode
@@ -19,15 +17,8 @@ PERIOD = 0.002
 
 
 def _active_joint(runtime: RuntimeConfig, hub: str) -> JointNode:
-    """Joint 1, configured and active for CT3 on a hold at 0 rad, its warm start over at tick 0."""
-    node = JointNode(0, InProcTransport(TransportConfig(backend="inproc", hub=hub)), SimConfig(), runtime)
-    control = {"label": "00-CT3", "scheme": "CT3", "n_ticks": 10, "q0": [0.0] * 6, "segments": [1] * 6}
-    node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "configure", **control}, 0), 0)
-    node.handle("s", m.encode_segment(Segment(0, 0.0, 1e6, (0.0,) * 6), 0, 1, 0), 0)
-    node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "activate"}, 0), 0)
-    start = {"node": "plant", "state": "active", "warm_start": {"start_tick": 0}}
-    node.handle(node.keys.start, m.encode_json(m.MessageType.STATUS, start, 0), 0)
-    return node
+    """Joint 1, active for CT3 on a hold at 0 rad for 10 rows (bench/joint_tick.py's)."""
+    return active_joint(PERIOD, 10, runtime, hub)
 
 
 @pytest.mark.parametrize(
