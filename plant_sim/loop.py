@@ -335,7 +335,7 @@ class PlantLoop(RoleNode):
                 self.t0_ns += self.base * self.period_ns  # row k is due at t0 + k·T from here on
                 return True
         s = self.plant.sample()  # held: no physics runs, the arm stays at q(0)
-        v_meas = s.v_meas if s.v_meas is not None else np.full(6, math.nan)
+        v_meas = s.v_meas if s.v_meas is not None else NO_VELOCITY
         sample_time = w.k * self.sim.period
         w.published(now)
         self.sample_pub.put(encode_sample(w.k, sample_time, sample_time, now, s.counts, s.q_meas, v_meas))
