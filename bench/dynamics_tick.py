@@ -1,14 +1,23 @@
 """Benchmark: the dynamics server's work for one tick, in process: decode + inverse dynamics + encode.
 
-Per call, what the dynamics server does for one tick k (dynamics_server.node): decode the six
-JOINT_STATE messages (its fast path, `decode_joint_state`), compute τ(k) for CT3
-(`InverseDynamics.torque`: one pass of Pinocchio's RNEA, τ = M̃u + C̃v + g̃) and encode the
-TORQUE message; the parts of τ for telemetry (`parts`) come after the send (not timed). The
-inputs are recorded ones: a lockstep reference run of CT3 on T1 (every tick's six q, v̂, u of
-the joints, `deploy.reference.run_scheme`) — or of a realtime run's telemetry with --run-dir
-(its joints' q, v_hat, u). Each round times --calls
-calls one by one (time.perf_counter_ns, the interpreter's own loop around them excluded) and
-keeps its p50 and p99; the figure is the median of the rounds' p99 (the target: ≤ 10 µs).
+Per call, what the dynamics server does for one tick k, through its own code: the six
+JOINT_STATE messages into `DynamicsNode.handle` one after the other (each decoded on its fast
+path and filed in tick k's slot; the sixth completes it), then τ(k) for CT3 (one pass of
+Pinocchio's RNEA, τ = M̃u + C̃v + g̃) encoded into the TORQUE message and handed to the link.
+A call is timed (time.perf_counter_ns) from before the first state's `handle` to the hand-off:
+the node's publisher here stamps the instant it is given the payload (the link's own send is
+not the server's work, and is not timed); the records after the send are not timed either.
+The node is a real DynamicsNode (realtime clock, default options) on an in-process bus, active
+for CT3; the inputs are recorded ones: a lockstep reference run of CT3 on T1 (every tick's six
+q, v̂, u of the joints, `deploy.reference.run_scheme`) — or a realtime run's telemetry with
+--run-dir (its joints' q, v_hat, u). Each round times --calls ticks and keeps its p50 and p99;
+the figure is the median of the rounds' p99 (the target: ≤ 10 µs).
+
+The floor, measured in the same invocation: this machine stops a running process now and then
+(on this VM ~10 µs about once a millisecond, whatever runs), and a call that such a stop hits
+takes that much longer. So each round is followed by the same number of calls of a loop with no
+code of ours that spins for the round's p50 (`stall_floor`): its p99 is what the machine alone
+makes of a call that long, and the share of its calls that took ≥ 2 µs more is printed too.
 
 Usage: .venv/bin/python bench/dynamics_tick.py [--calls 10000] [--rounds 3] [--run-dir D]
 """
@@ -27,9 +36,23 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
-from bus.model.config import Scheme, SimConfig  # noqa: E402
+from bus.model.config import RuntimeConfig, SimConfig  # noqa: E402
+from bus.transports.inproc import InProcTransport  # noqa: E402
+from bus.transports.transport import TransportConfig  # noqa: E402
 from bus.wire import messages as m  # noqa: E402
-from dynamics_server.model import InverseDynamics  # noqa: E402
+from dynamics_server.node import DynamicsNode  # noqa: E402
+
+
+class HandOff:
+    """The node's TORQUE publisher: keeps the instant (perf_counter_ns) and payload it was given."""
+
+    def __init__(self) -> None:
+        self.at_ns = 0
+        self.payload = b""
+
+    def put(self, payload: bytes) -> None:
+        self.at_ns = time.perf_counter_ns()
+        self.payload = payload
 
 
 def recorded_inputs(run_dir: Path | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,6 +64,7 @@ def recorded_inputs(run_dir: Path | None) -> tuple[np.ndarray, np.ndarray, np.nd
         q, v, u = (np.stack([j[name] for j in joints], axis=1) for name in ("q", "v_hat", "u"))
         ok = np.isfinite(q).all(axis=1) & np.isfinite(v).all(axis=1) & np.isfinite(u).all(axis=1)
         return q[ok], v[ok], u[ok]
+    from bus.model.config import Scheme
     from deploy.reference import run_scheme
     from supervisor.trajectory import load_trajectory
 
@@ -48,25 +72,54 @@ def recorded_inputs(run_dir: Path | None) -> tuple[np.ndarray, np.ndarray, np.nd
     return run.series["q_meas"], run.series["v_hat"], run.series["u"]
 
 
-def one_round(model: InverseDynamics, states: list[list[bytes]], calls: int, law: str) -> tuple[float, float]:
-    """p50 and p99 (µs) of `calls` ticks' decode + compute + encode."""
-    times = np.empty(calls)
-    n = len(states)
-    for c in range(calls):
-        payloads = states[c % n]
+def active_dynamics(n_ticks: int) -> tuple[DynamicsNode, HandOff]:
+    """A DynamicsNode on an inproc bus, configured and active for CT3 for n_ticks rows, its warm
+    start over at tick 0, its TORQUE publisher a HandOff."""
+    transport = InProcTransport(TransportConfig(backend="inproc", hub="bench-dynamics-tick"))
+    node = DynamicsNode(transport, SimConfig(), RuntimeConfig(clock="realtime"))
+    hand_off = HandOff()
+    node.torque_pub = hand_off  # type: ignore[assignment]
+    control = {"command": "configure", "label": "00-CT3", "scheme": "CT3", "n_ticks": n_ticks}
+    control.update(q0=[0.0] * 6, segments=[1] * 6)  # (the plant's and joints' part of the message)
+    node.handle("c", m.encode_json(m.MessageType.CONTROL, control, 0), 0)
+    node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "activate"}, 0), 0)
+    start = {"node": "plant", "state": "active", "warm_start": {"start_tick": 0}}
+    node.handle(node.keys.start, m.encode_json(m.MessageType.STATUS, start, 0), 0)
+    return node, hand_off
+
+
+def one_round(states: list[list[bytes]], calls: int, keys: list[str]) -> tuple[float, float]:
+    """p50 and p99 (µs) of the first `calls` ticks of `states` (tick k's at k) through a fresh
+    active node: six states in, τ handed off."""
+    node, hand_off = active_dynamics(calls)
+    times = np.empty(calls, dtype=np.int64)
+    handle = node.handle
+    for k in range(calls):
+        payloads = states[k]
         t0 = time.perf_counter_ns()
-        q, v, u = [0.0] * 6, [0.0] * 6, [0.0] * 6  # as the server's slot of tick k
-        for payload in payloads:
-            decoded = m.decode_joint_state(payload)
-            assert decoded is not None
-            j, k, sample_time, sim_time, _, qj, vj, uj = decoded
-            q[j], v[j], u[j] = qj, vj, uj
-        q_a, v_a = np.array(q), np.array(v)
-        tau = model.torque(law, q_a, v_a, np.array(u))
-        m.encode_torque(k, sample_time, sim_time, 0, tau, 0)
-        times[c] = time.perf_counter_ns() - t0
-        model.parts(law, q_a, v_a, tau)  # after the send, as the server does: not timed
+        for key, payload in zip(keys, payloads, strict=True):
+            handle(key, payload, 0)
+        times[k] = hand_off.at_ns - t0
+    assert node.counters["computed"] == calls, node.counters  # every tick computed and sent
+    assert m.decode(hand_off.payload).header.k == calls - 1
+    node.close()
     return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+
+
+def stall_floor(length_us: float, calls: int) -> tuple[float, float]:
+    """p99 (µs) of `calls` timed spins of `length_us` each (no code of ours: the machine's own
+    stops alone), and the share of them that took ≥ 2 µs longer."""
+    length_ns = round(length_us * 1e3)
+    times = np.empty(calls, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for c in range(calls):
+        t0 = clock()
+        end = t0 + length_ns
+        while clock() < end:
+            pass
+        times[c] = clock() - t0
+        clock()  # (the call's own gap, as the round's loop has one)
+    return float(np.percentile(times, 99)) / 1e3, float(np.mean(times > length_ns + 2000))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,22 +130,33 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     q, v, u = recorded_inputs(args.run_dir)
     period = SimConfig().period
-    states = [
-        [m.encode_joint_state(j, k, k * period, k * period, 0, q[k, j], v[k, j], u[k, j]) for j in range(6)]
-        for k in range(len(q))
+    states = [  # tick k's six JOINT_STATEs: wire tick k, the inputs of recorded tick k mod n
+        [
+            m.encode_joint_state(j, k, k * period, k * period, 0, *(x[k % len(q), j] for x in (q, v, u)))
+            for j in range(6)
+        ]
+        for k in range(args.calls)
     ]
-    model = InverseDynamics()
-    law = Scheme.parse("CT3").torque_law
-    one_round(model, states, 1000, law)  # warm-up
-    rounds = [one_round(model, states, args.calls, law) for _ in range(args.rounds)]
+    keys = [m.KeySpace().joint_state(j) for j in range(6)]
+    one_round(states, min(1000, args.calls), keys)  # warm-up
+    rounds, floors = [], []
+    for _ in range(args.rounds):
+        rounds.append(one_round(states, args.calls, keys))
+        floors.append(stall_floor(rounds[-1][0], args.calls))
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     source = args.run_dir or "a lockstep reference of CT3 on T1"
-    print(f"dynamics server, one tick in process (decode 6 + CT inverse dynamics + encode); {when}")
-    print(f"inputs: {len(states)} recorded ticks from {source}; {args.calls} calls a round")
-    print("| round | p50 (µs) | p99 (µs) |\n| ---: | ---: | ---: |")
-    for i, (p50, p99) in enumerate(rounds, 1):
-        print(f"| {i} | {p50:.1f} | {p99:.1f} |")
-    print(f"median of the p99s: {statistics.median(p99 for _, p99 in rounds):.1f} µs (target ≤ 10 µs)")
+    print(
+        f"dynamics server, one tick in process (6 states through DynamicsNode.handle → τ handed off); {when}"
+    )
+    print(f"inputs: {len(q)} recorded ticks from {source}; {args.calls} calls a round")
+    print("| round | p50 (µs) | p99 (µs) | floor: a spin of the p50, p99 (µs) | floor: share ≥ 2 µs over |")
+    print("| ---: | ---: | ---: | ---: | ---: |")
+    for i, ((p50, p99), (f99, share)) in enumerate(zip(rounds, floors, strict=True), 1):
+        print(f"| {i} | {p50:.1f} | {p99:.1f} | {f99:.1f} | {share:.4f} |")
+    print(
+        f"median of the p99s: {statistics.median(p99 for _, p99 in rounds):.1f} µs (target ≤ 10 µs); "
+        f"the floor's: {statistics.median(f for f, _ in floors):.1f} µs"
+    )
     return 0
 
 

@@ -73,16 +73,17 @@ class InverseDynamics:
         Returns (τ, inertial M̃u, velocity C̃v, gravity g̃), each a new (6,) array in N·m;
         for RCT the velocity part is zero and τ = M̃u + g̃.
         """
-        tau = self.torque(torque_law, q, v, u)
+        tau = self.torque(torque_law, q, v, u).copy()
         return (tau, *self.parts(torque_law, q, v, tau))
 
     def torque(self, torque_law: str, q: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """τ alone (a new (6,) array, N·m), one pass of Pinocchio's RNEA: CT τ = M̃u + C̃v + g̃,
-        RCT τ = M̃u + g̃ (the velocity set to zero). What a tick waits for; `parts` after."""
+        """τ alone ((6,), N·m), one pass of Pinocchio's RNEA: CT τ = M̃u + C̃v + g̃, RCT τ = M̃u + g̃
+        (the velocity set to zero). What a tick waits for; `parts` after. The array is the
+        model's own (Pinocchio's data.tau, no copy on the tick): valid until the next call here."""
         if torque_law == "CT":
-            return pin.rnea(self.model, self.data, q, v, u).copy()
+            return pin.rnea(self.model, self.data, q, v, u)
         if torque_law == "RCT":
-            return pin.rnea(self.model, self.data, q, self._zero, u).copy()
+            return pin.rnea(self.model, self.data, q, self._zero, u)
         raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
 
     def parts(

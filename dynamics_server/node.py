@@ -28,30 +28,43 @@ from bus.node import Recorder, RoleNode, State, warm_start_tick
 from bus.transports.transport import Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
+    LATENCY_NOT_MEASURED,
+    STATE_INLINE,
+    STATE_TAG,
     KeySpace,
     LostMsg,
     Message,
     MessageType,
-    decode_joint_state,
+    encode_joint_state,
     encode_live_dynamics,
     encode_torque,
-    hop_latency_ns,
 )
 from bus.wire.records import DYNAMICS_FIELDS
 from dynamics_server.model import InverseDynamics
 
 #: an input this many ticks past the newest τ sent is no joint's (counted stray, never held)
 MAX_TICKS_AHEAD = 1000
+_ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a state)
+_STATE_SIZE, _unpack_state = STATE_INLINE.size, STATE_INLINE.unpack
+
+
+#: the mask of a tick whose six inputs are in (bit j: joint j's)
+ALL_SIX = (1 << 6) - 1
 
 
 class _Slot:
-    __slots__ = ("q", "v", "u", "have", "sim_time", "sample_time")
+    """Tick k's inputs as they come: values = [q_0..q_5, v̂_0..v̂_5, u_0..u_5] (rad, rad/s,
+    rad/s²; one list, one numpy array at completion), mask (bit j: joint j's input is in),
+    latency_ns (each state hop's, LATENCY_NOT_MEASURED without a send time; -1 while missing)."""
 
-    def __init__(self) -> None:  # (lists: six element writes a tick cost less than numpy's)
-        self.q, self.v, self.u = [0.0] * 6, [0.0] * 6, [0.0] * 6
-        self.have = [False] * 6
+    __slots__ = ("values", "mask", "latency_ns", "sim_time", "sample_time")
+
+    def __init__(self, sample_time: float) -> None:
+        self.values = [0.0] * 18
+        self.mask = 0
+        self.latency_ns = [-1] * 6
         self.sim_time = 0.0
-        self.sample_time = 0.0
+        self.sample_time = sample_time
 
 
 class DynamicsNode(RoleNode):
@@ -76,12 +89,17 @@ class DynamicsNode(RoleNode):
         self.counters.update(
             computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
         )
-        self.last_input = [(0.0, 0.0, 0.0)] * 6  # (q, v̂, u) of each joint's newest input
+        self.last_values = [0.0] * 18  # the inputs of the last tick computed (as _Slot.values)
+        # τ(k)'s simulated send time is its inputs' + the torque hop's latency + a slow Marinco's
+        # time; that time is spent busy (ns) in realtime
+        self.torque_delay = runtime.latency("torque") + runtime.dynamics_slow
+        self.busy_ns = round(runtime.dynamics_slow * 1e9) if runtime.clock == "realtime" else 0
 
     def on_configure(self, body: Control) -> None:
         assert body.label and body.scheme and body.n_ticks  # (CONTROL_NEEDS)
         self.run_label = body.label
         self.scheme = Scheme.parse(body.scheme)
+        self.torque_law, self.uses_server = self.scheme.torque_law, self.scheme.uses_dynamics_server
         self.n_ticks = body.n_ticks
         self.slots = {}
         self.newest_computed = -1
@@ -89,7 +107,7 @@ class DynamicsNode(RoleNode):
         self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
-        self.last_input = [(0.0, 0.0, 0.0)] * 6
+        self.last_values = [0.0] * 18
 
     def on_deactivate(self, body: Control) -> None:
         if self.rec is not None:
@@ -107,16 +125,33 @@ class DynamicsNode(RoleNode):
         return {"mismatch": self.model.mismatch_record()["mismatch"]}
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """JOINT_STATE by the fast path (no objects built); anything else the general way."""
-        fast = decode_joint_state(payload)
-        if fast is None:
+        """JOINT_STATE by the fast path: read inline (bus.wire.messages.STATE_INLINE: no call, no
+        object) and filed in its tick's slot (the sixth completes it: `_compute`); anything else
+        the general way (`decode`, which counts what it drops)."""
+        if len(payload) != _STATE_SIZE:
             super().handle(key, payload, recv_ns)
-        else:
-            self._on_state(*fast, recv_ns)
+            return
+        tag, j, k, sample_time, sim_time, send_ns, q, v_hat, u = _unpack_state(payload)
+        if tag != STATE_TAG or j >= 6:
+            super().handle(key, payload, recv_ns)
+            return
+        slot = self.slots.get(k)
+        if slot is None or self.state is not _ACTIVE:
+            slot = self._open_slot(k, sample_time)
+            if slot is None:
+                return
+        values = slot.values
+        values[j], values[6 + j], values[12 + j] = q, v_hat, u
+        slot.latency_ns[j] = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+        if sim_time > slot.sim_time:
+            slot.sim_time = sim_time
+        slot.mask |= 1 << j
+        if slot.mask == ALL_SIX:
+            self._compute(k, slot, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        """A lost joint state (lockstep fault injection): reuse that joint's newest input (q, v̂,
-        u held from its last tick, counted), so τ(k) still goes out at the simulated time the
+        """A lost joint state (lockstep fault injection): reuse that joint's input of the last
+        tick computed (q, v̂, u held, counted), so τ(k) still goes out at the simulated time the
         loss was noticed. The plant's STATUS naming the warm start's start tick: rows from there."""
         start = warm_start_tick(key, msg, self.keys)
         if start is not None and self.base is None:
@@ -124,46 +159,29 @@ class DynamicsNode(RoleNode):
             return
         if isinstance(msg, LostMsg) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
             self.counters["lost_inputs"] += 1
-            h = msg.header
-            q, v, u = self.last_input[h.joint]
-            self._on_state(h.joint, h.k, h.sample_time, h.sim_time, 0, q, v, u, recv_ns)
+            h, held = msg.header, self.last_values
+            payload = encode_joint_state(h.joint, h.k, h.sample_time, h.sim_time, 0, *held[h.joint :: 6])
+            self.handle(key, payload, recv_ns)
 
-    def _on_state(
-        self,
-        j: int,
-        k: int,
-        sample_time: float,
-        sim_time: float,
-        send_ns: int,
-        q: float,
-        v_hat: float,
-        u: float,
-        recv_ns: int,
-    ) -> None:
-        if self.state != State.ACTIVE or self.rec is None:
-            return
-        row = None if self.base is None or k < self.base else k - self.base  # None: warm start
-        if not self.scheme.uses_dynamics_server or (row is not None and row >= self.n_ticks):
+    def _open_slot(self, k: int, sample_time: float) -> _Slot | None:
+        """Tick k's slot, new, for its first input; None (counted) when no input of tick k is
+        taken: not active, a scheme without the dynamics server, past the run's rows, τ(k)
+        sent already (stale) or k far ahead of it (stray)."""
+        if self.state is not _ACTIVE or self.rec is None:
+            return None
+        base = self.base
+        if not self.uses_server or (base is not None and k - base >= self.n_ticks):
             self.counters["stray"] += 1
-            return
-        if k <= self.newest_computed:  # τ(k) went out already: a replayed or duplicated state
+            return None
+        newest = self.newest_computed
+        if k <= newest:  # τ(k) went out already: a replayed or duplicated state
             self.counters["stale_inputs"] += 1
-            return
-        if k > self.newest_computed + MAX_TICKS_AHEAD and self.newest_computed >= 0:
+            return None
+        if k > newest + MAX_TICKS_AHEAD and newest >= 0:
             self.counters["stray"] += 1  # far in the future: no joint sends that (a forged tick)
-            return
-        slot = self.slots.get(k)
-        if slot is None:
-            slot = self.slots[k] = _Slot()
-        slot.q[j], slot.v[j], slot.u[j] = q, v_hat, u
-        self.last_input[j] = q, v_hat, u
-        slot.have[j] = True
-        slot.sim_time = max(slot.sim_time, sim_time)
-        slot.sample_time = sample_time
-        if row is not None:
-            self.rec["state_latency_ns"][row, j] = hop_latency_ns(recv_ns, send_ns)
-        if all(slot.have):
-            self._compute(k, slot, recv_ns, row)
+            return None
+        slot = self.slots[k] = _Slot(sample_time)
+        return slot
 
     def _fill_parts(self, rec: Recorder) -> None:
         """The parts of every recorded τ(k) (tau_inertial, tau_velocity, tau_gravity:
@@ -174,28 +192,32 @@ class DynamicsNode(RoleNode):
             rec["tau_inertial"][row], rec["tau_velocity"][row] = inertial, velocity
             rec["tau_gravity"][row] = gravity
 
-    def _compute(self, k: int, slot: _Slot, complete_ns: int, row: int | None) -> None:
-        """τ(k) for wire tick k, published; recorded in `row` (None: a warm-start tick, computed
-        and sent all the same, not recorded nor counted)."""
+    def _compute(self, k: int, slot: _Slot, complete_ns: int) -> None:
+        """τ(k) for wire tick k, published; recorded in row k − base (none in the warm start, while
+        the base is not named or k is before it: computed and sent all the same, not counted)."""
         assert self.rec is not None
         t0 = time.perf_counter_ns()
-        q, v = np.array(slot.q), np.array(slot.v)
-        tau = self.model.torque(self.scheme.torque_law, q, v, np.array(slot.u))  # its parts after the send
-        slow = self.runtime.dynamics_slow
-        if slow and self.runtime.clock == "realtime":  # a slow Marinco (fault injection): busy
-            end = t0 + round(slow * 1e9)
+        inputs = np.array(slot.values)  # q, v̂, u: views of one array
+        q, v = inputs[:6], inputs[6:12]
+        tau = self.model.torque(self.torque_law, q, v, inputs[12:])  # its parts after the send
+        if self.busy_ns:  # a slow Marinco (fault injection, realtime): busy
+            end = t0 + self.busy_ns
             while time.perf_counter_ns() < end:
                 pass
         id_ns = time.perf_counter_ns() - t0
-        sim_time = slot.sim_time + self.runtime.latency("torque") + slow
+        sim_time = slot.sim_time + self.torque_delay
         payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, id_ns)
         compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
         self.yield_cpu()  # the joints' τ handlers on this CPU: before the records
+        self.last_values = slot.values
+        base = self.base
+        row = None if base is None or k < base else k - base
         if row is not None:
             rec = self.rec
             rec["tau"][row], rec["q"][row], rec["v_hat"][row] = tau, q, v  # (its parts: _fill_parts)
+            rec["state_latency_ns"][row] = slot.latency_ns
             rec["complete_ns"][row], rec["publish_ns"][row], rec["compute_ns"][row] = (
                 complete_ns,
                 publish_ns,
@@ -214,11 +236,13 @@ class DynamicsNode(RoleNode):
                         compute_ns,
                         self.counters["budget_misses"],
                         self.counters["computed"],
-                        v_hat=slot.v,
+                        v_hat=v.tolist(),
                     )
                 )
         del self.slots[k]
         self.newest_computed = k
         for old in [t for t in self.slots if t < k]:
-            del self.slots[old]
+            partial = self.slots.pop(old)
             self.counters["incomplete"] += 1
+            if self.base is not None and 0 <= old - self.base < self.n_ticks:  # the hops that came
+                self.rec["state_latency_ns"][old - self.base] = partial.latency_ns

@@ -318,12 +318,19 @@ def _header(t: MessageType, joint: int, k: int, sample_time: float, sim_time: fl
     return HEADER.pack(PROTOCOL_VERSION, t, joint, k, sample_time, sim_time, send_ns)
 
 
+#: the tick messages' type codes as plain ints: the hot encoders and decoders compare and pack
+#: these (an IntEnum member's attribute lookup costs ~0.1 µs each time, warm)
+_SAMPLE, _STATE, _TORQUE, _COMMAND = (
+    int(t) for t in (MessageType.SAMPLE, MessageType.JOINT_STATE, MessageType.TORQUE, MessageType.COMMAND)
+)
+
+
 def encode_sample(
     k: int, sample_time: float, sim_time: float, send_ns: int, counts: Any, q_meas: Any, v_meas: Any
 ) -> bytes:
     return _SAMPLE_MESSAGE.pack(
         PROTOCOL_VERSION,
-        MessageType.SAMPLE,
+        _SAMPLE,
         ALL_JOINTS,
         k,
         sample_time,
@@ -350,9 +357,7 @@ def _ints(values: Any) -> list[int]:
 def encode_joint_state(
     j: int, k: int, sample_time: float, sim_time: float, send_ns: int, q: float, v_hat: float, u: float
 ) -> bytes:
-    return _STATE_MESSAGE.pack(
-        PROTOCOL_VERSION, MessageType.JOINT_STATE, j, k, sample_time, sim_time, send_ns, q, v_hat, u
-    )
+    return _STATE_MESSAGE.pack(PROTOCOL_VERSION, _STATE, j, k, sample_time, sim_time, send_ns, q, v_hat, u)
 
 
 def _whole(t: MessageType) -> struct.Struct:
@@ -366,6 +371,17 @@ _STATE_MESSAGE = _whole(MessageType.JOINT_STATE)
 _COMMAND_MESSAGE = _whole(MessageType.COMMAND)
 
 
+#: JOINT_STATE read inline by its hot receiver (the dynamics server, six a tick, where even the
+#: call of decode_joint_state costs ~0.4 µs a state): for a payload of STATE_INLINE.size bytes,
+#: STATE_INLINE.unpack(payload) → (tag, joint, k, sample_time, sim_time, send_ns, q, v_hat, u), and
+#: it is a well-formed JOINT_STATE of this protocol version iff tag == STATE_TAG and joint < 6 (the
+#: version and type bytes as one little-endian u16); anything else through `decode`, which says
+#: why. The same test and values as decode_joint_state's (tests/test_messages.py).
+STATE_INLINE = struct.Struct("<HHIddqddd")
+STATE_TAG = PROTOCOL_VERSION | _STATE << 8
+assert STATE_INLINE.size == _STATE_MESSAGE.size
+
+
 def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
     """Fast path for the dynamics server's hot input: (joint, k, sample_time, sim_time, send_ns,
     q, v_hat, u) of a well-formed JOINT_STATE of this protocol version, else None (then use
@@ -373,7 +389,7 @@ def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, flo
     if len(payload) != _STATE_MESSAGE.size:
         return None
     ver, t, joint, k, sample_time, sim_time, send_ns, q, v_hat, u = _STATE_MESSAGE.unpack(payload)
-    if ver != PROTOCOL_VERSION or t != MessageType.JOINT_STATE or joint >= 6:
+    if ver != PROTOCOL_VERSION or t != _STATE or joint >= 6:
         return None
     return joint, k, sample_time, sim_time, send_ns, q, v_hat, u
 
@@ -418,9 +434,6 @@ class JointReader:
         return k, sim_time, send_ns, tau
 
 
-_SAMPLE, _TORQUE, _COMMAND = int(MessageType.SAMPLE), int(MessageType.TORQUE), int(MessageType.COMMAND)
-
-
 def decode_command(payload: bytes) -> CommandMsg | None:
     """Fast path for the plant's hot input (six a tick): the CommandMsg `decode` returns for a
     well-formed COMMAND of this protocol version, from one unpack; None for anything else (then
@@ -436,31 +449,16 @@ def decode_command(payload: bytes) -> CommandMsg | None:
 def encode_torque(
     k: int, sample_time: float, sim_time: float, send_ns: int, tau: Any, compute_ns: int
 ) -> bytes:
-    t0, t1, t2, t3, t4, t5 = tau.tolist() if hasattr(tau, "tolist") else (float(x) for x in tau)
+    values = tau.tolist() if hasattr(tau, "tolist") else [float(x) for x in tau]
     return _TORQUE_MESSAGE.pack(
-        PROTOCOL_VERSION,
-        MessageType.TORQUE,
-        ALL_JOINTS,
-        k,
-        sample_time,
-        sim_time,
-        send_ns,
-        t0,
-        t1,
-        t2,
-        t3,
-        t4,
-        t5,
-        compute_ns,
+        PROTOCOL_VERSION, _TORQUE, ALL_JOINTS, k, sample_time, sim_time, send_ns, *values, compute_ns
     )
 
 
 def encode_command(
     j: int, k: int, sample_time: float, sim_time: float, send_ns: int, tau: float, flags: int
 ) -> bytes:
-    return _COMMAND_MESSAGE.pack(
-        PROTOCOL_VERSION, MessageType.COMMAND, j, k, sample_time, sim_time, send_ns, tau, flags
-    )
+    return _COMMAND_MESSAGE.pack(PROTOCOL_VERSION, _COMMAND, j, k, sample_time, sim_time, send_ns, tau, flags)
 
 
 def encode_segment(seg: Segment, index: int, count: int, send_ns: int) -> bytes:

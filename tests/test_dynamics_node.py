@@ -1,0 +1,103 @@
+"""The dynamics server's tick path (dynamics_server.node: DynamicsNode.handle, inline reads of
+JOINT_STATE into a tick's slot, τ(k) once the six are in), driven on an in-process bus as
+bench/dynamics_tick.py drives it; τ is read from what the node hands its publisher."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.dynamics_tick import active_dynamics
+from bus.errors import ProtocolError, ProtocolVersionError
+from bus.wire import messages as m
+
+T = 0.002
+KEYS = [m.KeySpace().joint_state(j) for j in range(6)]
+
+
+def inputs(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(k)
+    return rng.normal(size=6), rng.normal(size=6), rng.normal(size=6)
+
+
+def send_tick(node, k: int, joints=range(6), recv_ns: int = 5_000) -> None:
+    q, v, u = inputs(k)
+    for j in joints:
+        payload = m.encode_joint_state(j, k, k * T, k * T + 1e-4 * j, 1_000 + j, q[j], v[j], u[j])
+        node.handle(KEYS[j], payload, recv_ns)
+
+
+def test_six_states_give_the_models_torque_and_the_row_records_the_inputs_and_hops():
+    node, hand_off = active_dynamics(4)
+    send_tick(node, 0, joints=range(5))
+    assert hand_off.payload == b""  # five are not a tick
+    send_tick(node, 0, joints=[5])
+    sent = m.decode(hand_off.payload)
+    q, v, u = inputs(0)
+    assert isinstance(sent, m.TorqueMsg) and sent.header.k == 0
+    np.testing.assert_array_equal(sent.tau, node.model.torque("CT", q, v, u))
+    assert sent.header.sim_time == pytest.approx(5e-4)  # the latest input's sim_time (+ 0 latency)
+    rec = node.rec
+    np.testing.assert_array_equal(rec["q"][0], q)
+    np.testing.assert_array_equal(rec["v_hat"][0], v)
+    np.testing.assert_array_equal(rec["tau"][0], sent.tau)
+    assert rec["state_latency_ns"][0].tolist() == [5_000 - (1_000 + j) for j in range(6)]
+    assert node.counters["computed"] == 1
+    node.close()
+
+
+def test_an_incomplete_tick_is_dropped_counted_and_keeps_its_hops_a_stale_or_far_one_is_counted():
+    node, hand_off = active_dynamics(10)
+    send_tick(node, 1, joints=[0, 2])  # tick 1 never completes
+    send_tick(node, 2)
+    assert m.decode(hand_off.payload).header.k == 2
+    assert node.counters["incomplete"] == 1
+    assert node.rec["state_latency_ns"][1].tolist() == [4_000, -1, 3_998, -1, -1, -1]
+    assert np.isnan(node.rec["tau"][1]).all()
+    send_tick(node, 2, joints=[3])  # τ(2) went out already
+    assert node.counters["stale_inputs"] == 1
+    send_tick(node, 2 + 2000, joints=[0])  # no joint is that far ahead
+    send_tick(node, 10, joints=[0])  # past the run's rows
+    assert node.counters["stray"] == 2 and not node.slots
+    node.close()
+
+
+def test_a_damaged_state_is_never_filed_and_a_lost_one_holds_the_last_ticks_input():
+    node, hand_off = active_dynamics(4)
+    send_tick(node, 0)
+    q0, v0, u0 = inputs(0)
+    good = m.encode_joint_state(4, 1, T, T, 1, 0.5, 0.5, 0.5)
+    node.handle(KEYS[4], bytes([good[0], good[1] ^ 0x41]) + good[2:], 0)  # the type byte flipped
+    node.handle(KEYS[4], good[:-1], 0)  # one byte short
+    assert node.counters["malformed"] == 2 and not node.slots
+    header = m.Header(m.MessageType.JOINT_STATE, 4, 1, T, T, 0)
+    node.handle(KEYS[4], m.encode_lost(header, T, 0), 0)  # joint 5 lost
+    send_tick(node, 1, joints=[0, 1, 2, 3, 5])
+    q, v, u = inputs(1)
+    q[4], v[4], u[4] = q0[4], v0[4], u0[4]
+    assert node.counters["lost_inputs"] == 1
+    np.testing.assert_array_equal(m.decode(hand_off.payload).tau, node.model.torque("CT", q, v, u))
+    node.close()
+
+
+def test_the_inline_state_layout_takes_what_decode_takes_with_the_same_values():
+    """STATE_INLINE + STATE_TAG (the dynamics server's read) against decode, every byte flipped."""
+    state = m.encode_joint_state(4, 9, 0.018, 0.0191, 6, 1 / 7, -2.5, 1e-300)
+    variants = [state, state[:-1], state + b"\0", m.encode_command(3, 9, 0.0, 0.0, 5, 1.0, 0)]
+    variants += [state[:i] + bytes([state[i] ^ 0x41]) + state[i + 1 :] for i in range(len(state))]
+    for payload in variants:
+        try:
+            msg = m.decode(payload)
+        except (ProtocolError, ProtocolVersionError):
+            msg = None
+        taken = None
+        if len(payload) == m.STATE_INLINE.size:
+            tag, j, k, sample_time, sim_time, send_ns, q, v, u = m.STATE_INLINE.unpack(payload)
+            if tag == m.STATE_TAG and j < 6:
+                taken = (j, k, sample_time, sim_time, send_ns, q, v, u)
+        if isinstance(msg, m.JointStateMsg):
+            h = msg.header
+            want = (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u)
+            assert repr(taken) == repr(want) == repr(m.decode_joint_state(payload))
+        else:
+            assert taken is None and m.decode_joint_state(payload) is None
