@@ -40,9 +40,6 @@ from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     LATENCY_NOT_MEASURED,
-    CommandMsg,
-    LostMsg,
-    hop_latency_ns,
 )
 from plant_sim.plant import Plant
 from plant_sim.watchdog import AmplifierWatchdog
@@ -80,10 +77,20 @@ def key_joint(key: str) -> int | None:
 
 
 def addressee(
-    key: str, msg: CommandMsg | LostMsg, period: float, base: int, newest_cmd_tick: list[int], k_now: int
+    j_key: int | None,
+    j: int,
+    k: int,
+    sample_time: float,
+    sim_time: float | None,
+    period: float,
+    base: int,
+    newest_cmd_tick: list[int],
+    k_now: int,
 ) -> tuple[int, int, bool]:
-    """(joint, row tick, corrupt) of a COMMAND or LOST that arrived on `key`, for a plant at row
-    k_now whose row 0 is wire tick `base`; newest_cmd_tick: each joint's newest row with an input.
+    """(joint, row tick, corrupt) of a COMMAND or LOST that arrived on the key of joint j_key
+    (0-based; None: a key naming no joint) with header joint j, wire tick k, sample_time and
+    (a COMMAND; None for a LOST) sim_time, for a plant at row k_now whose row 0 is wire tick
+    `base`; newest_cmd_tick: each joint's newest row with an input.
 
     A damaged message can still decode (bus.transports.faults: one bit flipped). The key names the
     joint; the header must agree, carry sample_time = k·T, and (a COMMAND) a sim_time in
@@ -91,21 +98,19 @@ def addressee(
     "corrupt" (held like a non-finite τ): a wrong joint → the key's; a wrong k → the tick of
     its sample_time if that is a tick the joint still owes (so the lockstep tick it answers
     is not left waiting)."""
-    h = msg.header
-    j, k, corrupt = h.joint, h.k, False  # k: the wire tick until the end
-    j_key = key_joint(key)
+    corrupt = False  # k: the wire tick until the end
     if j_key is not None and j != j_key and 0 <= j_key < 6:
         j, corrupt = j_key, True
     tol = 1e-6 * period
-    if not abs(h.sample_time - k * period) <= tol:
+    if not abs(sample_time - k * period) <= tol:
         corrupt = True
-        if math.isfinite(h.sample_time) and 0.0 <= h.sample_time < 2.0**32 * period:
-            k_rec = round(h.sample_time / period)
+        if math.isfinite(sample_time) and 0.0 <= sample_time < 2.0**32 * period:
+            k_rec = round(sample_time / period)
             due = newest_cmd_tick[j] + base < k_rec <= k_now + base  # a tick it still owes
-            if abs(k_rec * period - h.sample_time) <= tol and due:
+            if abs(k_rec * period - sample_time) <= tol and due:
                 k = k_rec  # k was the damaged field (an exponent flip of sample_time is not)
-    if isinstance(msg, CommandMsg) and not (
-        -tol <= h.sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
+    if sim_time is not None and not (
+        -tol <= sim_time - k * period <= MAX_COMMAND_LATENCY  # also False for NaN
     ):
         corrupt = True
     return j, k - base, corrupt
@@ -153,63 +158,69 @@ class CommandIntake:
                 rec[field][self.row_k] = values
         self.row, self._row_written, self.row_k = blank_row(), False, -1
 
+    def owes(self, j: int, kc: int, k: int) -> bool:
+        """Whether an input of tick kc is joint j's next (else it is stale: counted, not taken);
+        it is marked in (newest_cmd_tick) when it is."""
+        if j >= 6 or kc <= self.newest_cmd_tick[j] or kc > k:
+            self.counters["stale_commands"] += 1
+            return False
+        self.newest_cmd_tick[j] = kc
+        return True
+
+    def take_lost(self, j: int, kc: int, k: int, rec: dict[str, np.ndarray]) -> bool:
+        """A LOST of joint j's command of tick kc (`addressee`), the plant at tick k: held.
+        True when this completes the inputs of tick k (lockstep: the period can be integrated)."""
+        if not self.owes(j, kc, k):
+            return False
+        self.counters["lost_commands"] += 1
+        row = self.row_of(kc, rec)
+        row["lost"][j] = 1.0
+        return self._hold(j, kc, k, row)
+
     def take(
         self,
-        msg: CommandMsg | LostMsg,
-        to: tuple[int, int, bool],
-        recv_ns: int,
+        j: int,
+        kc: int,
+        corrupt: bool,
+        tau_cmd: float,
+        flags: int,
+        times: tuple[float, float | None, int, int],
         k: int,
         rec: dict[str, np.ndarray],
         last_publish_ns: int,
         apply_deadline: float,
         now_ns: Callable[[], int],
     ) -> bool:
-        """A COMMAND or LOST for `to` = (joint j, tick kc, corrupt) (`addressee`), arrived at
-        recv_ns (CLOCK_MONOTONIC ns), with the plant at tick k, its last sample out at
-        last_publish_ns; now_ns reads the clock for the realtime apply instant. True when this
-        completes the inputs of tick k (lockstep: the period can be integrated)."""
-        j, kc, corrupt = to
-        lockstep = self.lockstep
-        if j >= 6 or kc <= self.newest_cmd_tick[j] or kc > k:
-            self.counters["stale_commands"] += 1
+        """A COMMAND τ_cmd (N·m) with `flags` for joint j's tick kc, corrupt or not (`addressee`),
+        times = (its sample_time, sim_time (s), send_ns, recv_ns: its arrival, CLOCK_MONOTONIC
+        ns), with the plant at tick k, its last sample out at last_publish_ns; now_ns reads the
+        clock for the realtime apply instant. A usable one is in the amplifier (`pending`) and
+        stamped applied before anything of it is recorded. True when this completes the inputs
+        of tick k (lockstep: the period can be integrated)."""
+        if not self.owes(j, kc, k):
             return False
-        self.newest_cmd_tick[j] = kc
-        row = self.row_of(kc, rec)
-        if isinstance(msg, LostMsg):
-            self.counters["lost_commands"] += 1
-            row["lost"][j] = 1.0
-            return self._hold(j, kc, k, row)
-        row["cmd_recv_ns"][j] = recv_ns
-        latency = hop_latency_ns(recv_ns, msg.header.send_ns)
-        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
-        if corrupt or not math.isfinite(msg.tau):
-            self.counters["bad_commands"] += 1
-            if corrupt:
-                self.counters["corrupt_commands"] += 1
-            row["bad"][j] = 1.0
-            return self._hold(j, kc, k, row)
-        self.counters["commands"] += 1
-        self.watchdog.usable(j, kc)
-        flags = msg.flags
-        if self.plant.is_braked(j):  # the amplifier is off for good this run
-            self.counters["commands_to_braked"] += 1
-            row["tau"][j] = 0.0
-            self._record_flags(j, row, flags)
-            return self._taken(j, kc, k)
-        tau = self.plant.clamp_one(j, msg.tau)
-        h = msg.header
+        sample_time, sim_time, send_ns, recv_ns = times
+        if corrupt or not math.isfinite(tau_cmd) or self.plant.is_braked(j):
+            return self._not_applied(j, kc, k, corrupt, tau_cmd, flags, recv_ns, send_ns, rec)
+        lockstep = self.lockstep
+        tau = self.plant.clamp_one(j, tau_cmd)
         if lockstep:
-            t_apply = max(h.sim_time, h.sample_time + self.sim.compute_delay)
+            assert sim_time is not None  # (a COMMAND's; only a LOST has none)
+            t_apply = max(sim_time, sample_time + self.sim.compute_delay)
             substep = math.ceil(t_apply / self.sim.physics_substep - 1e-9)
-            late = t_apply - h.sample_time > apply_deadline + 1e-12
+            late = t_apply - sample_time > apply_deadline + 1e-12
         else:
-            offset_ns = recv_ns - last_publish_ns
-            substep = k * self.n_sub + max(0, math.ceil(offset_ns / self.h_ns))
+            substep = k * self.n_sub + max(0, math.ceil((recv_ns - last_publish_ns) / self.h_ns))
             published_ns = last_publish_ns if kc == k else int(rec["publish_ns"][kc])
             late = (recv_ns - published_ns) > apply_deadline * 1e9
         self.pending[j].append((substep, tau))  # taken: the amplifier holds τ from `substep` on
+        applied_ns = recv_ns if lockstep else now_ns()  # (its records after)
         self.last_tau[j] = tau
-        row["applied_ns"][j] = recv_ns if lockstep else now_ns()  # (its records after)
+        self.counters["commands"] += 1
+        self.watchdog.usable(j, kc)
+        row = self.row_of(kc, rec)
+        self._record_arrival(j, row, recv_ns, send_ns)
+        row["applied_ns"][j] = applied_ns
         row["tau"][j] = tau
         row["apply_substep"][j] = substep - kc * self.n_sub
         row["late"][j] = 1.0 if late else 0.0
@@ -217,6 +228,41 @@ class CommandIntake:
             self.counters["late_commands"] += 1
         self._record_flags(j, row, flags)
         return self._taken(j, kc, k)
+
+    def _not_applied(
+        self,
+        j: int,
+        kc: int,
+        k: int,
+        corrupt: bool,
+        tau_cmd: float,
+        flags: int,
+        recv_ns: int,
+        send_ns: int,
+        rec: Any,
+    ) -> bool:
+        """Joint j's command of tick kc that no amplifier takes: a bad one (corrupt or a
+        non-finite τ: held) or one for a braked axis (0 N·m recorded)."""
+        row = self.row_of(kc, rec)
+        self._record_arrival(j, row, recv_ns, send_ns)
+        if corrupt or not math.isfinite(tau_cmd):
+            self.counters["bad_commands"] += 1
+            if corrupt:
+                self.counters["corrupt_commands"] += 1
+            row["bad"][j] = 1.0
+            return self._hold(j, kc, k, row)
+        self.counters["commands"] += 1
+        self.watchdog.usable(j, kc)
+        self.counters["commands_to_braked"] += 1  # the amplifier is off for good this run
+        row["tau"][j] = 0.0
+        self._record_flags(j, row, flags)
+        return self._taken(j, kc, k)
+
+    @staticmethod
+    def _record_arrival(j: int, row: dict[str, Any], recv_ns: int, send_ns: int) -> None:
+        row["cmd_recv_ns"][j] = recv_ns
+        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
 
     def _record_flags(self, j: int, row: dict[str, Any], flags: int) -> None:
         """The flags of joint j's usable command in its tick's `row`: fallback (counted per

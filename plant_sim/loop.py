@@ -111,7 +111,7 @@ class PlantLoop(RoleNode):
         self.t0_ns = 0  # realtime: CLOCK_MONOTONIC ns of row 0's sample instant (set at activate)
         self.sample_pub = transport.publisher(self.keys.sample)
         self.start_pub = transport.publisher(self.keys.start, reliable=True)
-        self.command_keys = frozenset(self.keys.command(j) for j in range(6))  # (PlantNode.handle)
+        self.command_joint = {self.keys.command(j): j for j in range(6)}  # key → joint (PlantNode.handle)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.lockstep = runtime.clock == "lockstep"
         self.k, self.n_ticks, self.done = 0, 0, False

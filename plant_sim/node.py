@@ -55,15 +55,19 @@ import numpy as np
 from bus.node import Recorder, State
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
+    COMMAND_INLINE,
+    COMMAND_TAG,
     CommandMsg,
     LostMsg,
     Message,
     MessageType,
-    decode_command,
 )
 from plant_sim.commands import addressee, key_joint
 from plant_sim.loop import COUNTERS, PlantLoop
 from plant_sim.safe_stop import SafeStop, stop_ids
+
+_ACTIVE = State.ACTIVE  # (module constants: a lookup costs ~0.1 µs a command otherwise)
+_COMMAND_SIZE, _unpack_command = COMMAND_INLINE.size, COMMAND_INLINE.unpack
 
 PLANT_FIELDS: dict[str, tuple[int, ...]] = {
     "q": (6,),
@@ -125,37 +129,64 @@ class PlantNode(PlantLoop):
     # -- commands ------------------------------------------------------------------------------
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """A COMMAND (six a tick) on its fast path (bus.wire.messages.decode_command: one unpack,
-        the same CommandMsg as `decode`'s); anything else through Node.handle."""
-        if key in self.command_keys:
-            msg = decode_command(payload)
-            if msg is not None:
-                self.on_message(key, msg, recv_ns)
+        """A COMMAND (six a tick) on its fast path: read inline (bus.wire.messages.COMMAND_INLINE:
+        no call, no object) on a command key; anything else through Node.handle."""
+        j_key = self.command_joint.get(key)
+        if j_key is not None and len(payload) == _COMMAND_SIZE:
+            tag, j, k, sample_time, sim_time, send_ns, tau, flags = _unpack_command(payload)
+            if tag == COMMAND_TAG and j < 6:
+                self._on_command(j_key, j, k, (sample_time, sim_time, send_ns, recv_ns), tau, flags)
                 return
         super().handle(key, payload, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
-        if not isinstance(msg, (CommandMsg, LostMsg)) or self.state != State.ACTIVE or self.rec is None:
+        """A COMMAND that came the general way (decode: on a key that names no command, say) or
+        a LOST of one (lockstep fault injection): as the fast path's."""
+        if isinstance(msg, CommandMsg):
+            h = msg.header
+            times = (h.sample_time, h.sim_time, h.send_ns, recv_ns)
+            self._on_command(key_joint(key), h.joint, h.k, times, msg.tau, msg.flags)
+        elif isinstance(msg, LostMsg) and msg.lost_type == MessageType.COMMAND:
+            h = msg.header
+            self._on_command(key_joint(key), h.joint, h.k, (h.sample_time, None, 0, recv_ns), None, 0)
+
+    def _on_command(
+        self,
+        j_key: int | None,
+        j: int,
+        k: int,
+        times: tuple[float, float | None, int, int],
+        tau: float | None,
+        flags: int,
+    ) -> None:
+        """Joint j's COMMAND of wire tick k (τ N·m, flags; times = (sample_time, sim_time (s),
+        send_ns, recv_ns)), or with tau None a LOST of it (sim_time None), on the key of joint
+        j_key: into the intake (plant_sim.commands), unless no command is taken now."""
+        if self.state is not _ACTIVE or self.rec is None:
             return
-        if isinstance(msg, LostMsg) and msg.lost_type != MessageType.COMMAND:
-            return
-        if self.stopping:  # the stop's damping drives the amplifiers now
+        if self.stop is not None:  # the stop's damping drives the amplifiers now
             self.counters["commands_ignored_in_stop"] += 1
             return
         if self.done:
             return
-        if self.warming or msg.header.k < self.base:
+        if self.warming or k < self.base:
             self.counters["warm_start_commands"] += 1
-            if isinstance(msg, CommandMsg) and self.warming:  # on time? (never taken: the arm is held)
-                h, deadline = msg.header, self.deadlines.apply_deadline
-                self.warm.command(key_joint(key), h.joint, h.k, msg.tau, recv_ns, deadline)
+            if tau is not None and self.warming:  # on time? (never taken: the arm is held)
+                self.warm.command(j_key, j, k, tau, times[3], self.deadlines.apply_deadline)
             return
-        to = addressee(key, msg, self.sim.period, self.base, self.intake.newest_cmd_tick, self.k)
-        rec = self.rec.arrays  # (the arrays themselves: this runs six times a tick)
-        deadline = self.deadlines.apply_deadline
-        if self.intake.take(msg, to, recv_ns, self.k, rec, self.last_publish_ns, deadline, time.monotonic_ns):
-            if self.lockstep:
-                self._advance()
+        intake, k_now, rec = self.intake, self.k, self.rec.arrays  # (six times a tick: no lookups twice)
+        j, kc, corrupt = addressee(
+            j_key, j, k, times[0], times[1], self.sim.period, self.base, intake.newest_cmd_tick, k_now
+        )
+        if tau is None:
+            complete = intake.take_lost(j, kc, k_now, rec)
+        else:
+            deadline, last_ns = self.deadlines.apply_deadline, self.last_publish_ns
+            complete = intake.take(
+                j, kc, corrupt, tau, flags, times, k_now, rec, last_ns, deadline, time.monotonic_ns
+            )
+        if complete and self.lockstep:
+            self._advance()
 
     # -- the safe stop (plant_sim.safe_stop) ---------------------------------------------------
 

@@ -123,21 +123,29 @@ def test_a_joints_reader_takes_what_decode_takes_with_the_same_values_and_nothin
         m.JointReader(6)
 
 
-def test_the_plants_command_reader_takes_what_decode_takes_as_decode_does():
-    """decode_command (the plant's fast path) against decode, every byte of a COMMAND flipped."""
+def test_the_inline_command_layout_takes_what_decode_takes_with_the_same_values():
+    """COMMAND_INLINE + COMMAND_TAG (the plant's read) against decode, every byte of a COMMAND flipped."""
     command = m.encode_command(3, 9, 0.018, 0.0191, 6, -12.5, m.FLAG_FALLBACK)
     variants = [command, command[:-1], command + b"\0", m.encode_torque(9, 0.0, 0.0, 5, [0.0] * 6, 1)]
+    variants += [m.encode_joint_state(3, 9, 0.018, 0.0191, 6, 1.0, 2.0, 3.0)[: m.COMMAND_INLINE.size]]
     variants += [command[:i] + bytes([command[i] ^ 0x41]) + command[i + 1 :] for i in range(len(command))]
     for payload in variants:
         try:
             msg = m.decode(payload)
         except (ProtocolError, ProtocolVersionError):
             msg = None
-        got = m.decode_command(payload)
+        taken = None
+        if len(payload) == m.COMMAND_INLINE.size:
+            tag, j, k, sample_time, sim_time, send_ns, tau, flags = m.COMMAND_INLINE.unpack(payload)
+            if tag == m.COMMAND_TAG and j < 6:
+                taken = (j, k, sample_time, sim_time, send_ns, tau, flags)
         if isinstance(msg, m.CommandMsg):
-            assert repr(got) == repr(msg) and type(got.header.type) is m.MessageType  # type: ignore[union-attr]
+            h = msg.header
+            assert repr(taken) == repr(
+                (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.tau, msg.flags)
+            )
         else:
-            assert got is None
+            assert taken is None
 
 
 def test_the_whole_message_layouts_are_the_header_and_the_payload():

@@ -8,7 +8,7 @@ import numpy as np
 
 from bus.model.config import SimConfig
 from bus.node import Recorder
-from bus.wire.messages import FLAG_FALLBACK, decode_command, encode_command
+from bus.wire.messages import FLAG_FALLBACK
 from plant_sim.commands import COMMAND_FIELDS, CommandIntake, addressee
 from plant_sim.node import PLANT_FIELDS
 from plant_sim.plant import Plant
@@ -26,10 +26,10 @@ def _intake() -> tuple[CommandIntake, dict[str, np.ndarray]]:
 
 
 def _take(intake, rec, j: int, kc: int, k: int, tau: float, recv_ns: int, flags: int = 0) -> None:
-    msg = decode_command(encode_command(j, kc, kc * T, kc * T, recv_ns - 100, tau, flags))
-    assert msg is not None
-    to = addressee(f"ddarm/wiring/command/{j + 1}", msg, T, 0, intake.newest_cmd_tick, k)
-    intake.take(msg, to, recv_ns, k, rec, 0, 0.9 * T, lambda: recv_ns + 7)
+    """Joint j's COMMAND of tick kc (τ, flags, sent 100 ns before recv_ns) into the intake at tick k."""
+    j, kc, corrupt = addressee(j, j, kc, kc * T, kc * T, T, 0, intake.newest_cmd_tick, k)
+    times = (kc * T, kc * T, recv_ns - 100, recv_ns)
+    intake.take(j, kc, corrupt, tau, flags, times, k, rec, 0, 0.9 * T, lambda: recv_ns + 7)
 
 
 def test_a_ticks_inputs_reach_the_record_when_the_next_tick_begins():

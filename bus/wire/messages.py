@@ -382,6 +382,15 @@ STATE_TAG = PROTOCOL_VERSION | _STATE << 8
 assert STATE_INLINE.size == _STATE_MESSAGE.size
 
 
+#: COMMAND read inline by its hot receiver (the plant, six a tick), as STATE_INLINE: for a payload
+#: of COMMAND_INLINE.size bytes, COMMAND_INLINE.unpack(payload) → (tag, joint, k, sample_time,
+#: sim_time, send_ns, tau, flags); a well-formed COMMAND of this protocol version iff tag ==
+#: COMMAND_TAG and joint < 6, as `decode` takes it (tests/test_messages.py).
+COMMAND_INLINE = struct.Struct("<HHIddqdB")
+COMMAND_TAG = PROTOCOL_VERSION | _COMMAND << 8
+assert COMMAND_INLINE.size == _COMMAND_MESSAGE.size
+
+
 def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
     """Fast path for the dynamics server's hot input: (joint, k, sample_time, sim_time, send_ns,
     q, v_hat, u) of a well-formed JOINT_STATE of this protocol version, else None (then use
@@ -432,18 +441,6 @@ class JointReader:
         if ver != PROTOCOL_VERSION or t != _TORQUE or (joint >= 6 and joint != ALL_JOINTS):
             return None
         return k, sim_time, send_ns, tau
-
-
-def decode_command(payload: bytes) -> CommandMsg | None:
-    """Fast path for the plant's hot input (six a tick): the CommandMsg `decode` returns for a
-    well-formed COMMAND of this protocol version, from one unpack; None for anything else (then
-    use `decode`, which says why)."""
-    if len(payload) != _COMMAND_MESSAGE.size:
-        return None
-    ver, t, joint, k, sample_time, sim_time, send_ns, tau, flags = _COMMAND_MESSAGE.unpack(payload)
-    if ver != PROTOCOL_VERSION or t != _COMMAND or joint >= 6:
-        return None
-    return CommandMsg(Header(MessageType.COMMAND, joint, k, sample_time, sim_time, send_ns), tau, flags)
 
 
 def encode_torque(
