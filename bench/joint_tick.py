@@ -44,16 +44,21 @@ TORQUE_AFTER_S = 0.0003  # the wait for τ(k) after the sample in the loop (a CT
 
 
 def active_joint(
-    period: float, n_ticks: int, runtime: RuntimeConfig | None = None, hub: str = "bench-joint-tick"
+    period: float,
+    n_ticks: int,
+    runtime: RuntimeConfig | None = None,
+    hub: str = "bench-joint-tick",
+    joint: int = 0,
 ) -> JointNode:
-    """Joint 1 on an inproc bus (`hub`), configured and active for CT3 on a hold at 0 rad for
-    n_ticks rows, its warm start over at tick 0; `runtime` defaults to the realtime clock's
-    (tests/test_yield_after_send.py drives it too)."""
+    """Joint `joint` (0-based; default joint 1) on an inproc bus (`hub`), configured and active
+    for CT3 on a hold at 0 rad for n_ticks rows, its warm start over at tick 0; `runtime`
+    defaults to the realtime clock's (tests/test_yield_after_send.py and
+    tests/test_joint_inline_reads.py drive it too)."""
     transport = InProcTransport(TransportConfig(backend="inproc", hub=hub))
-    node = JointNode(0, transport, SimConfig(period=period), runtime or RuntimeConfig(clock="realtime"))
+    node = JointNode(joint, transport, SimConfig(period=period), runtime or RuntimeConfig(clock="realtime"))
     control = {"label": "00-CT3", "scheme": "CT3", "n_ticks": n_ticks, "q0": [0.0] * 6, "segments": [1] * 6}
     node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "configure", **control}, 0), 0)
-    node.handle("s", m.encode_segment(Segment(0, 0.0, 1e6, (0.0,) * 6), 0, 1, 0), 0)
+    node.handle("s", m.encode_segment(Segment(joint, 0.0, 1e6, (0.0,) * 6), 0, 1, 0), 0)
     node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "activate"}, 0), 0)
     start = {"node": "plant", "state": "active", "warm_start": {"start_tick": 0}}
     node.handle(node.keys.start, m.encode_json(m.MessageType.STATUS, start, 0), 0)

@@ -4,7 +4,7 @@ the fallback at the deadline, the command out, the warm start's ticks.
 `JointLoop` is the process shell's base (as plant_sim.loop's PlantLoop is the plant's):
 joint_controllers.node.JointNode adds the lifecycle's handlers and the messages off the tick
 (segments, the start tick, lockstep's LOST). The tick's two messages come in through `handle`
-on a fast path (bus.wire.messages.JointReader: one unpack, nothing built), everything else
+read inline (bus.wire.messages.JointReader: one unpack, no call, nothing built), everything else
 through Node.handle's decode.
 """
 
@@ -12,16 +12,18 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import RoleNode, State
 from bus.transports.transport import Transport
 from bus.wire.messages import (
+    ALL_JOINTS,
     FLAG_FALLBACK,
     FLAG_SATURATED,
     JOINT_LIVE_DECIMATION,
+    SAMPLE_TAG,
+    TORQUE_TAG,
     JointReader,
     KeySpace,
     encode_command,
@@ -32,6 +34,8 @@ from joint_controllers.misses import MissRow, PlantSchedule
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
 from joint_controllers.warm_start import WarmStart
+
+_ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a message)
 
 #: what a joint counts (besides bus.node's drops), zeroed at each configure
 JOINT_COUNTERS = (
@@ -68,11 +72,10 @@ class JointLoop(RoleNode):
     ):
         super().__init__(f"joint{joint + 1}", transport, sim, runtime, keys)
         self.joint = joint
-        reader = JointReader(joint)  # the tick's SAMPLE and TORQUE, on their fast paths (handle)
-        self.tick_inputs: dict[str, tuple[Callable[[bytes], tuple[Any, ...] | None], Callable[..., None]]] = {
-            self.keys.sample: (reader.sample, self._on_sample),
-            self.keys.torque: (reader.torque, self._on_torque),
-        }
+        reader = JointReader(joint)  # the tick's SAMPLE and TORQUE, read inline (handle)
+        self.sample_key, self.torque_key = self.keys.sample, self.keys.torque
+        self._sample_size, self._read_sample = reader.sample.size, reader.sample.unpack
+        self._torque_size, self._read_torque = reader.torque.size, reader.torque.unpack
         self.realtime = runtime.clock == "realtime"
         self.torque_wait_ns = round(self.deadlines.torque_wait * 1e9)
         # the simulated latency of the state's and the command's hops (lockstep; s)
@@ -112,19 +115,24 @@ class JointLoop(RoleNode):
 
     def ticking(self) -> bool:
         """ACTIVE with a controller and records: the tick's messages are handled (else ignored)."""
-        return self.state == State.ACTIVE and self.controller is not None and self.rec is not None
+        return self.state is _ACTIVE and self.controller is not None and self.rec is not None
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """The tick's SAMPLE and τ(k) straight to their handlers (`tick_inputs`: one unpack by
-        JointReader, the same values as `decode`'s); anything else, or what the reader does not
-        take, through Node.handle (decode, its counted drops, on_message)."""
-        tick_input = self.tick_inputs.get(key)
-        if tick_input is not None:
-            read, on_input = tick_input
-            values = read(payload)
-            if values is not None:
+        """The tick's SAMPLE and τ(k) straight to their handlers, read inline (JointReader: one
+        unpack, no call, the same values as `decode`'s); anything else, or what the inline test
+        does not take, through Node.handle (decode, its counted drops, on_message)."""
+        if key == self.sample_key:
+            if len(payload) == self._sample_size:
+                tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
+                if tag == SAMPLE_TAG and (joint < 6 or joint == ALL_JOINTS):
+                    if self.ticking():
+                        self._on_sample(k, sample_time, sim_time, send_ns, q, v, recv_ns)
+                    return
+        elif key == self.torque_key and len(payload) == self._torque_size:
+            tag, joint, k, _, sim_time, send_ns, tau = self._read_torque(payload)
+            if tag == TORQUE_TAG and (joint < 6 or joint == ALL_JOINTS):
                 if self.ticking():
-                    on_input(*values, recv_ns)
+                    self._on_torque(k, sim_time, send_ns, tau, recv_ns)
                 return
         super().handle(key, payload, recv_ns)
 

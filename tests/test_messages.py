@@ -87,42 +87,6 @@ def test_telemetry_carries_a_file_and_refuses_paths_and_damaged_bytes():
         m.decode(good[: m.HEADER.size + 2])
 
 
-def test_a_joints_reader_takes_what_decode_takes_with_the_same_values_and_nothing_else():
-    """JointReader (the joints' fast path) against decode: every byte of a SAMPLE and a TORQUE
-    flipped in turn, each joint; a message it takes carries decode's values, one it refuses is
-    one decode refuses or decodes as another message (the node then goes through decode)."""
-    q, v = (0.1, -0.2, 1 / 3, 1e-300, -0.0, math.pi), (1.5, math.nan, -2.0, 0.0, 7.0, -1e9)
-    sample = m.encode_sample(7, 0.014, 0.0145, 123, range(6), q, v)
-    torque = m.encode_torque(9, 0.018, 0.0185, 5, q, 42)
-    lost = m.encode_lost(m.decode(sample).header, 0.0, 1)
-    variants = [sample, torque, sample[:-1], torque + b"\0", b"", lost]
-    for base in (sample, torque):
-        for i in range(len(base)):
-            variants.append(base[:i] + bytes([base[i] ^ 0x41]) + base[i + 1 :])
-    for j in range(6):
-        reader = m.JointReader(j)
-        for payload in variants:
-            try:
-                msg = m.decode(payload)
-            except (ProtocolError, ProtocolVersionError):
-                msg = None
-            got_sample, got_torque = reader.sample(payload), reader.torque(payload)
-            if isinstance(msg, m.SampleMsg):
-                h = msg.header
-                want = (h.k, h.sample_time, h.sim_time, h.send_ns, msg.q_meas[j], msg.v_meas[j])
-                assert got_sample is not None and repr(got_sample) == repr(want)  # (NaN == NaN by repr)
-            else:
-                assert got_sample is None
-            if isinstance(msg, m.TorqueMsg):
-                h = msg.header
-                want_torque = (h.k, h.sim_time, h.send_ns, msg.tau[j])
-                assert got_torque is not None and repr(got_torque) == repr(want_torque)
-            else:
-                assert got_torque is None
-    with pytest.raises(ValueError):
-        m.JointReader(6)
-
-
 def test_the_inline_command_layout_takes_what_decode_takes_with_the_same_values():
     """COMMAND_INLINE + COMMAND_TAG (the plant's read) against decode, every byte of a COMMAND flipped."""
     command = m.encode_command(3, 9, 0.018, 0.0191, 6, -12.5, m.FLAG_FALLBACK)

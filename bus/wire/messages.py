@@ -404,43 +404,31 @@ def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, flo
 
 
 class JointReader:
-    """Fast paths for joint j's two tick inputs (joint_controllers.loop: JointLoop.handle): one
-    struct.unpack of the header and joint j's own fields, nothing else read or built.
+    """Joint j's two tick inputs read inline (joint_controllers.loop: JointLoop.handle): one
+    struct.unpack of the header and joint j's own fields, no call, nothing else read or built.
 
-    sample(payload) → (k, sample_time, sim_time, send_ns, q_meas[j], v_meas[j]) of a SAMPLE;
-    torque(payload) → (k, sim_time, send_ns, tau[j]) of a TORQUE; either None for
-    anything `decode` would not return as that message (another version, type or length, a
-    joint index out of range): the caller then takes the message through `decode`, which says
-    why. For every payload they take, the values are `decode`'s (tests/test_messages.py)."""
+    For a payload of sample.size bytes, sample.unpack(payload) → (tag, joint, k, sample_time,
+    sim_time, send_ns, q_meas[j], v_meas[j]); for one of torque.size bytes, torque.unpack(payload)
+    → (tag, joint, k, sample_time, sim_time, send_ns, tau[j]). It is that message, well formed, of
+    this protocol version iff tag == SAMPLE_TAG (TORQUE_TAG) and joint < 6 or joint == ALL_JOINTS;
+    anything else through `decode`, which says why. For every payload taken, the
+    values are `decode`'s (tests/test_joint_inline_reads.py)."""
 
-    __slots__ = ("_sample", "_torque")
+    __slots__ = ("sample", "torque")
 
     def __init__(self, j: int):
         if not 0 <= j < 6:
             raise ValueError(f"joint index must be in 0..5, not {j}")
         before, after = 8 * j, 8 * (5 - j)  # bytes of the other joints' fields around joint j's
-        # header, the six counts, q_meas[j], v_meas[j] (SAMPLE: <6q6d6d after the header)
-        self._sample = struct.Struct(f"<BBHIddq48x{before}xd{after + before}xd{after}x")
+        # header (version and type as one u16), the six counts, q_meas[j], v_meas[j] (SAMPLE:
+        # <6q6d6d after the header)
+        self.sample = struct.Struct(f"<HHIddq48x{before}xd{after + before}xd{after}x")
         # header, tau[j], compute_ns (TORQUE: <6dq after the header)
-        self._torque = struct.Struct(f"<BBHIddq{before}xd{after}x8x")
+        self.torque = struct.Struct(f"<HHIddq{before}xd{after}x8x")
 
-    def sample(self, payload: bytes) -> tuple[int, float, float, int, float, float] | None:
-        layout = self._sample
-        if len(payload) != layout.size:
-            return None
-        ver, t, joint, k, sample_time, sim_time, send_ns, q, v = layout.unpack(payload)
-        if ver != PROTOCOL_VERSION or t != _SAMPLE or (joint >= 6 and joint != ALL_JOINTS):
-            return None
-        return k, sample_time, sim_time, send_ns, q, v
 
-    def torque(self, payload: bytes) -> tuple[int, float, int, float] | None:
-        layout = self._torque
-        if len(payload) != layout.size:
-            return None
-        ver, t, joint, k, _, sim_time, send_ns, tau = layout.unpack(payload)
-        if ver != PROTOCOL_VERSION or t != _TORQUE or (joint >= 6 and joint != ALL_JOINTS):
-            return None
-        return k, sim_time, send_ns, tau
+SAMPLE_TAG = PROTOCOL_VERSION | _SAMPLE << 8
+TORQUE_TAG = PROTOCOL_VERSION | _TORQUE << 8
 
 
 def encode_torque(
