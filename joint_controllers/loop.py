@@ -118,9 +118,8 @@ class JointLoop(RoleNode):
         return self.state is _ACTIVE and self.controller is not None and self.rec is not None
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """The tick's SAMPLE and τ(k) straight to their handlers, read inline (JointReader: one
-        unpack, no call, the same values as `decode`'s); anything else, or what the inline test
-        does not take, through Node.handle (decode, its counted drops, on_message)."""
+        """The tick's SAMPLE and τ(k) read inline (JointReader: decode's values) to their handlers;
+        anything else, or what the inline test refuses, through Node.handle (decode, on_message)."""
         if key == self.sample_key:
             if len(payload) == self._sample_size:
                 tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
