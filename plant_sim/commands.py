@@ -67,6 +67,9 @@ def blank_row() -> dict[str, list[float] | list[int]]:
     return {f: [-1] * 6 if f.endswith("_ns") else [math.nan] * 6 for f in COMMAND_FIELDS}
 
 
+_BLANK = blank_row()  # (flush copies from it: never written)
+
+
 @functools.lru_cache(maxsize=64)  # (six keys a run; a bound against keys a hostile peer makes up)
 def key_joint(key: str) -> int | None:
     """The 0-based joint a command key names (…/command/{j}, 1-based), None if it names none."""
@@ -153,10 +156,13 @@ class CommandIntake:
     def flush(self, rec: dict[str, np.ndarray]) -> None:
         """Write the current tick's `row` into `rec` (one write per field), if anything is in it;
         later inputs of that tick go straight into `rec` (until new_tick names the next)."""
-        if self._row_written and 0 <= self.row_k < len(rec["tau"]):
+        if self._row_written:
+            record = 0 <= self.row_k < len(rec["tau"])
             for field, values in self.row.items():
-                rec[field][self.row_k] = values
-        self.row, self._row_written, self.row_k = blank_row(), False, -1
+                if record:
+                    rec[field][self.row_k] = values
+                values[:] = _BLANK[field]  # unfilled again, in place (no new lists a tick)
+        self._row_written, self.row_k = False, -1
 
     def owes(self, j: int, kc: int, k: int) -> bool:
         """Whether an input of tick kc is joint j's next (else it is stale: counted, not taken);

@@ -247,15 +247,20 @@ class Plant:
         total = self._tau_sum
         total[:] = 0.0
         if stop_from is None and not self._braked.any():
-            for i in range(n):  # the plain path: nothing here may change (bit-identical runs)
+            # the plain path (nothing here may change the physics: bit-identical runs): the held
+            # torques change only at an event's substep, so each stretch between two of those is
+            # one mj_step call of that many substeps (nstep: the same steps, one call)
+            starts = [0, *sorted({s for ev in pending for s, _ in ev if 0 < s < n})]
+            for a, b in zip(starts, [*starts[1:], n], strict=True):
                 for j in range(6):
                     ev = pending[j]
-                    while ev and ev[0][0] <= i:
+                    while ev and ev[0][0] <= a:
                         tau = ev.pop(0)[1]
                         held[j] = self.clamp_one(j, tau)
                 ctrl[:] = held
-                total += held
-                mujoco.mj_step(self.model, self.data)
+                for _ in range(b - a):
+                    total += held
+                mujoco.mj_step(self.model, self.data, b - a)
         else:
             braked = self._braked
             first_stop = n if stop_from is None else stop_from
