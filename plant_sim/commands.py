@@ -62,7 +62,7 @@ COMMAND_FIELDS = (
 )
 
 
-def blank_row() -> dict[str, list[float] | list[int]]:
+def blank_row() -> dict[str, list[Any]]:
     """A tick's COMMAND_FIELDS as the Recorder leaves them unfilled: -1 for *_ns, else NaN."""
     return {f: [-1] * 6 if f.endswith("_ns") else [math.nan] * 6 for f in COMMAND_FIELDS}
 
