@@ -272,6 +272,8 @@ class Node(RoleHooks):
         if command == "activate":
             self._cpu0, self._wall0 = time.process_time(), time.monotonic()
             hold_gc(self.gc_mode)
+        if command in ("activate", "deactivate"):  # (the telemetry after it: not at the tick's policy)
+            self.tick_policy(command == "activate")
         try:
             getattr(self, f"on_{command}")(body)
         except Exception as e:
@@ -279,6 +281,8 @@ class Node(RoleHooks):
             return
         self.state = nxt
         self.publish_status(ack=command, run=body.run_index, **self.status_extra(), **self.ack_extra(command))
+
+    def tick_policy(self, active: bool) -> None: ...  # the tick's scheduling (RoleNode's: SCHED_FIFO)
 
     def activity_meta(self) -> dict[str, Any]:
         """CPU seconds used and wall seconds elapsed since the last activate (for telemetry)."""
@@ -304,6 +308,22 @@ class Node(RoleHooks):
     def close(self) -> None:
         self._heartbeat.stop(join=False)
         self.transport.close()
+
+
+def set_fifo(priority: int) -> str:
+    """Every thread of this process to SCHED_FIFO at `priority` (0: back to the normal
+    scheduler, SCHED_OTHER); threads started later inherit their creator's. What took effect:
+    the priority, or "not applied: …" (without the right: not root) — the role goes on."""
+    policy = os.SCHED_FIFO if priority else os.SCHED_OTHER
+    param = os.sched_param(priority)
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), policy, param)
+        except ProcessLookupError:
+            continue  # that thread ended meanwhile
+        except OSError as e:
+            return f"not applied: {e}"
+    return str(priority) if priority else "SCHED_OTHER"
 
 
 def hold_gc(mode: str) -> None:
@@ -406,12 +426,28 @@ class RoleNode(Node):
         # it (or an earlier one) woke, before this one's bookkeeping (RealtimeKnobs.yield_after_send)
         yields = runtime.clock == "realtime" and runtime.knobs.yield_after_send
         self.yield_cpu: Callable[[], None] = os.sched_yield if yields else _stay
+        # realtime: SCHED_FIFO (RealtimeKnobs.sched_fifo) while ACTIVE, every thread; not the
+        # supervisor, which does not tick (its work must never hold a CPU the tick needs)
+        realtime_node = runtime.clock == "realtime" and name != "supervisor"
+        self.fifo_priority = runtime.knobs.sched_fifo if realtime_node else 0
+        self.fifo_said = ""  # what the last tick_policy took effect as
         # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
         # is declared and the tick path pays one test of live_pub (bus.model.config.LiveConfig).
         self.live_every = runtime.live.every(sim.period)
         self.live_pub: Publisher | None = None
         if runtime.live.enabled and name != "supervisor":
             self.live_pub = transport.publisher(self.keys.live(name), reliable=False)
+
+    def tick_policy(self, active: bool) -> None:
+        """SCHED_FIFO at fifo_priority for every thread of this process from activate, the normal
+        scheduler again from deactivate (set_fifo). Not before: a role's start (imports, its
+        model, the bus) and its telemetry would hold its pinned CPU for seconds at that priority
+        and starve every thread there, heartbeats included (a trace of a run's start: 0.7 s)."""
+        if self.fifo_priority:
+            said = set_fifo(self.fifo_priority if active else 0)
+            if said.startswith("not applied") and said != self.fifo_said:
+                print(f"{self.name}: SCHED_FIFO {said}", file=sys.stderr, flush=True)
+            self.fifo_said = said
 
     def _supervisor_alive(self, key: str, payload: bytes) -> None:
         self.supervisor_seen = time.monotonic()  # (no decode: any STATUS on its key will do)

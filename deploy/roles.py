@@ -63,9 +63,10 @@ def hold_cpu_latency(limit_us: int, device: str = CPU_LATENCY_DEVICE) -> str:
 
 
 def apply_knobs(knobs: Any, node: str, clock: str) -> dict[str, str]:
-    """Apply CPU affinity (cpu_affinity; in realtime the pin_cpus layout), SCHED_FIFO (realtime
-    only), timer slack and the CPU latency limit to this process (before it starts threads:
-    they inherit the policy); say what took effect."""
+    """Apply CPU affinity (cpu_affinity; in realtime the pin_cpus layout), timer slack and the
+    CPU latency limit to this process (before it starts threads: they inherit them); say what
+    took effect. SCHED_FIFO (realtime, the tick's nodes) comes at activate, on every thread
+    (bus.node: RoleNode.tick_policy): said here as "N while active"."""
     import ctypes
     import os
 
@@ -79,12 +80,8 @@ def apply_knobs(knobs: Any, node: str, clock: str) -> dict[str, str]:
             applied["cpus"] = ",".join(map(str, cpus))
         except OSError as e:
             applied["cpus"] = f"not applied: {e}"
-    if knobs.sched_fifo and clock == "realtime":
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(knobs.sched_fifo))
-            applied["sched_fifo"] = str(knobs.sched_fifo)
-        except (OSError, PermissionError) as e:
-            applied["sched_fifo"] = f"not applied: {e}"
+    if knobs.sched_fifo and clock == "realtime" and node != "supervisor":
+        applied["sched_fifo"] = f"{knobs.sched_fifo} while active"  # (RoleNode.tick_policy)
     if knobs.timer_slack_ns is not None:
         libc = ctypes.CDLL(None, use_errno=True)
         ok = libc.prctl(29, ctypes.c_ulong(knobs.timer_slack_ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK

@@ -1,5 +1,6 @@
-"""The knob sched_fifo: a realtime run's processes run SCHED_FIFO at one priority (root), a
-lockstep run's never; its flag and its check; what a process says when it may not."""
+"""The knob sched_fifo: a realtime run's tick nodes run SCHED_FIFO at one priority (root), every
+thread, while ACTIVE only (their start and their telemetry at the normal scheduler); the
+supervisor and a lockstep run's never; its flag and its check; what a process says when it may not."""
 
 import os
 import subprocess
@@ -8,37 +9,74 @@ import sys
 import pytest
 
 from bus.model.config import DEFAULT_SCHED_FIFO, ConfigError, RealtimeKnobs
-from deploy import roles
+from bus.node import set_fifo
 from deploy.cli import build_parser, runtime_from_args
 
 ROOT = os.geteuid() == 0
 
 
-def _policy_after(knobs: RealtimeKnobs, clock: str) -> tuple[dict[str, str], int, int]:
-    """apply_knobs in a child process (its policy must not leak into the test runner): what it
-    said, the child's policy and priority afterwards."""
+def _said(knobs: RealtimeKnobs, node: str, clock: str) -> dict[str, str]:
+    """What apply_knobs says for `node` (in a child process: nothing it applies may leak into the
+    test runner), and the child's policy afterwards (SCHED_FIFO is not applied at start)."""
     code = (
-        "import os, sys; from bus.model.config import RealtimeKnobs; from deploy.roles import apply_knobs; "
+        "import os; from bus.model.config import RealtimeKnobs; from deploy.roles import apply_knobs; "
         f"said = apply_knobs(RealtimeKnobs(sched_fifo={knobs.sched_fifo}, cpu_latency_us=None, "
-        "pin_cpus=False), "
-        f"'joint1', {clock!r}); "
-        "print(repr(said), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"
+        f"pin_cpus=False), {node!r}, {clock!r}); print(repr(said), os.sched_getscheduler(0))"
     )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, check=True)
+    said, policy = out.stdout.rsplit(maxsplit=1)
+    assert int(policy) == os.SCHED_OTHER  # at start, the normal scheduler whatever the knob
+    return eval(said)  # noqa: S307 (our own child's repr)
+
+
+def test_the_tick_nodes_say_fifo_while_active_in_realtime_only_and_the_supervisor_never():
+    assert _said(RealtimeKnobs(), "joint1", "realtime") == {
+        "sched_fifo": f"{DEFAULT_SCHED_FIFO} while active"
+    }
+    assert "sched_fifo" not in _said(RealtimeKnobs(), "joint1", "lockstep")
+    assert "sched_fifo" not in _said(RealtimeKnobs(sched_fifo=0), "plant", "realtime")
+    assert "sched_fifo" not in _said(RealtimeKnobs(), "supervisor", "realtime")
+
+
+#: a child process: a realtime joint on an inproc bus, with a thread started before activate;
+#: its threads' policies before activate, while active, after deactivate
+ACTIVE_POLICIES = """
+import os, threading
+from bench.joint_tick import active_joint
+from bus.model.config import RealtimeKnobs, RuntimeConfig
+from bus.wire import messages as m
+def policies():
+    return sorted({os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")})
+stop = threading.Event()
+threading.Thread(target=stop.wait, daemon=True).start()  # a thread started before activate
+knobs = RealtimeKnobs(sched_fifo=%d, cpu_latency_us=None, pin_cpus=False)
+runtime = RuntimeConfig(clock="realtime", knobs=knobs)
+before = policies()
+node = active_joint(0.002, 10, runtime, hub="test-sched-fifo")
+active = policies()
+prio = os.sched_getparam(0).sched_priority
+node.handle("c", m.encode_json(m.MessageType.CONTROL, {"command": "deactivate"}, 0), 0)
+print(before, active, prio, policies(), repr(node.fifo_said))
+stop.set(); node.close()
+"""
+
+
+def _policies(priority: int) -> str:
     out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=30, check=True
-    ).stdout.rsplit(maxsplit=2)
-    return eval(out[0]), int(out[1]), int(out[2])  # noqa: S307 (our own child's repr)
+        [sys.executable, "-c", ACTIVE_POLICIES % priority],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    return out.stdout.strip()
 
 
 @pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root (CI runs as root)")
-def test_realtime_runs_fifo_at_the_default_priority_and_lockstep_never():
-    said, policy, priority = _policy_after(RealtimeKnobs(), "realtime")
-    assert (policy, priority) == (os.SCHED_FIFO, DEFAULT_SCHED_FIFO)
-    assert said == {"sched_fifo": str(DEFAULT_SCHED_FIFO)}
-    said, policy, _ = _policy_after(RealtimeKnobs(), "lockstep")
-    assert policy == os.SCHED_OTHER and "sched_fifo" not in said
-    said, policy, _ = _policy_after(RealtimeKnobs(sched_fifo=0), "realtime")
-    assert policy == os.SCHED_OTHER and "sched_fifo" not in said
+def test_a_realtime_node_runs_every_thread_fifo_while_active_and_the_normal_scheduler_otherwise():
+    other, fifo = os.SCHED_OTHER, os.SCHED_FIFO
+    assert _policies(DEFAULT_SCHED_FIFO) == f"[{other}] [{fifo}] {DEFAULT_SCHED_FIFO} [{other}] 'SCHED_OTHER'"
+    assert _policies(0) == f"[{other}] [{other}] 0 [{other}] ''"  # the knob off: never
 
 
 def test_without_the_right_it_says_so_and_goes_on(monkeypatch):
@@ -46,8 +84,7 @@ def test_without_the_right_it_says_so_and_goes_on(monkeypatch):
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refused)
-    said = roles.apply_knobs(RealtimeKnobs(cpu_latency_us=None, pin_cpus=False), "plant", "realtime")
-    assert said["sched_fifo"].startswith("not applied: ")
+    assert set_fifo(DEFAULT_SCHED_FIFO).startswith("not applied: ")
 
 
 @pytest.mark.parametrize(
