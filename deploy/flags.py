@@ -157,8 +157,9 @@ RUNTIME_FLAGS = (
          f"to τ published (default {DYNAMICS_BUDGET_FRACTION:g} T)", parse_duration),
     Flag("runtime.knobs.gc_mode", "--gc", "freeze: gc.freeze() + gc.disable() in every process while the "
          "arm is active", extra={"choices": ("default", "freeze")}),
-    Flag("runtime.knobs.sched_fifo", "--sched-fifo", "realtime: every process runs SCHED_FIFO at this "
-         "priority (root only; default {default}; 0 = the normal scheduler); lockstep never does", int,
+    Flag("runtime.knobs.sched_fifo", "--sched-fifo", "realtime: the plant, dynamics server and joints "
+         "run SCHED_FIFO at this priority while the arm is active (root only; default {default}; 0 = the "
+         "normal scheduler); the supervisor and lockstep never do", int,
          extra={"metavar": "PRIO"}),
     Flag("runtime.knobs.pin_cpus", "--no-pin-cpus", "realtime: leave every process free to run on any "
          "CPU; without it each is pinned to one, the nodes spread over the CPUs (RealtimeKnobs.pin_cpus)",

@@ -545,13 +545,17 @@ class RealtimeKnobs:
       (`RoleNode.yield_cpu`). Lockstep never yields.
     gc_mode: "default", or "freeze": gc.freeze() + gc.disable() while ACTIVE (a full collection
       here takes 4-150 ms), collected and re-enabled at deactivate.
-    sched_fifo: SCHED_FIFO priority (1-99) of every node in realtime (root only), 0 = the normal
-      scheduler. At one priority a process woken by a message waits for a free CPU instead of
-      preempting its sender, so a fan-out (the plant's six samples, the dynamics server's six
-      torques) goes out whole and each process runs its handler to the end: on 2 CPUs the
-      handlers run two at a time instead of interleaved. The kernel keeps 5 % of each CPU for
-      other tasks (kernel.sched_rt_runtime_us). Lockstep never uses it: its processes run flat
-      out one after another, and nine FIFO processes would then leave little to everything else.
+    sched_fifo: SCHED_FIFO priority (1-99) in realtime (root only), 0 = the normal scheduler: of
+      the plant, the dynamics server and the joints, every thread, while ACTIVE (bus.node:
+      RoleNode.tick_policy; their start and telemetry, and the supervisor, at the normal
+      scheduler, which shares a CPU among its threads: at FIFO a role's start held its pinned
+      CPU for up to 0.7 s and its threads waited 2.4 s). At one priority a process woken by a
+      message waits for a free CPU instead of preempting its sender, so a fan-out (the plant's
+      six samples, the dynamics server's six torques) goes out whole and each process runs its
+      handler to the end: on 2 CPUs the handlers run two at a time instead of interleaved. The
+      kernel keeps 5 % of each CPU for other tasks (kernel.sched_rt_runtime_us). Lockstep never
+      uses it: its processes run flat out one after another, and nine FIFO processes would then
+      leave little to everything else.
     timer_slack_ns: prctl(PR_SET_TIMERSLACK) for every node; None = the kernel's 50 µs.
     cpu_latency_us: every node holds this CPU wake-up latency limit (µs) for its lifetime
       (PM QoS: /dev/cpu_dma_latency, as cyclictest does; root only), so an idle CPU waits for the
