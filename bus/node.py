@@ -426,10 +426,6 @@ class RoleNode(Node):
         # it (or an earlier one) woke, before this one's bookkeeping (RealtimeKnobs.yield_after_send)
         yields = runtime.clock == "realtime" and runtime.knobs.yield_after_send
         self.yield_cpu: Callable[[], None] = os.sched_yield if yields else _stay
-        # realtime: SCHED_FIFO (RealtimeKnobs.sched_fifo) while ACTIVE, every thread; not the
-        # supervisor, which does not tick (its work must never hold a CPU the tick needs)
-        realtime_node = runtime.clock == "realtime" and name != "supervisor"
-        self.fifo_priority = runtime.knobs.sched_fifo if realtime_node else 0
         self.fifo_said = ""  # what the last tick_policy took effect as
         # The live view (--live): every live_every-th row goes out on live/{node}; off, nothing
         # is declared and the tick path pays one test of live_pub (bus.model.config.LiveConfig).
@@ -437,6 +433,12 @@ class RoleNode(Node):
         self.live_pub: Publisher | None = None
         if runtime.live.enabled and name != "supervisor":
             self.live_pub = transport.publisher(self.keys.live(name), reliable=False)
+
+    #: SCHED_FIFO priority of this process's threads while ACTIVE, 0: none. The process shell
+    #: sets it for the tick's nodes in realtime (deploy.roles: RealtimeKnobs.sched_fifo; never the
+    #: supervisor, which does not tick); a node built inside another process (a test, a bench)
+    #: keeps 0 and never changes that process's scheduling.
+    fifo_priority = 0
 
     def tick_policy(self, active: bool) -> None:
         """SCHED_FIFO at fifo_priority for every thread of this process from activate, the normal

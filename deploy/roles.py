@@ -163,6 +163,8 @@ def main(
         else:
             print(f"ddarm role: unknown role {role!r}", file=sys.stderr)
             return ExitCode.BAD_INPUT
+        if runtime.clock == "realtime":  # SCHED_FIFO while ACTIVE (RoleNode.tick_policy)
+            node.fifo_priority = runtime.knobs.sched_fifo
         _serve_profiled(node, node_name)
     return ExitCode.OK
 

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from bus.model.config import DEFAULT_SCHED_FIFO, ConfigError, RealtimeKnobs
+from bench.joint_tick import active_joint
+from bus.model.config import DEFAULT_SCHED_FIFO, ConfigError, RealtimeKnobs, RuntimeConfig
 from bus.node import set_fifo
 from deploy.cli import build_parser, runtime_from_args
 
@@ -49,8 +50,9 @@ def policies():
     return sorted({os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")})
 stop = threading.Event()
 threading.Thread(target=stop.wait, daemon=True).start()  # a thread started before activate
-knobs = RealtimeKnobs(sched_fifo=%d, cpu_latency_us=None, pin_cpus=False)
-runtime = RuntimeConfig(clock="realtime", knobs=knobs)
+from joint_controllers.node import JointNode
+JointNode.fifo_priority = %d  # as deploy.roles sets it on a realtime role (this process only)
+runtime = RuntimeConfig(clock="realtime", knobs=RealtimeKnobs(cpu_latency_us=None, pin_cpus=False))
 before = policies()
 node = active_joint(0.002, 10, runtime, hub="test-sched-fifo")
 active = policies()
@@ -77,6 +79,15 @@ def test_a_realtime_node_runs_every_thread_fifo_while_active_and_the_normal_sche
     other, fifo = os.SCHED_OTHER, os.SCHED_FIFO
     assert _policies(DEFAULT_SCHED_FIFO) == f"[{other}] [{fifo}] {DEFAULT_SCHED_FIFO} [{other}] 'SCHED_OTHER'"
     assert _policies(0) == f"[{other}] [{other}] 0 [{other}] ''"  # the knob off: never
+
+
+def test_a_node_built_in_another_process_never_changes_its_scheduling():
+    """A test or a bench that activates a realtime node in process keeps its own policy (only the
+    role's process shell, deploy.roles, gives a node its fifo_priority)."""
+    node = active_joint(0.002, 10, RuntimeConfig(clock="realtime"), hub="test-sched-fifo-in-process")
+    assert node.fifo_priority == 0 and node.fifo_said == ""
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    node.close()
 
 
 def test_without_the_right_it_says_so_and_goes_on(monkeypatch):
