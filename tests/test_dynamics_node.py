@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from bench.dynamics_tick import active_dynamics
-from bus.errors import ProtocolError, ProtocolVersionError
 from bus.wire import messages as m
 
 T = 0.002
@@ -78,26 +77,3 @@ def test_a_damaged_state_is_never_filed_and_a_lost_one_holds_the_last_ticks_inpu
     assert node.counters["lost_inputs"] == 1
     np.testing.assert_array_equal(m.decode(hand_off.payload).tau, node.model.torque("CT", q, v, u))
     node.close()
-
-
-def test_the_inline_state_layout_takes_what_decode_takes_with_the_same_values():
-    """STATE_INLINE + STATE_TAG (the dynamics server's read) against decode, every byte flipped."""
-    state = m.encode_joint_state(4, 9, 0.018, 0.0191, 6, 1 / 7, -2.5, 1e-300)
-    variants = [state, state[:-1], state + b"\0", m.encode_command(3, 9, 0.0, 0.0, 5, 1.0, 0)]
-    variants += [state[:i] + bytes([state[i] ^ 0x41]) + state[i + 1 :] for i in range(len(state))]
-    for payload in variants:
-        try:
-            msg = m.decode(payload)
-        except (ProtocolError, ProtocolVersionError):
-            msg = None
-        taken = None
-        if len(payload) == m.STATE_INLINE.size:
-            tag, j, k, sample_time, sim_time, send_ns, q, v, u = m.STATE_INLINE.unpack(payload)
-            if tag == m.STATE_TAG and j < 6:
-                taken = (j, k, sample_time, sim_time, send_ns, q, v, u)
-        if isinstance(msg, m.JointStateMsg):
-            h = msg.header
-            want = (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u)
-            assert repr(taken) == repr(want) == repr(m.decode_joint_state(payload))
-        else:
-            assert taken is None and m.decode_joint_state(payload) is None

@@ -87,29 +87,54 @@ def test_telemetry_carries_a_file_and_refuses_paths_and_damaged_bytes():
         m.decode(good[: m.HEADER.size + 2])
 
 
-def test_the_inline_command_layout_takes_what_decode_takes_with_the_same_values():
-    """COMMAND_INLINE + COMMAND_TAG (the plant's read) against decode, every byte of a COMMAND flipped."""
-    command = m.encode_command(3, 9, 0.018, 0.0191, 6, -12.5, m.FLAG_FALLBACK)
-    variants = [command, command[:-1], command + b"\0", m.encode_torque(9, 0.0, 0.0, 5, [0.0] * 6, 1)]
-    variants += [m.encode_joint_state(3, 9, 0.018, 0.0191, 6, 1.0, 2.0, 3.0)[: m.COMMAND_INLINE.size]]
-    variants += [command[:i] + bytes([command[i] ^ 0x41]) + command[i + 1 :] for i in range(len(command))]
+def _inline_reads(
+    base: bytes, others: list[bytes], layout, tag: int
+) -> list[tuple[m.Message | None, tuple | None]]:
+    """(decode's message or None, what the inline read of `layout`/`tag` takes or None) for `base`,
+    it a byte short and long, `others`, and `base` with each byte flipped in turn."""
+    variants = [base, base[:-1], base + b"\0", *others]
+    variants += [base[:i] + bytes([base[i] ^ 0x41]) + base[i + 1 :] for i in range(len(base))]
+    out = []
     for payload in variants:
         try:
             msg = m.decode(payload)
         except (ProtocolError, ProtocolVersionError):
             msg = None
         taken = None
-        if len(payload) == m.COMMAND_INLINE.size:
-            tag, j, k, sample_time, sim_time, send_ns, tau, flags = m.COMMAND_INLINE.unpack(payload)
-            if tag == m.COMMAND_TAG and j < 6:
-                taken = (j, k, sample_time, sim_time, send_ns, tau, flags)
+        if len(payload) == layout.size:
+            fields = layout.unpack(payload)
+            if fields[0] == tag and fields[1] < 6:
+                taken = fields[1:]
+        out.append((payload, msg, taken))
+    return out
+
+
+def test_the_inline_command_layout_takes_what_decode_takes_with_the_same_values():
+    """COMMAND_INLINE + COMMAND_TAG (the plant's read) against decode, every byte of a COMMAND flipped."""
+    command = m.encode_command(3, 9, 0.018, 0.0191, 6, -12.5, m.FLAG_FALLBACK)
+    others = [m.encode_torque(9, 0.0, 0.0, 5, [0.0] * 6, 1)]
+    others += [m.encode_joint_state(3, 9, 0.018, 0.0191, 6, 1.0, 2.0, 3.0)[: m.COMMAND_INLINE.size]]
+    for _, msg, taken in _inline_reads(command, others, m.COMMAND_INLINE, m.COMMAND_TAG):
         if isinstance(msg, m.CommandMsg):
             h = msg.header
-            assert repr(taken) == repr(
-                (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.tau, msg.flags)
-            )
+            want = (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.tau, msg.flags)
+            assert repr(taken) == repr(want)
         else:
             assert taken is None
+
+
+def test_the_inline_state_layout_takes_what_decode_takes_with_the_same_values():
+    """STATE_INLINE + STATE_TAG (the dynamics server's read) against decode and decode_joint_state,
+    every byte of a JOINT_STATE flipped."""
+    state = m.encode_joint_state(4, 9, 0.018, 0.0191, 6, 1 / 7, -2.5, 1e-300)
+    others = [m.encode_command(3, 9, 0.0, 0.0, 5, 1.0, 0)]
+    for payload, msg, taken in _inline_reads(state, others, m.STATE_INLINE, m.STATE_TAG):
+        if isinstance(msg, m.JointStateMsg):
+            h = msg.header
+            want = (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u)
+            assert repr(taken) == repr(want) == repr(m.decode_joint_state(payload))
+        else:
+            assert taken is None and m.decode_joint_state(payload) is None
 
 
 def test_the_whole_message_layouts_are_the_header_and_the_payload():
