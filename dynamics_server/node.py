@@ -50,17 +50,29 @@ _STATE_SIZE, _unpack_state = STATE_INLINE.size, STATE_INLINE.unpack
 
 #: the mask of a tick whose six inputs are in (bit j: joint j's)
 ALL_SIX = (1 << 6) - 1
+#: the record's arrays a computed tick fills, in _compute's order
+ROW_FIELDS = ("tau", "q", "v_hat", "state_latency_ns", "complete_ns", "publish_ns", "compute_ns")
 
 
 class _Slot:
-    """Tick k's inputs as they come: values = [q_0..q_5, v̂_0..v̂_5, u_0..u_5] (rad, rad/s,
-    rad/s²; one list, one numpy array at completion), mask (bit j: joint j's input is in),
-    latency_ns (each state hop's, LATENCY_NOT_MEASURED without a send time; -1 while missing)."""
+    """Tick k's inputs as they come: `inputs` = [q_0..q_5, v̂_0..v̂_5, u_0..u_5] (rad, rad/s,
+    rad/s²) in one float64 array, written through `put` (its memoryview: a float stored with no
+    numpy call) and read as the views q, v, u (Pinocchio's arguments, no copy at completion);
+    mask (bit j: joint j's input is in), latency_ns (each state hop's, LATENCY_NOT_MEASURED
+    without a send time; -1 while missing). A slot is reused for a later tick (`reset`): no
+    array is made on the tick."""
 
-    __slots__ = ("values", "mask", "latency_ns", "sim_time", "sample_time")
+    __slots__ = ("inputs", "put", "q", "v", "u", "mask", "latency_ns", "sim_time", "sample_time")
 
-    def __init__(self, sample_time: float) -> None:
-        self.values = [0.0] * 18
+    def __init__(self) -> None:
+        self.inputs = np.zeros(18)
+        self.put = memoryview(self.inputs)  # type: ignore[arg-type]
+        self.q, self.v, self.u = self.inputs[:6], self.inputs[6:12], self.inputs[12:]
+        self.reset(0.0)
+
+    def reset(self, sample_time: float) -> None:
+        """Empty, for a tick sampled at sample_time (its old values stay until overwritten: all
+        18 are before the mask is complete)."""
         self.mask = 0
         self.latency_ns = [-1] * 6
         self.sim_time = 0.0
@@ -83,17 +95,20 @@ class DynamicsNode(RoleNode):
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
         self.listen(self.keys.start)  # the warm start's start tick (realtime)
         self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
-        self.slots: dict[int, _Slot] = {}
+        self.slots: dict[int, _Slot] = {}  # the ticks open, by wire tick
+        self.spare: list[_Slot] = []  # slots to reuse
+        self.last = _Slot()  # the slot of the last tick computed: its inputs (held for a lost state)
         self.newest_computed = -1  # wire tick of the newest τ sent
         self.rec: Recorder | None = None
+        self.rows: tuple[np.ndarray, ...] = ()  # the record's arrays a tick fills (ROW_FIELDS)
         self.counters.update(
             computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
         )
-        self.last_values = [0.0] * 18  # the inputs of the last tick computed (as _Slot.values)
         # τ(k)'s simulated send time is its inputs' + the torque hop's latency + a slow Marinco's
         # time; that time is spent busy (ns) in realtime
         self.torque_delay = runtime.latency("torque") + runtime.dynamics_slow
         self.busy_ns = round(runtime.dynamics_slow * 1e9) if runtime.clock == "realtime" else 0
+        self.budget_ns = self.deadlines.dynamics_budget * 1e9
 
     def on_configure(self, body: Control) -> None:
         assert body.label and body.scheme and body.n_ticks  # (CONTROL_NEEDS)
@@ -101,13 +116,15 @@ class DynamicsNode(RoleNode):
         self.scheme = Scheme.parse(body.scheme)
         self.torque_law, self.uses_server = self.scheme.torque_law, self.scheme.uses_dynamics_server
         self.n_ticks = body.n_ticks
+        self.spare += self.slots.values()
         self.slots = {}
         self.newest_computed = -1
         self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
+        self.rows = tuple(self.rec[name] for name in ROW_FIELDS)
         self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
-        self.last_values = [0.0] * 18
+        self.last.inputs[:] = 0.0
 
     def on_deactivate(self, body: Control) -> None:
         if self.rec is not None:
@@ -140,8 +157,8 @@ class DynamicsNode(RoleNode):
             slot = self._open_slot(k, sample_time)
             if slot is None:
                 return
-        values = slot.values
-        values[j], values[6 + j], values[12 + j] = q, v_hat, u
+        put = slot.put
+        put[j], put[6 + j], put[12 + j] = q, v_hat, u
         slot.latency_ns[j] = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
         if sim_time > slot.sim_time:
             slot.sim_time = sim_time
@@ -159,7 +176,7 @@ class DynamicsNode(RoleNode):
             return
         if isinstance(msg, LostMsg) and msg.lost_type == MessageType.JOINT_STATE and msg.header.joint < 6:
             self.counters["lost_inputs"] += 1
-            h, held = msg.header, self.last_values
+            h, held = msg.header, self.last.inputs.tolist()
             payload = encode_joint_state(h.joint, h.k, h.sample_time, h.sim_time, 0, *held[h.joint :: 6])
             self.handle(key, payload, recv_ns)
 
@@ -180,7 +197,9 @@ class DynamicsNode(RoleNode):
         if k > newest + MAX_TICKS_AHEAD and newest >= 0:
             self.counters["stray"] += 1  # far in the future: no joint sends that (a forged tick)
             return None
-        slot = self.slots[k] = _Slot(sample_time)
+        slot = self.spare.pop() if self.spare else _Slot()
+        slot.reset(sample_time)
+        self.slots[k] = slot
         return slot
 
     def _fill_parts(self, rec: Recorder) -> None:
@@ -197,9 +216,8 @@ class DynamicsNode(RoleNode):
         the base is not named or k is before it: computed and sent all the same, not counted)."""
         assert self.rec is not None
         t0 = time.perf_counter_ns()
-        inputs = np.array(slot.values)  # q, v̂, u: views of one array
-        q, v = inputs[:6], inputs[6:12]
-        tau = self.model.torque(self.torque_law, q, v, inputs[12:])  # its parts after the send
+        q, v = slot.q, slot.v
+        tau = self.model.torque(self.torque_law, q, v, slot.u)  # its parts after the send
         if self.busy_ns:  # a slow Marinco (fault injection, realtime): busy
             end = t0 + self.busy_ns
             while time.perf_counter_ns() < end:
@@ -211,20 +229,18 @@ class DynamicsNode(RoleNode):
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
         self.yield_cpu()  # the joints' τ handlers on this CPU: before the records
-        self.last_values = slot.values
+        del self.slots[k]
+        self.spare.append(self.last)
+        self.last = slot
+        self.newest_computed = k
         base = self.base
-        row = None if base is None or k < base else k - base
-        if row is not None:
-            rec = self.rec
-            rec["tau"][row], rec["q"][row], rec["v_hat"][row] = tau, q, v  # (its parts: _fill_parts)
-            rec["state_latency_ns"][row] = slot.latency_ns
-            rec["complete_ns"][row], rec["publish_ns"][row], rec["compute_ns"][row] = (
-                complete_ns,
-                publish_ns,
-                compute_ns,
-            )
+        if base is not None and k >= base:  # row k − base
+            row = k - base
+            tau_r, q_r, v_r, latency_r, complete_r, publish_r, compute_r = self.rows
+            tau_r[row], q_r[row], v_r[row], latency_r[row] = tau, q, v, slot.latency_ns  # (parts: later)
+            complete_r[row], publish_r[row], compute_r[row] = complete_ns, publish_ns, compute_ns
             self.counters["computed"] += 1
-            if publish_ns - complete_ns > self.deadlines.dynamics_budget * 1e9:
+            if publish_ns - complete_ns > self.budget_ns:
                 self.counters["budget_misses"] += 1
             if self.live_pub is not None and row % self.live_every == 0:  # after τ(k): off its path
                 self.live_pub.put(
@@ -232,17 +248,22 @@ class DynamicsNode(RoleNode):
                         row,
                         slot.sample_time,
                         time.monotonic_ns(),
-                        rec["state_latency_ns"][row],
+                        latency_r[row],
                         compute_ns,
                         self.counters["budget_misses"],
                         self.counters["computed"],
                         v_hat=v.tolist(),
                     )
                 )
-        del self.slots[k]
-        self.newest_computed = k
+        if self.slots:  # older ticks still open: they never complete
+            self._drop_before(k)
+
+    def _drop_before(self, k: int) -> None:
+        """Drop the open ticks before k (counted incomplete; the hops that came recorded)."""
+        assert self.rec is not None
         for old in [t for t in self.slots if t < k]:
             partial = self.slots.pop(old)
             self.counters["incomplete"] += 1
-            if self.base is not None and 0 <= old - self.base < self.n_ticks:  # the hops that came
+            if self.base is not None and 0 <= old - self.base < self.n_ticks:
                 self.rec["state_latency_ns"][old - self.base] = partial.latency_ns
+            self.spare.append(partial)
