@@ -13,25 +13,35 @@ q, v̂, u of the joints, `deploy.reference.run_scheme`) — or a realtime run's 
 --run-dir (its joints' q, v_hat, u). Each round times --calls ticks and keeps its p50 and p99;
 the figure is the median of the rounds' p99 (the target: ≤ 10 µs).
 
-The floor, measured in the same invocation: this machine stops a running process now and then
-(on this VM ~10 µs about once a millisecond, whatever runs), and a call that such a stop hits
-takes that much longer. So each round is followed by the same number of calls of a loop with no
-code of ours that spins for the round's p50 (`stall_floor`): its p99 is what the machine alone
-makes of a call that long, and the share of its calls that took ≥ 2 µs more is printed too.
+Two floors, measured in the same invocation:
+* the same work with no code of the node's (`bare_round`): the six states unpacked and filed in
+  one float64 array, Pinocchio's RNEA, the TORQUE encoded, in one loop: what decode + ID + encode
+  cost in Python and Pinocchio alone;
+* the machine's stops: this machine stops a running process now and then (on this VM ~10 µs
+  about once a millisecond, whatever runs), and a call that such a stop hits takes that much
+  longer. So each round is followed by the same number of calls of a loop with no code of ours
+  that spins for the round's p50 (`stall_floor`): its p99 is what the machine alone makes of a
+  call that long, and the share of its calls that took ≥ 2 µs more is printed too.
 
-Usage: .venv/bin/python bench/dynamics_tick.py [--calls 10000] [--rounds 3] [--run-dir D]
+And, as a realtime tick finds its caches (the process slept a period in between, other
+processes ran), --cold-calls ticks each after a sleep of T, through the node and bare (p50).
+
+Usage: .venv/bin/python bench/dynamics_tick.py [--calls 10000] [--rounds 3] [--cold-calls 500]
+       [--run-dir D]
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -40,6 +50,7 @@ from bus.model.config import RuntimeConfig, SimConfig  # noqa: E402
 from bus.transports.inproc import InProcTransport  # noqa: E402
 from bus.transports.transport import TransportConfig  # noqa: E402
 from bus.wire import messages as m  # noqa: E402
+from dynamics_server.model import InverseDynamics  # noqa: E402
 from dynamics_server.node import DynamicsNode  # noqa: E402
 
 
@@ -88,13 +99,17 @@ def active_dynamics(n_ticks: int) -> tuple[DynamicsNode, HandOff]:
     return node, hand_off
 
 
-def one_round(states: list[list[bytes]], calls: int, keys: list[str]) -> tuple[float, float]:
+def one_round(
+    states: list[list[bytes]], calls: int, keys: list[str], sleep_s: float = 0.0
+) -> tuple[float, float]:
     """p50 and p99 (µs) of the first `calls` ticks of `states` (tick k's at k) through a fresh
-    active node: six states in, τ handed off."""
+    active node: six states in, τ handed off; each after a sleep of sleep_s if > 0."""
     node, hand_off = active_dynamics(calls)
     times = np.empty(calls, dtype=np.int64)
     handle = node.handle
     for k in range(calls):
+        if sleep_s:
+            time.sleep(sleep_s)
         payloads = states[k]
         t0 = time.perf_counter_ns()
         for key, payload in zip(keys, payloads, strict=True):
@@ -103,6 +118,30 @@ def one_round(states: list[list[bytes]], calls: int, keys: list[str]) -> tuple[f
     assert node.counters["computed"] == calls, node.counters  # every tick computed and sent
     assert m.decode(hand_off.payload).header.k == calls - 1
     node.close()
+    return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+
+
+def bare_round(states: list[list[bytes]], calls: int, sleep_s: float = 0.0) -> tuple[float, float]:
+    """p50 and p99 (µs) of the same work with no code of the node's: per tick the six states
+    unpacked (STATE_INLINE) and filed in one float64 array, τ = RNEA(q, v̂, u) on the same
+    estimated model, the TORQUE encoded; each after a sleep of sleep_s if > 0."""
+    sim = SimConfig()
+    model = InverseDynamics(sim.mismatch, sim.mismatch_seed)  # the node's model
+    arm, data = model.model, model.data
+    inputs = np.zeros(18)
+    put = memoryview(inputs)  # type: ignore[arg-type]
+    q, v, u = inputs[:6], inputs[6:12], inputs[12:]
+    unpack, rnea, encode, clock = m.STATE_INLINE.unpack, pin.rnea, m.encode_torque, time.perf_counter_ns
+    times = np.empty(calls, dtype=np.int64)
+    for c in range(calls):
+        if sleep_s:
+            time.sleep(sleep_s)
+        t0 = clock()
+        for payload in states[c]:
+            _, j, k, sample_time, sim_time, _, q_j, v_j, u_j = unpack(payload)
+            put[j], put[6 + j], put[12 + j] = q_j, v_j, u_j
+        encode(k, sample_time, sim_time, 0, rnea(arm, data, q, v, u), 0)
+        times[c] = clock() - t0
     return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
 
 
@@ -126,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--calls", type=int, default=10_000, help="ticks per round (default %(default)s)")
     p.add_argument("--rounds", type=int, default=3, help="rounds; the median p99 (default %(default)s)")
+    p.add_argument(
+        "--cold-calls", type=int, default=500, help="ticks after a sleep of T each (default %(default)s)"
+    )
     p.add_argument("--run-dir", type=Path, help="take the inputs from this run's joint telemetry")
     args = p.parse_args(argv)
     q, v, u = recorded_inputs(args.run_dir)
@@ -139,23 +181,35 @@ def main(argv: list[str] | None = None) -> int:
     ]
     keys = [m.KeySpace().joint_state(j) for j in range(6)]
     one_round(states, min(1000, args.calls), keys)  # warm-up
-    rounds, floors = [], []
+    rounds, bares, floors = [], [], []
     for _ in range(args.rounds):
         rounds.append(one_round(states, args.calls, keys))
+        bares.append(bare_round(states, args.calls))
         floors.append(stall_floor(rounds[-1][0], args.calls))
+    cold_calls = min(args.cold_calls, args.calls)
+    cold = one_round(states, cold_calls, keys, sleep_s=period) if cold_calls else (math.nan,) * 2
+    cold_bare = bare_round(states, cold_calls, sleep_s=period) if cold_calls else (math.nan,) * 2
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     source = args.run_dir or "a lockstep reference of CT3 on T1"
     print(
         f"dynamics server, one tick in process (6 states through DynamicsNode.handle → τ handed off); {when}"
     )
     print(f"inputs: {len(q)} recorded ticks from {source}; {args.calls} calls a round")
-    print("| round | p50 (µs) | p99 (µs) | floor: a spin of the p50, p99 (µs) | floor: share ≥ 2 µs over |")
-    print("| ---: | ---: | ---: | ---: | ---: |")
-    for i, ((p50, p99), (f99, share)) in enumerate(zip(rounds, floors, strict=True), 1):
-        print(f"| {i} | {p50:.1f} | {p99:.1f} | {f99:.1f} | {share:.4f} |")
+    print(
+        "| round | p50 (µs) | p99 (µs) | the same work bare: p50 / p99 (µs) "
+        "| floor: a spin of the p50, p99 (µs) | floor: share ≥ 2 µs over |"
+    )
+    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+    for i, ((p50, p99), (b50, b99), (f99, share)) in enumerate(zip(rounds, bares, floors, strict=True), 1):
+        print(f"| {i} | {p50:.1f} | {p99:.1f} | {b50:.1f} / {b99:.1f} | {f99:.1f} | {share:.4f} |")
     print(
         f"median of the p99s: {statistics.median(p99 for _, p99 in rounds):.1f} µs (target ≤ 10 µs); "
-        f"the floor's: {statistics.median(f for f, _ in floors):.1f} µs"
+        f"the same work bare: {statistics.median(b for _, b in bares):.1f} µs; "
+        f"a spin of the p50: {statistics.median(f for f, _ in floors):.1f} µs"
+    )
+    print(
+        f"after a sleep of T = {period * 1e3:g} ms before each of {cold_calls} ticks: p50 {cold[0]:.1f} µs "
+        f"through the node, {cold_bare[0]:.1f} µs bare"
     )
     return 0
 
