@@ -2,7 +2,9 @@
 
     ddarm reference --trajectory T1 --scheme all     the paper's experiment, in one process
     ddarm run --trajectory T1 --scheme CT3,RCT3,IJC3 --clock lockstep|realtime
-                                                     the same, as nine processes over zenoh
+                                                     the same, as nine processes (the tick
+                                                     over same-host queues in realtime, else
+                                                     zenoh; the control plane over zenoh)
     ddarm role plant|dynamics|supervisor|joint       one role as its own process
 
 Run `ddarm COMMAND --help` for each command's options.
@@ -173,7 +175,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
         return ExitCode.OK
     print(
-        f"\nTrajectory {trajectory.name}, {len(schemes)} scheme(s), nine processes over zenoh, "
+        f"\nTrajectory {trajectory.name}, {len(schemes)} scheme(s), nine processes "
+        f"({', '.join(f'{name} over {kind}' for name, kind in summary.get('links', {}).items())}), "
         f"clock {runtime.clock}, T = {config.period * 1e3:g} ms\n"
     )
     print(format_table2(summary["schemes"]))
@@ -374,10 +377,12 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "links": p.add_argument_group(
             "links",
             "what the fieldbus (supervisor, dynamics server, joints) and the wiring (joints <-> plant) "
-            "ride: zenoh (default) or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], INTERFACE one of "
-            "socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; for kernels without "
-            "SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or ddarm_fd.dbc (canfd). Every "
-            "CAN link's traffic is logged in candump format to RUN_DIR/can/LINK.log.",
+            "ride: auto (default: mq, this host's POSIX message queues, in realtime when every node is "
+            "on one host, else zenoh), zenoh, mq, or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], "
+            "INTERFACE one of socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; "
+            "for kernels without SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or "
+            "ddarm_fd.dbc (canfd). Every CAN link's traffic is logged in candump format to "
+            "RUN_DIR/can/LINK.log.",
         ),
         "faults": p.add_argument_group(
             "faults",
@@ -434,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "run",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        help="run the experiment as nine processes over zenoh (the mission)",
+        help="run the experiment as nine processes on this machine (the mission)",
         description="Start the supervisor, the dynamics server, six joint controllers and "
         "the plant as processes on this machine, run each scheme, gather "
         "telemetry into a run directory (as `ddarm reference`, plus per-hop "

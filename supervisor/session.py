@@ -303,6 +303,12 @@ def stats_faults(telemetry: Path) -> dict[str, dict[str, int]]:
     return out
 
 
+def link_kinds(links: dict[str, str]) -> dict[str, str]:
+    """What each tick link rides, by name ("fieldbus", "wiring"): "mq" for a run's same-host
+    queues (mq:NAMESPACE), "zenoh", or the CAN link as given (can:INTERFACE:CHANNEL…)."""
+    return {name: spec.split(":", 1)[0] if spec.startswith("mq") else spec for name, spec in links.items()}
+
+
 def distributed_summary(
     trajectory: str,
     entries: list[dict[str, Any]],
@@ -315,6 +321,7 @@ def distributed_summary(
         "kind": "distributed",
         "clock": runtime.clock,
         "transport": transport_name,
+        "links": {**link_kinds(runtime.links), "control plane": "zenoh"},
         "trajectory": trajectory,
         "schemes": entries,
         "ticks": sum(e["ticks"] for e in entries),

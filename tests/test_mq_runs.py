@@ -55,6 +55,7 @@ def test_lockstep_nine_schemes_over_mq_reproduce_the_reference(tmp_path):
     assert_matches_reference(run_dir, summary)
     config = json.loads((run_dir / "config.json").read_text())
     assert all(spec.startswith("mq:") for spec in config["runtime"]["links"].values())  # its own queues
+    assert summary["links"] == {"fieldbus": "mq", "wiring": "mq", "control plane": "zenoh"}
     assert not ddarm_processes_with(str(run_dir))
 
 
