@@ -3,6 +3,7 @@ wildcard subscriptions, a full inbox counted as a drop (never a blocked send), n
 never cross, and the queues of a dead run removed before the next."""
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -90,6 +91,25 @@ def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
         sender.close()
         inbox.unlink()
         inbox.close()
+
+
+def test_a_signal_during_the_inbox_wait_is_a_wake_up_with_nothing_and_its_handler_runs():
+    ns = f"t{os.getpid()}s"
+    dyn = link(ns, "dynamics")
+    handled = []
+    previous = signal.signal(signal.SIGALRM, lambda signum, frame: handled.append(signum))
+    try:
+        receive_one, _ = dyn.claim_receive()
+        signal.setitimer(signal.ITIMER_REAL, 0.05)
+        started = time.monotonic()
+        assert receive_one(2.0) is False  # posix_ipc's SignalError: not raised to the node's loop
+        assert time.monotonic() - started < 1.0 and handled == [signal.SIGALRM]
+        dyn.publisher(KEYS.joint_state(0)).put(b"state")  # (to itself: the inbox still works)
+        assert receive_one(2.0) is True
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+        dyn.close()
 
 
 def test_two_namespaces_never_cross():

@@ -179,7 +179,10 @@ class MqTransport(Transport):
         self._inbox = _open(queue_name(self.namespace, self.node)) if has_inbox else None
         import posix_ipc  # (once here, not at each receive)
 
-        self._busy, self._gone = posix_ipc.BusyError, (posix_ipc.ExistentialError, posix_ipc.PermissionsError)
+        # a wait ended by a signal (EINTR: posix_ipc raises, it does not retry) is a wake-up with
+        # nothing: the caller's loop looks again, and the signal's Python handler runs (SIGTERM's exit)
+        self._busy = (posix_ipc.BusyError, posix_ipc.SignalError)
+        self._gone = (posix_ipc.ExistentialError, posix_ipc.PermissionsError)
         self._rx: threading.Thread | None = None
         if self._inbox is not None:
             self._rx = threading.Thread(target=self._receive, name="mq-rx", daemon=True)
@@ -221,7 +224,8 @@ class MqTransport(Transport):
     def receive_one(self, timeout: float) -> bool | None:
         """Wait up to `timeout` s (0: do not wait) for one message in this node's inbox and run
         the subscriptions it matches, in the calling thread. True if a message came (a wake-up
-        counts), False if none did, None once the inbox is gone (the transport closed)."""
+        counts), False if none did (or a signal ended the wait), None once the inbox is gone (the
+        transport closed)."""
         assert self._inbox is not None
         try:
             message, _ = self._inbox.receive(timeout)
