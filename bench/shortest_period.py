@@ -1,8 +1,11 @@
-"""Benchmark: the shortest period at which realtime CT3 on T1 completes, zenoh (or --link mq) on
-every link.
+"""Benchmark: the shortest period at which realtime CT3 on T1 completes, over the same-host
+queues (mq) and over zenoh on every link (--link), in one invocation.
 
 For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine:
 
+ 0. the bare timer loop: this process alone (as the floor's plant: the same scheduler and CPU)
+    sleeping to each instant t0 + kT for --floor-seconds; how late it wakes, p50 / p99 (µs), and
+    its CPU: what pacing a tick costs here with nothing else running;
  1. the floor: a CT tick with no code of ours — eight Python processes on raw loopback UDP
     sockets (plant → 6 joints → dynamics, which waits for all six → 6 joints → plant), paced at
     the period for --floor-seconds; sample → all six commands back, p50 / p99 (µs), the share of
@@ -13,7 +16,8 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
     beyond it is the runtime's (links, codecs, nodes, records, the plant's physics, the supervisor);
  2. `--runs` (default 10) runs of `ddarm run --clock realtime --period T --trajectory T1
     --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
-    the warm start), all links on zenoh as between hosts: how many complete (outcome
+    the warm start), for each --link (mq: this host's POSIX message queues, the realtime
+    default on one host; zenoh: as between hosts) on both tick links: how many complete (outcome
     "completed"), and over the runs: sample → applied p50 / p99 (µs, the plant's clock), deadline
     misses per tick (joint fallbacks + commands late at the plant), the late share (ticks with at
     least one fallback or late command), the warm start's length, and
@@ -43,14 +47,18 @@ alone (`compute_alone`: a joint's update, the ID, a joint's clamp, back to back 
 process; the same after a sleep of T each is printed beside it), late share ≤ 2 × the floor's +
 0.5 %, CPU ≤ the floor's + 20 points, ≥ 9 of 10 runs complete.
 
+The raw histograms (log-spaced, 1 µs .. 10 s, 20 bins a decade: supervisor.telemetry.histogram)
+go into --json: the timer loop's wake-up lateness, each floor's sample → all six back, and our
+runs' sample → applied (each run's latency_histograms.json, summed over the runs).
+
 A period "sustains" when ≥ 9 of the runs complete. The runs start their roles forked
 (--prefork, deploy/prefork.py) to spend the benchmark's time on ticks rather than imports; the
 run directories are kept under --out. Figures are of this machine on this day only (the date
 is printed): compare them with the floor of the same run, not with another day's.
 
 Usage: .venv/bin/python bench/shortest_period.py [--periods 10ms,7ms,5ms,4ms,3ms,2ms]
-           [--runs 10] [--floor-seconds 5] [--out runs/bench-period] [--json FILE] [--link mq]
-           [--live]
+           [--runs 10] [--floor-seconds 5] [--out runs/bench-period] [--json FILE]
+           [--link mq,zenoh] [--trajectories T1,T2] [--live]
 """
 
 from __future__ import annotations
@@ -88,6 +96,7 @@ from bus.model.config import (  # noqa: E402
 from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
 from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
+from supervisor.telemetry import histogram  # noqa: E402
 
 FRAME = struct.Struct("<Qq")  # tick, tag
 STOP = 2**63
@@ -269,9 +278,9 @@ def targets(floor_: dict, ours_: dict, compute_us: float) -> dict[str, dict[str,
 def format_targets(results: list[dict]) -> str:
     """The targets of each row (`targets`), a line each: value / limit, met or not."""
     lines = [
-        "| trajectory | T (ms) | completed (≥ 9/10) | p50 sample → applied: ours / limit (µs) "
+        "| link | trajectory | T (ms) | completed (≥ 9/10) | p50 sample → applied: ours / limit (µs) "
         "| late share: ours / limit | CPU: ours / limit |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
 
     def cell(t: dict[str, dict[str, Any]], name: str, fmt: str) -> str:
@@ -281,7 +290,8 @@ def format_targets(results: list[dict]) -> str:
     for r in results:
         t = r["targets"]
         lines.append(
-            f"| {r['trajectory']} | {r['period_ms']:g} | {r['ours']['completed']}/{r['ours']['runs']} "
+            f"| {r.get('link', 'zenoh')} | {r['trajectory']} | {r['period_ms']:g} "
+            f"| {r['ours']['completed']}/{r['ours']['runs']} "
             f"{'met' if t['completes']['met'] else '**not met**'} | {cell(t, 'p50_us', '{:.0f}')} "
             f"| {cell(t, 'late_share', '{:.4f}')} | {cell(t, 'cpu_share', '{:.3f}')} |"
         )
@@ -331,6 +341,48 @@ def stop_client(client: subprocess.Popen) -> int:
         return 0
 
 
+def timer_floor(period: float, seconds: float, sched_fifo: int = 0, pin: bool = False) -> dict[str, Any]:
+    """The bare timer loop (module docstring, 0): this process, at SCHED_FIFO `sched_fifo` and
+    with `pin` on the plant's CPU as the floor's plant, sleeping to t0 + kT as that loop does for
+    `seconds`; wake-up lateness p50 / p99 (µs) and its histogram, and the CPU share (of 2 cores)."""
+    cpus = os.sched_getaffinity(0)
+    period_ns = round(period * 1e9)
+    n = max(1, int(seconds / period))
+    late_ns = np.empty(n, dtype=np.int64)
+    try:
+        set_fifo(sched_fifo)
+        pin_to_cpu("plant", pin)
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        due = time.perf_counter_ns()
+        for k in range(n):
+            due += period_ns
+            wait = due - time.perf_counter_ns()
+            if wait > 0:
+                time.sleep(wait / 1e9)
+            late_ns[k] = time.perf_counter_ns() - due
+        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    finally:
+        set_fifo(0)
+        os.sched_setaffinity(0, cpus)
+    return {
+        "late_p50_us": round(float(np.percentile(late_ns, 50)) / 1e3, 1),
+        "late_p99_us": round(float(np.percentile(late_ns, 99)) / 1e3, 1),
+        "cpu_share": round(cpu / wall / 2, 4),
+        "histogram": histogram(np.maximum(late_ns, 0)),
+    }
+
+
+def summed_histograms(hists: list[dict[str, list[float]]]) -> dict[str, list[float]] | None:
+    """The sum of histograms on the same edges (supervisor.telemetry.histogram); None for none."""
+    if not hists:
+        return None
+    edges = hists[0]["edges_us"]
+    if any(h["edges_us"] != edges for h in hists):
+        raise ValueError("histograms on different edges cannot be summed")
+    counts = np.sum([h["counts"] for h in hists], axis=0).astype(int).tolist()
+    return {"edges_us": edges, "counts": counts}
+
+
 def floor(
     period: float,
     seconds: float,
@@ -338,7 +390,7 @@ def floor(
     stream: bool = False,
     compute: bool = False,
     pin: bool = False,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
     its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler) and, with `pin`,
     each on the CPU of the runs' node in its place (`pin_to_cpu`). With `compute`, the
@@ -433,6 +485,7 @@ def floor(
         "p99_us": round(float(np.percentile(lat, 99)), 1),
         "late_share": round(late / max(n, 1), 4),
         "cpu_share": round(cpu / wall / 2, 3),
+        "histogram": histogram(np.asarray(latencies) * 1e3),
     }
     if stream:
         result["live_messages"] = live_messages
@@ -508,6 +561,7 @@ def ours(
     completed, outcomes = 0, []
     to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
     live_messages = 0
+    hists: list[dict[str, list[float]]] = []  # each run's sample → applied (latency_histograms.json)
     for i in range(runs):
         client = None
         if live:
@@ -515,7 +569,7 @@ def ours(
             runtime = dataclasses.replace(runtime, live=LiveConfig(enabled=True, port=port))
             client = start_client(port)
         try:
-            _, summary = run_distributed(
+            run_dir, summary = run_distributed(
                 trajectory,
                 [Scheme.parse("CT3")],
                 sim,
@@ -539,6 +593,8 @@ def ours(
         hop = summary["latency_us"].get("sample_to_applied", {})
         if hop.get("n"):
             to_applied.append((hop["p50"], hop["p99"], hop["n"]))
+            saved = json.loads((run_dir / "latency_histograms.json").read_text())
+            hists.append(saved["CT3"]["sample_to_applied"])
         misses += int(summary["deadline_misses"])
         ticks += int(summary["ticks"])
         late_ticks += float(summary.get("late_share", 0.0)) * int(summary["ticks"])
@@ -569,21 +625,23 @@ def ours(
         "cpu_share": round(cpu / wall / 2, 3) if wall else float("nan"),
         "live": live,
         **({"live_messages": live_messages} if live else {}),
+        "sample_to_applied_histogram": summed_histograms(hists),
     }
 
 
 def format_table(results: list[dict]) -> str:
     lines = [
-        "| trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
+        "| link | trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
         "| floor + our compute p50 / p99 (µs) | p50 ours / floor | misses per tick "
         "| late share: ours / floor | warm start (s) | CPU of 2 cores: ours / floor / floor + our compute |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         o, f, c = r["ours"], r["floor"], r["floor"]["with_compute"]
         ratio = o["sample_to_applied_p50_us"] / f["p50_us"] if f["p50_us"] else float("nan")
         lines.append(
-            f"| {r.get('trajectory', 'T1')} | {r['period_ms']:g} | {o['completed']}/{o['runs']} "
+            f"| {r.get('link', 'zenoh')} | {r.get('trajectory', 'T1')} | {r['period_ms']:g} "
+            f"| {o['completed']}/{o['runs']} "
             f"| {o['sample_to_applied_p50_us']:.0f} / "
             f"{o['sample_to_applied_p99_us']:.0f} | {f['p50_us']:.0f} / {f['p99_us']:.0f} "
             f"| {c['p50_us']:.0f} / {c['p99_us']:.0f} | {ratio:.1f}× "
@@ -603,7 +661,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--floor-seconds", type=float, default=5.0, help="the floor's length per period, s")
     p.add_argument("--out", default="runs/bench-period", help="run directories (default %(default)s)")
     p.add_argument("--json", help="also write the results to this file")
-    p.add_argument("--link", default="zenoh", help="what both links ride: zenoh (default) or mq (same host)")
+    p.add_argument(
+        "--link",
+        default="mq,zenoh",
+        help="what both tick links ride, comma-separated, each measured: mq (this host's message "
+        "queues), zenoh (default %(default)s)",
+    )
     p.add_argument(
         "--trajectories", default="T1", help="comma-separated, each run at every period (default %(default)s)"
     )
@@ -636,6 +699,9 @@ def main(argv: list[str] | None = None) -> int:
         "both pinned, each process to its node's CPU, the runtime's default)",
     )
     args = p.parse_args(argv)
+    links = args.link.split(",")
+    if not links or any(link not in ("mq", "zenoh") for link in links):
+        p.error(f"--link {args.link}: each of mq, zenoh")
     try:
         RealtimeKnobs(sched_fifo=args.sched_fifo)
     except ConfigError as e:
@@ -647,16 +713,18 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(
-        f"shortest period, realtime CT3 on {args.trajectories}, {args.link} on every link"
+        f"shortest period, realtime CT3 on {args.trajectories}, over {' and over '.join(links)} on every link"
         f"{', live view on, a client watching' if args.live else ''}; {when}; {os.cpu_count()} cores; "
         f"CPU latency limit (floor and runs): {held}; SCHED_FIFO (floor and runs): "
         f"{args.sched_fifo or 'off'}; processes pinned to CPUs (floor and runs): "
         f"{'yes' if args.pin_cpus else 'no'}",
         flush=True,
     )
-    results = []
+    results, timers = [], {}
     for period in periods:
         compute = compute_alone(period)
+        print(f"  T = {period * 1e3:g} ms: the timer loop …", file=sys.stderr, flush=True)
+        timers[period] = timer_floor(period, args.floor_seconds, args.sched_fifo, pin=args.pin_cpus)
         print(
             f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
         )
@@ -678,28 +746,43 @@ def main(argv: list[str] | None = None) -> int:
                 period, args.floor_seconds, args.sched_fifo, stream=True, pin=args.pin_cpus
             )
         for trajectory in args.trajectories.split(","):
-            print(f"  T = {period * 1e3:g} ms, {trajectory}: {args.runs} runs …", file=sys.stderr, flush=True)
-            ran = ours(
-                period,
-                args.runs,
-                out,
-                args.link,
-                trajectory,
-                live=args.live,
-                cpu_latency_us=cpu_latency,
-                sched_fifo=args.sched_fifo,
-                pin_cpus=args.pin_cpus,
-            )
-            results.append(
-                {
-                    "trajectory": trajectory,
-                    "period_ms": period * 1e3,
-                    "floor": fl,
-                    "compute_alone": compute,
-                    "ours": ran,
-                    "targets": targets(fl, ran, compute["critical_path_us"]),
-                }
-            )
+            for link in links:
+                print(
+                    f"  T = {period * 1e3:g} ms, {trajectory}, {link}: {args.runs} runs …",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                ran = ours(
+                    period,
+                    args.runs,
+                    out,
+                    link,
+                    trajectory,
+                    live=args.live,
+                    cpu_latency_us=cpu_latency,
+                    sched_fifo=args.sched_fifo,
+                    pin_cpus=args.pin_cpus,
+                )
+                results.append(
+                    {
+                        "link": link,
+                        "trajectory": trajectory,
+                        "period_ms": period * 1e3,
+                        "timer": timers[period],
+                        "floor": fl,
+                        "compute_alone": compute,
+                        "ours": ran,
+                        "targets": targets(fl, ran, compute["critical_path_us"]),
+                    }
+                )
+    print(
+        "the bare timer loop (this process alone, paced at T): wake-up late p50 / p99, CPU of 2 cores: "
+        + "; ".join(
+            f"{period * 1e3:g} ms {t['late_p50_us']:.0f} / {t['late_p99_us']:.0f} µs, "
+            f"{100 * t['cpu_share']:.1f} %"
+            for period, t in timers.items()
+        )
+    )
     print(format_table(results))
     print(
         "\nthe targets (limits from this invocation's floor and our critical path's compute alone: "
@@ -708,7 +791,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['compute_alone']['update_us']:.1f} + ID {r['compute_alone']['inverse_dynamics_us']:.1f} + "
             f"clamp {r['compute_alone']['clamp_us']:.1f} back to back; "
             f"{r['compute_alone']['critical_path_gap_us']:.1f} µs after a sleep of T each"
-            for r in results[:: len(args.trajectories.split(","))]
+            for r in results[:: len(args.trajectories.split(",")) * len(links)]
         )
         + "):"
     )
@@ -720,7 +803,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print("| T (ms) | floor p50 (µs) | floor late share | floor CPU of 2 cores | client's messages |")
         print("| ---: | ---: | ---: | ---: | ---: |")
-        for r in results[:: len(args.trajectories.split(","))]:
+        for r in results[:: len(args.trajectories.split(",")) * len(links)]:
             f, w = r["floor"], r["floor"]["with_stream"]
             print(
                 f"| {r['period_ms']:g} | {f['p50_us']:.0f} → {w['p50_us']:.0f} | {f['late_share']:.3f} → "
@@ -728,16 +811,20 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {w['live_messages']} |"
             )
     for trajectory in args.trajectories.split(","):
-        sustained = [
-            r["period_ms"]
-            for r in results
-            if r["trajectory"] == trajectory and r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]
-        ]
-        print(
-            f"\n{trajectory}: shortest period sustained (≥ 9 of 10 complete): {min(sustained):g} ms"
-            if sustained
-            else f"\n{trajectory}: no period tried is sustained (≥ 9 of 10 complete)"
-        )
+        for link in links:
+            sustained = [
+                r["period_ms"]
+                for r in results
+                if r["trajectory"] == trajectory
+                and r["link"] == link
+                and r["ours"]["completed"] >= 0.9 * r["ours"]["runs"]
+            ]
+            print(
+                f"\n{trajectory} over {link}: shortest period sustained (≥ 9 of 10 complete): "
+                f"{min(sustained):g} ms"
+                if sustained
+                else f"\n{trajectory} over {link}: no period tried is sustained (≥ 9 of 10 complete)"
+            )
     if args.json:
         Path(args.json).write_text(
             json.dumps(
@@ -747,6 +834,7 @@ def main(argv: list[str] | None = None) -> int:
                     "cpu_latency": held,
                     "sched_fifo": args.sched_fifo,
                     "pin_cpus": args.pin_cpus,
+                    "links": links,
                     "results": results,
                 },
                 indent=2,
