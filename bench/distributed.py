@@ -39,11 +39,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import baseline, message_cost  # noqa: E402
+from bench.dynamics_tick import tick_times  # noqa: E402
 from bus.model.config import RealtimeKnobs, RuntimeConfig, SafetyConfig, Scheme, SimConfig  # noqa: E402
-from bus.wire.messages import decode_joint_state, encode_joint_state, encode_torque  # noqa: E402
+from bus.wire.messages import KeySpace, encode_joint_state  # noqa: E402
 from deploy.cli import parse_duration  # noqa: E402
 from deploy.launch import run_distributed  # noqa: E402
-from dynamics_server.model import InverseDynamics  # noqa: E402
 from supervisor.report import read_mcap  # noqa: E402
 
 TUNED = RealtimeKnobs(gc_mode="freeze", timer_slack_ns=1000)
@@ -60,25 +60,15 @@ def repeated_t1(path: Path, repeats: int) -> Path:
 
 
 def dynamics_microbench(n: int = 20000) -> dict[str, float]:
-    """Decode the six JOINT_STATE inputs of a tick + CT inverse dynamics + encode τ, timed alone
-    (the dynamics server's own code path: messages.decode_joint_state, InverseDynamics.compute,
-    messages.encode_torque)."""
-    model = InverseDynamics(0.1, 0)
+    """The dynamics server's tick timed alone through its own code (bench/dynamics_tick.py's
+    tick_times: six JOINT_STATEs into DynamicsNode.handle, read inline, τ by RNEA, the TORQUE
+    encoded and handed to its publisher), on random inputs, n ticks."""
     rng = np.random.default_rng(0)
-    payloads = [
-        [encode_joint_state(j, k, 0.0, 0.0, 0, *rng.normal(size=3)) for j in range(6)] for k in range(64)
+    states = [
+        [encode_joint_state(j, k, 0.0, 0.0, 0, *rng.normal(size=3)) for j in range(6)] for k in range(n)
     ]
-    q, v, u = np.zeros(6), np.zeros(6), np.zeros(6)
-    samples = np.empty(n)
-    for i in range(n):
-        batch = payloads[i % 64]
-        t0 = time.perf_counter_ns()
-        for p in batch:
-            j, _, _, _, _, q[j], v[j], u[j] = decode_joint_state(p)  # type: ignore[misc]
-        tau = model.compute("CT", q, v, u)[0]
-        encode_torque(i, 0.0, 0.0, 0, tau, 0)
-        samples[i] = time.perf_counter_ns() - t0
-    return baseline.percentiles_us(samples)
+    keys = [KeySpace().joint_state(j) for j in range(6)]
+    return baseline.percentiles_us(tick_times(states, n, keys))
 
 
 def cpu_table(stats: dict) -> dict[str, float]:

@@ -102,8 +102,14 @@ def active_dynamics(n_ticks: int) -> tuple[DynamicsNode, HandOff]:
 def one_round(
     states: list[list[bytes]], calls: int, keys: list[str], sleep_s: float = 0.0
 ) -> tuple[float, float]:
-    """p50 and p99 (µs) of the first `calls` ticks of `states` (tick k's at k) through a fresh
-    active node: six states in, τ handed off; each after a sleep of sleep_s if > 0."""
+    """p50 and p99 (µs) of `tick_times`."""
+    times = tick_times(states, calls, keys, sleep_s)
+    return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+
+
+def tick_times(states: list[list[bytes]], calls: int, keys: list[str], sleep_s: float = 0.0) -> np.ndarray:
+    """The time (ns) of each of the first `calls` ticks of `states` (tick k's at k) through a
+    fresh active node: six states in, τ handed off; each after a sleep of sleep_s if > 0."""
     node, hand_off = active_dynamics(calls)
     times = np.empty(calls, dtype=np.int64)
     handle = node.handle
@@ -118,7 +124,7 @@ def one_round(
     assert node.counters["computed"] == calls, node.counters  # every tick computed and sent
     assert m.decode(hand_off.payload).header.k == calls - 1
     node.close()
-    return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+    return times
 
 
 def bare_round(states: list[list[bytes]], calls: int, sleep_s: float = 0.0) -> tuple[float, float]:

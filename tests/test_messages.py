@@ -124,17 +124,17 @@ def test_the_inline_command_layout_takes_what_decode_takes_with_the_same_values(
 
 
 def test_the_inline_state_layout_takes_what_decode_takes_with_the_same_values():
-    """STATE_INLINE + STATE_TAG (the dynamics server's read) against decode and decode_joint_state,
-    every byte of a JOINT_STATE flipped."""
+    """STATE_INLINE + STATE_TAG (the dynamics server's read) against decode, every byte of a
+    JOINT_STATE flipped."""
     state = m.encode_joint_state(4, 9, 0.018, 0.0191, 6, 1 / 7, -2.5, 1e-300)
     others = [m.encode_command(3, 9, 0.0, 0.0, 5, 1.0, 0)]
-    for payload, msg, taken in _inline_reads(state, others, m.STATE_INLINE, m.STATE_TAG):
+    for _, msg, taken in _inline_reads(state, others, m.STATE_INLINE, m.STATE_TAG):
         if isinstance(msg, m.JointStateMsg):
             h = msg.header
             want = (h.joint, h.k, h.sample_time, h.sim_time, h.send_ns, msg.q, msg.v_hat, msg.u)
-            assert repr(taken) == repr(want) == repr(m.decode_joint_state(payload))
+            assert repr(taken) == repr(want)
         else:
-            assert taken is None and m.decode_joint_state(payload) is None
+            assert taken is None
 
 
 def test_the_whole_message_layouts_are_the_header_and_the_payload():

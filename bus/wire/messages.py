@@ -371,12 +371,12 @@ _STATE_MESSAGE = _whole(MessageType.JOINT_STATE)
 _COMMAND_MESSAGE = _whole(MessageType.COMMAND)
 
 
-#: JOINT_STATE read inline by its hot receiver (the dynamics server, six a tick, where even the
-#: call of decode_joint_state costs ~0.4 µs a state): for a payload of STATE_INLINE.size bytes,
+#: JOINT_STATE read inline by its hot receiver (the dynamics server, six a tick, where even a
+#: call per state costs ~0.4 µs): for a payload of STATE_INLINE.size bytes,
 #: STATE_INLINE.unpack(payload) → (tag, joint, k, sample_time, sim_time, send_ns, q, v_hat, u), and
 #: it is a well-formed JOINT_STATE of this protocol version iff tag == STATE_TAG and joint < 6 (the
 #: version and type bytes as one little-endian u16); anything else through `decode`, which says
-#: why. The same test and values as decode_joint_state's (tests/test_messages.py).
+#: why. For every payload taken, the values are `decode`'s (tests/test_messages.py).
 STATE_INLINE = struct.Struct("<HHIddqddd")
 STATE_TAG = PROTOCOL_VERSION | _STATE << 8
 assert STATE_INLINE.size == _STATE_MESSAGE.size
@@ -389,18 +389,6 @@ assert STATE_INLINE.size == _STATE_MESSAGE.size
 COMMAND_INLINE = struct.Struct("<HHIddqdB")
 COMMAND_TAG = PROTOCOL_VERSION | _COMMAND << 8
 assert COMMAND_INLINE.size == _COMMAND_MESSAGE.size
-
-
-def decode_joint_state(payload: bytes) -> tuple[int, int, float, float, int, float, float, float] | None:
-    """Fast path for the dynamics server's hot input: (joint, k, sample_time, sim_time, send_ns,
-    q, v_hat, u) of a well-formed JOINT_STATE of this protocol version, else None (then use
-    `decode` for the reason). No objects are built: ~0.3 µs instead of ~3 µs."""
-    if len(payload) != _STATE_MESSAGE.size:
-        return None
-    ver, t, joint, k, sample_time, sim_time, send_ns, q, v_hat, u = _STATE_MESSAGE.unpack(payload)
-    if ver != PROTOCOL_VERSION or t != _STATE or joint >= 6:
-        return None
-    return joint, k, sample_time, sim_time, send_ns, q, v_hat, u
 
 
 class JointReader:
