@@ -54,6 +54,9 @@ class JointState(NamedTuple):
     tau_ijc: float
 
 
+_new_state = tuple.__new__  # JointState from a tuple of its fields, in order, without keywords
+
+
 class JointController:
     """The control algorithm of joint `joint` (0-based) under `scheme`.
 
@@ -91,6 +94,9 @@ class JointController:
         )
         self.last: JointState | None = None
         self.q_hold = float(q0)  # the warm start's position hold, rad
+        # what `update` reads each tick, kept here (config and scheme are not replaced)
+        self._settle_ticks, self._period = config.settle_ticks, config.period
+        self._accel_law = scheme.accel_law
 
     @staticmethod
     def effective_kalman(config: SimConfig, kv: float) -> KalmanConfig:
@@ -123,25 +129,21 @@ class JointController:
         controls on its predicted angle q̂ (reported as the state's q).
 
         Call once per tick, in tick order: each call advances the filter by one period.
+
+        In the loop every call finds its caches cold (a joint's process sleeps between
+        messages), and there each call it makes and each attribute it reads costs: t is
+        config.tick_time(k) = (k − settle_ticks)·T on the two numbers kept at construction, τ_IJC
+        = J·u (`ijc_torque`) inline, the state built as a tuple (a NamedTuple's keywords cost ~10
+        µs cold).
         """
-        t = self.config.tick_time(k)
+        t = (k - self._settle_ticks) * self._period  # config.tick_time(k)
         q_d, v_d, a_d = self.segments.evaluate(t)
         q_hat, v_hat = self.estimator.update(q_meas, v_meas)
         if not math.isfinite(q_meas):  # no reading this tick (lost or corrupt): the filter's prediction
             q_meas = q_hat
-        u = commanded_acceleration(self.scheme.accel_law, self.kp, self.kv, q_d, v_d, a_d, q_meas, v_hat)
-        state = JointState(
-            k=k,
-            t=t,
-            q=q_meas,
-            q_hat=q_hat,
-            v_hat=v_hat,
-            q_d=q_d,
-            v_d=v_d,
-            a_d=a_d,
-            u=u,
-            tau_ijc=ijc_torque(self.J, u),
-        )
+        u = commanded_acceleration(self._accel_law, self.kp, self.kv, q_d, v_d, a_d, q_meas, v_hat)
+        # JointState(k, t, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = J·u)
+        state = _new_state(JointState, (k, t, q_meas, q_hat, v_hat, q_d, v_d, a_d, u, self.J * u))
         self.last = state
         return state
 

@@ -154,7 +154,7 @@ class VelocityEstimator:
             kf.H = self._H_q.copy()
             kf.R = self._R_q.copy()
         kf.inv = _inverse  # filterpy's hook for S⁻¹
-        self._F01, self._F02 = float(kf.F[0, 1]), float(kf.F[0, 2])  # F's T and T²/2, for _steady_step
+        self._F01, self._F02 = float(kf.F[0, 1]), float(kf.F[0, 2])  # F's T and T²/2 (the steady step)
         self._kf = kf
         self._z1 = np.zeros((1, 1))
         self._z2 = np.zeros((2, 1))
@@ -202,12 +202,26 @@ class VelocityEstimator:
         samples at 2 ms): once it changes by less than STEADY_RTOL (relative) from one sample
         to the next, the filter keeps K and P and takes the steady-state predict and update of
         filterpy's `predict_steadystate` / `update_steadystate` (x⁻ = F x, x = x⁻ + K (z − H x⁻),
-        H = [1 0 0]) on the three state floats (`_steady_step`). A skipped measurement (P grows)
-        returns it to filterpy's full update until K has converged again.
+        H = [1 0 0]) on the three state floats, in place: q⁻ = q + T v + T²/2 a, v⁻ = v + T a,
+        y = z − q⁻, x = x⁻ + K y — the same products and sums as filterpy's on the 3×1 x, to the
+        last bits (a test holds them within 1e-12 rad, rad/s), without numpy and without a call:
+        in the loop each wake-up of a joint finds its caches cold, and numpy's calls cost ~5×
+        their warm time there (bench/joint_tick.py). A skipped measurement (P grows) returns it
+        to filterpy's full update until K has converged again.
         """
-        if self._x is not None:
+        x = self._x
+        if x is not None:
             if math.isfinite(q_meas):
-                return self._steady_step(self._x, q_meas)
+                q, v, a = x
+                T, half_T2 = self._F01, self._F02
+                q_prior = q + T * v + half_T2 * a
+                v_prior = v + T * a
+                y = q_meas - q_prior
+                K0, K1, K2 = self._gain
+                x[0] = q_hat = q_prior + K0 * y
+                x[1] = v_hat = v_prior + K1 * y
+                x[2] = a + K2 * y
+                return q_hat, v_hat
             self._leave_steady()
         kf = self._kf
         kf.predict()
@@ -226,25 +240,8 @@ class VelocityEstimator:
         x = kf.x
         return float(x[0, 0]), float(x[1, 0])
 
-    def _steady_step(self, x: list[float], z: float) -> tuple[float, float]:
-        """One steady-state sample on floats, in place: x⁻ = F x (F of the module docstring),
-        y = z − q⁻, x = x⁻ + K y; returns (q̂, v̂). The arithmetic of filterpy's steady-state
-        predict and update on the 3×1 x (the same products and sums, to the last bits: a test holds
-        them within 1e-12 rad, rad/s), without numpy: in the loop each wake-up of a joint finds its
-        caches cold, and numpy's calls cost ~5× their warm time there (bench/joint_tick.py)."""
-        q, v, a = x
-        T, half_T2 = self._F01, self._F02
-        q_prior = q + T * v + half_T2 * a
-        v_prior = v + T * a
-        y = z - q_prior
-        K0, K1, K2 = self._gain
-        x[0] = q_hat = q_prior + K0 * y
-        x[1] = v_hat = v_prior + K1 * y
-        x[2] = a + K2 * y
-        return q_hat, v_hat
-
     def _enter_steady(self) -> None:
-        """K has converged: keep x and K as floats and run `_steady_step` from now on."""
+        """K has converged: keep x and K as floats and take the steady step (`update`) from now on."""
         kf = self._kf
         self._gain = (float(kf.K[0, 0]), float(kf.K[1, 0]), float(kf.K[2, 0]))
         self._x = [float(kf.x[0, 0]), float(kf.x[1, 0]), float(kf.x[2, 0])]

@@ -138,7 +138,7 @@ def test_kf_steady_state_path_matches_the_full_update_and_a_skipped_sample_leave
 
 
 def test_kf_steady_step_on_floats_is_filterpys_steady_state_predict_and_update():
-    """The steady state's float step (`_steady_step`) against filterpy's own
+    """The steady state's float step (VelocityEstimator.update once steady) against filterpy's own
     predict_steadystate / update_steadystate on the same converged filter: the same estimates
     to 1e-12 rad and rad/s over 5000 samples (the last bits of a sum may differ)."""
     import copy
@@ -350,3 +350,25 @@ def test_closed_loop_u1_step_is_critically_damped(joint, period):
     k90 = int(np.argmax(q >= 0.09))
     assert q[k90] >= 0.09 and k90 * period < 1.5 * 3.9 / math.sqrt(TABLE1_KP[joint])
     assert all(math.isfinite(s.u) for s in states)
+
+
+def test_segment_table_evaluates_each_segment_as_segment_at_whatever_the_order_of_the_times():
+    """The kept piece (SegmentTable.evaluate) never changes a value: at any t, in any order, it is
+    the segment's own Segment.at(t − t_start) to the bit, and at rest outside the segments."""
+    segs = [
+        Segment(2, 0.0, 0.4, quintic(0.1, 0.5, 0.4)),
+        Segment(2, 0.4, 0.3, (0.5, 0.0, 0.0, 0.0, 0.0, 0.0)),
+        Segment(2, 0.7, 0.5, quintic(0.5, -0.2, 0.5)),
+    ]
+    table = SegmentTable(segs)
+    rng = np.random.default_rng(3)
+    times = np.concatenate([np.arange(-0.1, 1.4, 0.002), rng.uniform(-0.2, 1.5, 500), [0.4, 0.7, 1.2, 0.0]])
+    for t in times.tolist() + times[::-1].tolist():
+        if t < 0.0:
+            want = (0.1, 0.0, 0.0)
+        elif t >= 1.2:
+            want = (segs[-1].at(0.5)[0], 0.0, 0.0)
+        else:
+            seg = segs[0] if t < 0.4 else segs[1] if t < 0.7 else segs[2]
+            want = seg.at(t - seg.t_start)
+        assert table.evaluate(t) == want, t

@@ -16,6 +16,7 @@ at rest. t is trajectory time (t = 0 is the start of scoring); the settling peri
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -63,17 +64,44 @@ class SegmentTable:
         first, last = self.segments[0], self.segments[-1]
         self._q_first = first.at(0.0)[0]
         self._q_last = last.at(last.duration)[0]
+        self._piece = self._piece_at(self._starts[0])  # the piece of the last evaluate (`_piece_at`)
 
     @property
     def t_end(self) -> float:
         return self.segments[-1].t_end
 
     def evaluate(self, t: float) -> tuple[float, float, float]:
-        """Desired (q_d rad, v_d rad/s, a_d rad/s²) at trajectory time t (s)."""
-        if t < self._starts[0]:
-            return self._q_first, 0.0, 0.0
-        if t >= self.segments[-1].t_end:
-            return self._q_last, 0.0, 0.0
-        i = bisect.bisect_right(self._starts, t) - 1
+        """Desired (q_d rad, v_d rad/s, a_d rad/s²) at trajectory time t (s): before the first
+        segment its start at rest, after the last its end at rest, else the polynomial of the
+        segment t falls in at τ = t − t_start, by Horner's rule as `Segment.at` (the same
+        arithmetic, inline: a joint evaluates once a tick, and each call it makes finds its
+        caches cold). The piece of the last call is kept: the next tick's t is nearly always in
+        it; when not, it is found again (`_piece_at`)."""
+        lo, hi, t_start, coeffs, held = self._piece
+        if not lo <= t < hi:
+            lo, hi, t_start, coeffs, held = self._piece = self._piece_at(t)
+        if coeffs is None:
+            return held
+        tau = t - t_start
+        c0, c1, c2, c3, c4, c5 = coeffs
+        q = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
+        v = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
+        a = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
+        return q, v, a
+
+    def _piece_at(
+        self, t: float
+    ) -> tuple[float, float, float, tuple[float, ...] | None, tuple[float, float, float]]:
+        """The piece of the trajectory t is in, as (lo, hi, t_start, coeffs, held): on
+        lo ≤ t < hi the segment starting at t_start with `coeffs` (segment i from its start to the
+        next one's, as bisect over the starts picks it), or before the first / from the last's
+        end on, coeffs None and `held` (q, 0, 0)."""
+        starts, end = self._starts, self.segments[-1].t_end
+        if t < starts[0]:
+            return -math.inf, starts[0], 0.0, None, (self._q_first, 0.0, 0.0)
+        if t >= end:
+            return end, math.inf, 0.0, None, (self._q_last, 0.0, 0.0)
+        i = bisect.bisect_right(starts, t) - 1
         seg = self.segments[i]
-        return seg.at(t - seg.t_start)
+        hi = starts[i + 1] if i + 1 < len(starts) else end
+        return starts[i], hi, seg.t_start, seg.coeffs, (0.0, 0.0, 0.0)
