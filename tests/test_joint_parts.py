@@ -2,6 +2,7 @@
 the plant's schedule (PlantSchedule), the warm start's bookkeeping (WarmStart), the trajectory
 as it arrives (TrajectorySegments) and the rows (JointRecorder)."""
 
+import io
 import math
 
 import numpy as np
@@ -103,3 +104,27 @@ def test_a_row_holds_its_sample_torque_and_command():
     assert isinstance(live, m.LiveJointMsg) and live.header.k == 1 and live.tau == 0.7 and live.q == 0.1
     assert live.fallback and not live.saturated and live.deadline_misses == 3
     assert live.sample_latency_ns == 500 and live.torque_latency_ns == 500
+
+
+def test_rows_kept_in_batches_are_in_the_record_whenever_it_is_read():
+    """Writes are kept and go into the arrays ROW_BATCH rows at a time; a read (rec[name], the
+    .npz) sees every write made, in a batch or not; rows never written stay unfilled."""
+    from joint_controllers.records import ROW_BATCH
+
+    n = 2 * ROW_BATCH + 10
+    rec = JointRecorder(n + 1)
+    for k in range(n):
+        st = JointState(k, k * 0.002, 0.1 * k, 0.0, 0.2 * k, 0.0, 0.0, 0.0, 0.5, -0.5 * k)
+        rec.sample(k, st, recv_ns=10_000 + k, send_ns=0 if k == 7 else 9_000 + k)
+        if k % 3:
+            rec.torque(k, recv_ns=20_000 + k, send_ns=19_000 + k)
+        rec.command(k, 0.01 * k, fallback=k % 3 == 0, saturated=k == 5, sent_ns=30_000 + k)
+    assert rec["q"][:n].tolist() == [0.1 * k for k in range(n)] and np.isnan(rec["q"][n])
+    assert rec["tau_ijc"][:n].tolist() == [-0.5 * k for k in range(n)]
+    assert rec["sample_latency_ns"][7] == m.LATENCY_NOT_MEASURED and rec["sample_latency_ns"][8] == 1_000
+    assert [rec["torque_recv_ns"][k] == -1 for k in range(n)] == [k % 3 == 0 for k in range(n)]
+    assert rec["fallback"][:n].tolist() == [float(k % 3 == 0) for k in range(n)]
+    assert rec["saturated"][5] == 1.0 and rec["saturated"][:5].sum() == 0.0
+    rec.sample(n, JointState(n, 0.0, 9.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), recv_ns=1, send_ns=1)
+    saved = np.load(io.BytesIO(rec.npz_bytes()))
+    assert saved["q"][n] == 9.0 and saved["command_sent_ns"][n - 1] == 30_000 + n - 1
