@@ -51,6 +51,10 @@ HOSTNAME = socket.gethostname()
 #: at least ORPHAN_MIN_S) stops by itself
 ORPHAN_FACTOR = 3.0
 ORPHAN_MIN_S = 5.0
+# what _deliver reads a message, as module constants (an Enum member's or a module's attribute
+# lookup is one more dictionary walk on a cold cache)
+_FINALIZED = State.FINALIZED
+_thread_id = threading.get_ident
 
 
 #: The nodes of a run, by name: the supervisor (listed first: it is started first, as the hub
@@ -119,9 +123,9 @@ class Node(RoleHooks):
     def _deliver(self, key: str, payload: bytes) -> None:
         recv_ns = time.monotonic_ns()
         with self._lock:
-            if self.state == State.FINALIZED:
+            if self.state is _FINALIZED:
                 return
-            if self._serve_thread == threading.get_ident():  # the serve loop's own receive:
+            if self._serve_thread == _thread_id():  # the serve loop's own receive:
                 self.handle(key, payload, recv_ns)  # it computes its next deadline next anyway
                 return
             before = self._wake_at

@@ -112,6 +112,34 @@ def test_a_signal_during_the_inbox_wait_is_a_wake_up_with_nothing_and_its_handle
         dyn.close()
 
 
+def test_the_short_path_of_a_key_with_one_subscription_follows_every_subscribe_and_unsubscribe():
+    ns = f"t{os.getpid()}c"
+    dyn = link(ns, "dynamics")
+    got = []
+    try:
+        receive_one, _ = dyn.claim_receive()
+        pub = dyn.publisher(KEYS.joint_state(2))  # (to its own inbox)
+        first = dyn.subscribe(KEYS.joint_state_all, lambda k, p: got.append(("all", k, p)))
+        for payload in (b"1", b"2"):  # the second by the short path
+            pub.put(payload)
+            assert receive_one(2.0) is True
+        second = dyn.subscribe(KEYS.joint_state(2), lambda k, p: got.append(("three", k, p)))
+        pub.put(b"3")
+        assert receive_one(2.0) is True
+        first.close()
+        pub.put(b"4")
+        assert receive_one(2.0) is True
+        second.close()
+        pub.put(b"5")
+        assert receive_one(2.0) is True
+        key = KEYS.joint_state(2)
+        assert got == [("all", key, b"1"), ("all", key, b"2"), ("all", key, b"3"), ("three", key, b"3")] + [
+            ("three", key, b"4")
+        ]
+    finally:
+        dyn.close()
+
+
 def test_two_namespaces_never_cross():
     a, b = link(f"t{os.getpid()}c", "dynamics"), link(f"t{os.getpid()}d", "dynamics")
     got_a, got_b = [], []

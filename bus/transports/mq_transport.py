@@ -38,6 +38,7 @@ from typing import Any
 
 from bus.model.config import FIELDBUS, WIRING
 from bus.transports.transport import (
+    MAX_MATCH_CACHE,
     BusError,
     Callback,
     InboxClaim,
@@ -172,7 +173,10 @@ class MqTransport(Transport):
         self.node = config.mq_node
         self.drops: dict[str, dict[str, int]] = {link: {} for link in self.links}
         self._queues: dict[tuple[str, bool], Any] = {}  # (node, blocking) → its inbox, opened
-        self._subs = Subscribers()
+        # key off the wire → (the key, the callback) of the one subscription it matches, for
+        # receive_one's short path; emptied when a subscription comes or goes
+        self._single: dict[bytes, tuple[str, Callback]] = {}
+        self._subs = Subscribers(on_change=self._single.clear)
         self._stop = threading.Event()
         _register(self.namespace, self.links)
         has_inbox = any(self.node in INBOXES[link] for link in self.links)
@@ -234,8 +238,18 @@ class MqTransport(Transport):
         except self._gone:
             return None  # unlinked and closed under us: the transport is closing
         key_bytes, sep, payload = message.partition(b"\0")
-        if sep and key_bytes:
+        single = self._single.get(key_bytes)
+        if single is not None:  # the key's one subscription, called here: two frames less a message
+            key, callback = single
+            try:
+                callback(key, payload)
+            except Exception:
+                log.exception("mq: %s: callback failed", key)
+        elif sep and key_bytes:
             self._subs.dispatch_bytes(key_bytes, payload)
+            matched = self._subs.matched_bytes(key_bytes)
+            if matched is not None and len(matched[1]) == 1 and len(self._single) < MAX_MATCH_CACHE:
+                self._single[key_bytes] = (matched[0], matched[1][0].callback)
         return True
 
     def wake(self) -> None:

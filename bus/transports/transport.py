@@ -338,7 +338,16 @@ class Subscribers:
             hit = key, self._matching(key)
             if len(self._by_bytes) < MAX_MATCH_CACHE:  # keys from a hostile peer: bounded
                 self._by_bytes[key_bytes] = hit
-        self._call(hit[0], hit[1], payload)
+        key, subs = hit
+        for sub in subs:  # (_call, inline: a frame less a message on the same-host tick path)
+            try:
+                sub.callback(key, payload)
+            except Exception:
+                log.exception("subscription %r callback failed", sub)
+
+    def matched_bytes(self, key_bytes: bytes) -> tuple[str, tuple[ListedSubscription, ...]] | None:
+        """(the key, the subscriptions it matches) as dispatch_bytes remembered them, or None."""
+        return self._by_bytes.get(key_bytes)
 
     def _matching(self, key: str) -> tuple[ListedSubscription, ...]:
         """The subscriptions a concrete key matches (remembered, up to MAX_MATCH_CACHE keys)."""
