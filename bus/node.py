@@ -523,11 +523,20 @@ def warm_start_tick(key: str, msg: Message, keys: KeySpace) -> int | None:
     return None if warm is None else warm.start_tick
 
 
+#: writes a Recorder keeps (`Recorder.keep`) before they go into its arrays at once
+ROW_BATCH = 128
+
+
 class Recorder:
     """Per-tick telemetry, allocated in configure, filled in the loop, saved at deactivate.
 
     fields: name -> trailing shape (() for a scalar per tick, (6,) per joint); dtype float64
     unless the name ends with "_ns" (int64). Unfilled entries stay NaN (floats) or -1 (ints).
+
+    The tick path keeps its writes (`keep`: one tuple a row) and every ROW_BATCH of them go into
+    the arrays together (`flush`, one numpy write per column): a numpy write of one value costs
+    ~2 µs on the cold caches a tick finds, a column of a batch about as much. Reading the record
+    (rec[name], npz_bytes) flushes first: it holds every write made, in the order made.
     """
 
     def __init__(self, n_ticks: int, fields: dict[str, tuple[int, ...]]):
@@ -540,14 +549,40 @@ class Recorder:
             )
             for name, shape in fields.items()
         }
+        self._kept: dict[tuple[str, ...], list[tuple[Any, ...]]] = {}
+        self._n_kept = 0
+
+    def keep(self, columns: tuple[str, ...], row: tuple[Any, ...]) -> None:
+        """Row row[0]'s values row[1:] of `columns` (field names, in that order; a (6,) field's
+        value a sequence of 6), kept until the next flush (each row once per batch)."""
+        rows = self._kept.get(columns)
+        if rows is None:
+            rows = self._kept[columns] = []
+        rows.append(row)
+        self._n_kept += 1
+        if self._n_kept >= ROW_BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """The kept writes into the arrays: per set of columns, one numpy write per column."""
+        for columns, rows in self._kept.items():
+            if rows:
+                ks, *values = zip(*rows, strict=True)
+                at = np.asarray(ks)
+                for name, column in zip(columns, values, strict=True):
+                    self.arrays[name][at] = column
+                rows.clear()
+        self._n_kept = 0
 
     def __getitem__(self, name: str) -> np.ndarray:
+        self.flush()
         return self.arrays[name]
 
     def npz_bytes(self, **meta: Any) -> bytes:
         """The arrays and `meta` (as meta_<name> arrays) as the bytes of an .npz file."""
         import io
 
+        self.flush()
         arrays: dict[str, Any] = {**self.arrays, **{f"meta_{k}": np.asarray(v) for k, v in meta.items()}}
         out = io.BytesIO()
         np.savez(out, **arrays)

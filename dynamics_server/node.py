@@ -50,7 +50,7 @@ _STATE_SIZE, _unpack_state = STATE_INLINE.size, STATE_INLINE.unpack
 
 #: the mask of a tick whose six inputs are in (bit j: joint j's)
 ALL_SIX = (1 << 6) - 1
-#: the record's arrays a computed tick fills, in _compute's order
+#: what a computed tick records of its row, in _compute's order (bus.node.Recorder.keep)
 ROW_FIELDS = ("tau", "q", "v_hat", "state_latency_ns", "complete_ns", "publish_ns", "compute_ns")
 
 
@@ -100,7 +100,6 @@ class DynamicsNode(RoleNode):
         self.last = _Slot()  # the slot of the last tick computed: its inputs (held for a lost state)
         self.newest_computed = -1  # wire tick of the newest τ sent
         self.rec: Recorder | None = None
-        self.rows: tuple[np.ndarray, ...] = ()  # the record's arrays a tick fills (ROW_FIELDS)
         self.counters.update(
             computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
         )
@@ -120,7 +119,6 @@ class DynamicsNode(RoleNode):
         self.slots = {}
         self.newest_computed = -1
         self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
-        self.rows = tuple(self.rec[name] for name in ROW_FIELDS)
         self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
@@ -216,8 +214,7 @@ class DynamicsNode(RoleNode):
         the base is not named or k is before it: computed and sent all the same, not counted)."""
         assert self.rec is not None
         t0 = time.perf_counter_ns()
-        q, v = slot.q, slot.v
-        tau = self.model.torque(self.torque_law, q, v, slot.u)  # its parts after the send
+        tau = self.model.torque(self.torque_law, slot.q, slot.v, slot.u)  # its parts after the send
         if self.busy_ns:  # a slow Marinco (fault injection, realtime): busy
             end = t0 + self.busy_ns
             while time.perf_counter_ns() < end:
@@ -234,11 +231,12 @@ class DynamicsNode(RoleNode):
         self.last = slot
         self.newest_computed = k
         base = self.base
-        if base is not None and k >= base:  # row k − base
+        if base is not None and k >= base:  # row k − base (its τ's parts: _fill_parts, at the end)
             row = k - base
-            tau_r, q_r, v_r, latency_r, complete_r, publish_r, compute_r = self.rows
-            tau_r[row], q_r[row], v_r[row], latency_r[row] = tau, q, v, slot.latency_ns  # (parts: later)
-            complete_r[row], publish_r[row], compute_r[row] = complete_ns, publish_ns, compute_ns
+            values = slot.inputs.tolist()  # (the slot and Pinocchio's τ are reused: copies kept)
+            latency = slot.latency_ns
+            kept = (row, tau.tolist(), values[:6], values[6:12], latency, complete_ns, publish_ns, compute_ns)
+            self.rec.keep(ROW_FIELDS, kept)
             self.counters["computed"] += 1
             if publish_ns - complete_ns > self.budget_ns:
                 self.counters["budget_misses"] += 1
@@ -248,11 +246,11 @@ class DynamicsNode(RoleNode):
                         row,
                         slot.sample_time,
                         time.monotonic_ns(),
-                        latency_r[row],
+                        latency,
                         compute_ns,
                         self.counters["budget_misses"],
                         self.counters["computed"],
-                        v_hat=v.tolist(),
+                        v_hat=values[6:12],
                     )
                 )
         if self.slots:  # older ticks still open: they never complete
@@ -265,5 +263,5 @@ class DynamicsNode(RoleNode):
             partial = self.slots.pop(old)
             self.counters["incomplete"] += 1
             if self.base is not None and 0 <= old - self.base < self.n_ticks:
-                self.rec["state_latency_ns"][old - self.base] = partial.latency_ns
+                self.rec.keep(("state_latency_ns",), (old - self.base, partial.latency_ns))
             self.spare.append(partial)

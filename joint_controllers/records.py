@@ -9,10 +9,6 @@ Sent as joint{j}.npz at deactivate (bus.node.RoleNode.send_telemetry).
 
 from __future__ import annotations
 
-from typing import Any
-
-import numpy as np
-
 from bus.node import Recorder
 from bus.wire.messages import LATENCY_NOT_MEASURED, encode_live_joint
 from joint_controllers.controller import JointState
@@ -53,60 +49,29 @@ SAMPLE_COLUMNS = (
 TORQUE_COLUMNS = ("torque_recv_ns", "torque_latency_ns")
 COMMAND_COLUMNS = ("tau", "fallback", "saturated", "command_sent_ns")
 
-#: rows kept as tuples before they go into the arrays, one numpy write per column (`flush`)
-ROW_BATCH = 64
-
 
 class JointRecorder(Recorder):
     """The JOINT_FIELDS of `n_ticks` rows, allocated at configure; the writes below fill row k
-    in the loop, each once per tick. A write keeps its values as one tuple and every ROW_BATCH
-    rows they go into the arrays together (`flush`): a numpy write of one value costs ~2 µs on
-    the cold caches a tick finds (17 a tick), a column of a batch about as much. Reading the
-    record (rec[name], npz_bytes) flushes first, so it always holds every write made."""
+    in the loop, each once per tick, kept as one tuple a write until they go into the arrays
+    together (bus.node.Recorder.keep: a numpy write per value would be 17 a tick)."""
 
     def __init__(self, n_ticks: int):
         super().__init__(n_ticks, JOINT_FIELDS)
-        self._kept: dict[tuple[str, ...], list[tuple[Any, ...]]] = {
-            SAMPLE_COLUMNS: [],
-            TORQUE_COLUMNS: [],
-            COMMAND_COLUMNS: [],
-        }
-        self._samples, self._torques, self._commands = self._kept.values()
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        self.flush()
-        return self.arrays[name]
-
-    def npz_bytes(self, **meta: Any) -> bytes:
-        self.flush()
-        return super().npz_bytes(**meta)
-
-    def flush(self) -> None:
-        """Write the rows kept into the arrays: per kind, one numpy write per column."""
-        for columns, rows in self._kept.items():
-            if rows:
-                ks, *values = zip(*rows, strict=True)
-                at = np.asarray(ks)
-                for name, column in zip(columns, values, strict=True):
-                    self.arrays[name][at] = column
-                rows.clear()
 
     def sample(self, k: int, st: JointState, recv_ns: int, send_ns: int) -> None:
         """Row k's sample: the controller's result `st`, received at recv_ns, sent at send_ns
         (its latency recv_ns − send_ns: bus.wire.messages.hop_latency_ns)."""
         latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        rows = self._samples
-        rows.append((k, st[2], st[3], st[4], st[5], st[6], st[7], st[8], st[9], recv_ns, latency))
-        if len(rows) >= ROW_BATCH:
-            self.flush()
+        _, _, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = st
+        self.keep(SAMPLE_COLUMNS, (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency))
 
     def torque(self, k: int, recv_ns: int, send_ns: int) -> None:
         """Row k's τ(k) from the dynamics server: received at recv_ns, sent at send_ns."""
-        self._torques.append((k, recv_ns, recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED))
+        self.keep(TORQUE_COLUMNS, (k, recv_ns, recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED))
 
     def command(self, k: int, tau: float, fallback: bool, saturated: bool, sent_ns: int) -> None:
         """Row k's command: τ sent (N·m, clamped), its flags, its send time."""
-        self._commands.append((k, tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns))
+        self.keep(COMMAND_COLUMNS, (k, tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns))
 
     def live(
         self,

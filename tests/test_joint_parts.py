@@ -109,7 +109,7 @@ def test_a_row_holds_its_sample_torque_and_command():
 def test_rows_kept_in_batches_are_in_the_record_whenever_it_is_read():
     """Writes are kept and go into the arrays ROW_BATCH rows at a time; a read (rec[name], the
     .npz) sees every write made, in a batch or not; rows never written stay unfilled."""
-    from joint_controllers.records import ROW_BATCH
+    from bus.node import ROW_BATCH
 
     n = 2 * ROW_BATCH + 10
     rec = JointRecorder(n + 1)
