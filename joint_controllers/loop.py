@@ -124,13 +124,14 @@ class JointLoop(RoleNode):
             if len(payload) == self._sample_size:
                 tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
                 if tag == SAMPLE_TAG and (joint < 6 or joint == ALL_JOINTS):
-                    if self.ticking():
+                    # (ticking(), inline: a call a message costs on a cold cache)
+                    if self.state is _ACTIVE and self.controller is not None and self.rec is not None:
                         self._on_sample(k, sample_time, sim_time, send_ns, q, v, recv_ns)
                     return
         elif key == self.torque_key and len(payload) == self._torque_size:
             tag, joint, k, _, sim_time, send_ns, tau = self._read_torque(payload)
             if tag == TORQUE_TAG and (joint < 6 or joint == ALL_JOINTS):
-                if self.ticking():
+                if self.state is _ACTIVE and self.controller is not None and self.rec is not None:
                     self._on_torque(k, sim_time, send_ns, tau, recv_ns)
                 return
         super().handle(key, payload, recv_ns)
