@@ -575,7 +575,8 @@ class Recorder:
         self._n_kept = 0
 
     def __getitem__(self, name: str) -> np.ndarray:
-        self.flush()
+        if self._n_kept:
+            self.flush()
         return self.arrays[name]
 
     def npz_bytes(self, **meta: Any) -> bytes:
