@@ -118,13 +118,12 @@ class JointLoop(RoleNode):
         return self.state is _ACTIVE and self.controller is not None and self.rec is not None
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """The tick's SAMPLE and τ(k) read inline (JointReader: decode's values) to their handlers;
-        anything else, or what the inline test refuses, through Node.handle (decode, on_message)."""
+        """The tick's SAMPLE and τ(k) read inline (JointReader: decode's values) to their handlers
+        while ticking() (tested inline); anything else through Node.handle (decode, on_message)."""
         if key == self.sample_key:
             if len(payload) == self._sample_size:
                 tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
                 if tag == SAMPLE_TAG and (joint < 6 or joint == ALL_JOINTS):
-                    # (ticking(), inline: a call a message costs on a cold cache)
                     if self.state is _ACTIVE and self.controller is not None and self.rec is not None:
                         self._on_sample(k, sample_time, sim_time, send_ns, q, v, recv_ns)
                     return

@@ -2,7 +2,10 @@
 once (the launcher tells the supervisor), stops the arm safely if it is active (when the plant
 itself dies there is nothing left to command, and the summary says so), ends within 10 s
 naming the role, and leaves no process behind. Lockstep for both phases, realtime for the
-active one.
+active one. Realtime at REALTIME_PERIOD (5 ms): what is tested — who notices the death, the safe
+stop, the end, nothing left — does not depend on the period, and 5 ms keeps this VM's realtime
+run out of its warm start's limit even on its slowest hours (at 2 ms a host that stalls misses
+the warm start's 50 on-time ticks in a row for 2 s, and the run stops before the kill).
 
 `python tests/test_deaths.py` prints the table of docs/runtime.md (kill → safe-stop decision → end).
 """
@@ -18,6 +21,7 @@ from processes import ddarm_processes_with
 from test_safety import StderrLines
 
 ROLES = ("plant", "dynamics", "joint3", "supervisor")
+REALTIME_PERIOD = "5ms"
 CASES = [(role, "starting", "lockstep") for role in ROLES]
 CASES += [(role, "configuring", "lockstep") for role in ("plant", "joint3")]
 CASES += [(role, "active", clock) for clock in ("lockstep", "realtime") for role in ROLES]
@@ -39,6 +43,8 @@ def kill_and_measure(role: str, phase: str, clock: str, out: Path) -> dict:
     """Start `ddarm run` (CT3 on T1), SIGKILL `role` in `phase`, and measure."""
     cmd = [sys.executable, "-m", "deploy.cli", "run", "--trajectory", "T1", "--scheme", "CT3"]
     cmd += ["--clock", clock, "--no-figures", "--out", str(out)]
+    if clock == "realtime":
+        cmd += ["--period", REALTIME_PERIOD]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stderr = StderrLines(proc)
     try:
@@ -109,7 +115,7 @@ def test_a_killed_role_ends_the_run_promptly_and_safely(tmp_path, role, phase, c
         assert r["stop_kind"] == "died" and stop["node"] == role, stop
         assert r["kill_to_decision_ms"] < 1000, stop
     else:  # realtime: whichever comes first: the launcher's word, the 150 ms heartbeat watchdog,
-        # or (the dynamics server dead) a joint's 20 missed torques in a row, 40 ms at 2 ms
+        # or (the dynamics server dead) a joint's 20 missed torques in a row, 100 ms at 5 ms
         assert r["stop_kind"] in ("died", "heartbeat", "fault"), stop
     if role == "plant":
         assert "nothing left to command" in r["summary"]["schemes"][0]["not_scored"]
