@@ -514,6 +514,27 @@ def _stay() -> None:
     """RoleNode.yield_cpu without yielding (lockstep, or the knob off)."""
 
 
+#: The realtime warm start's bounds (plant_sim.warm_start names the start tick; the joints and
+#: the dynamics server take it): named once WARM_ON_TIME ticks in a row were on time or
+#: WARM_MAX_S after its first held sample, whichever comes first, for the tick WARM_LEAD_S (at
+#: least WARM_LEAD_TICKS ticks) after the one that named it.
+WARM_MAX_S = 2.0
+WARM_LEAD_S = 0.05
+WARM_LEAD_TICKS = 10
+
+
+def warm_start_lead(period: float) -> int:
+    """Ticks between the tick that names the start and the start tick, at `period` (s)."""
+    return max(WARM_LEAD_TICKS, math.ceil(WARM_LEAD_S / period - 1e-9))
+
+
+def latest_start_tick(period: float) -> int:
+    """The latest wire tick the plant names as the start at `period` (s): named at the latest
+    by tick ⌈WARM_MAX_S / T⌉, the lead after it. A node handling a warm-start sample of this
+    tick or later without the name has missed it (joint_controllers.node: warm_start_unnamed)."""
+    return math.ceil(WARM_MAX_S / period - 1e-9) + warm_start_lead(period)
+
+
 def warm_start_tick(key: str, msg: Message, keys: KeySpace) -> int | None:
     """The trajectory's start tick s if `msg` is the plant's message on `keys.start` naming it
     (the realtime warm start, plant_sim.node: wire tick s is row 0 of every record), else None."""

@@ -15,7 +15,7 @@ import time
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
-from bus.node import RoleNode, State
+from bus.node import RoleNode, State, latest_start_tick
 from bus.transports.transport import Transport
 from bus.wire.messages import (
     ALL_JOINTS,
@@ -93,9 +93,8 @@ class JointLoop(RoleNode):
 
     def _new_run(self) -> None:
         """The per-run state of the tick, as before a run's first sample."""
-        lockstep = self.runtime.clock == "lockstep"
-        self.warm_start = WarmStart(lockstep)  # where row 0 is on the wire; warm-start ticks
-        self.misses = MissRow(warm=lockstep)  # the misses-in-a-row stop's count and warm-up
+        self.warm_start = WarmStart(not self.realtime, latest_start_tick(self.sim.period))  # row 0's tick
+        self.misses = MissRow(warm=not self.realtime)  # the misses-in-a-row stop's count and warm-up
         self.schedule = PlantSchedule(self.runtime.overrun_threshold, self.sim.period)  # realtime
         self.pending: tuple[int, float, float, int] | None = None  # k, sample_time, sim_time, deadline_ns
         self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
@@ -269,6 +268,8 @@ class JointLoop(RoleNode):
         if not self.warm_start.take(wire_k):  # handled already
             self.counters["stale_samples"] += 1
             return
+        if self.warm_start.unnamed(wire_k):  # the latest start tick came, and no name for it
+            self._raise_fault("warm_start_unnamed", 0, handled_tick=wire_k)
         if self.warm_start.pending is not None:  # the previous warm tick's τ never came
             self._warm_fallback()
         self.counters["warm_start_samples"] += 1
@@ -278,8 +279,7 @@ class JointLoop(RoleNode):
             return
         now, j = time.monotonic_ns(), self.joint
         self.state_pub.put(encode_joint_state(j, wire_k, sample_time, sim_time, now, st.q, st.v_hat, st.u))
-        deadline = recv_ns + self.torque_wait_ns
-        self.warm_start.pending = (wire_k, sample_time, sim_time, deadline, st.tau_ijc)
+        self.warm_start.pending = (wire_k, sample_time, sim_time, recv_ns + self.torque_wait_ns, st.tau_ijc)
 
     def _warm_fallback(self) -> None:
         assert self.warm_start.pending is not None

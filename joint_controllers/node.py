@@ -22,7 +22,9 @@ v_d = a_d = 0), sends its state and command with the sample's wire tick, falls b
 deadline as always, and records and counts nothing but `warm_start_samples` and
 `warm_start_misses`. Wire tick K ≥ s is row K − s of the records (the trajectory's tick). A start
 tick named after the joint has handled its sample (too late to start on it) is a fault
-("warm_start_late") and stops the arm safely.
+("warm_start_late") and stops the arm safely; so is a warm-start sample of the latest start tick
+the plant names (bus.node.latest_start_tick) or later with none named ("warm_start_unnamed": the
+name lost, or seconds late on an overloaded link — the joint would hold the arm all the run).
 
 Warm-up of the misses-in-a-row stop (realtime only): a cold start (first calls, page faults,
 links warming) can miss many torques in a row although nothing is wrong. So the row counts only

@@ -26,15 +26,14 @@ from typing import Any
 
 import numpy as np
 
+from bus.node import WARM_MAX_S, warm_start_lead
+
 #: The trajectory's tick 0 waits for this many ticks in a row whose six commands were all
-#: applied on time (the whole loop warm: first calls, page faults, links) ...
+#: applied on time (the whole loop warm: first calls, page faults, links), or for WARM_MAX_S,
+#: whichever comes first, and then comes warm_start_lead ticks later (bus.node: WARM_LEAD_S, at
+#: least WARM_LEAD_TICKS ticks): the start tick goes out in the plant's STATUS, and every node
+#: must have it before that sample (a joint past bus.node.latest_start_tick without it stops).
 WARM_ON_TIME = 50
-#: ... or for this long (s), whichever comes first ...
-WARM_MAX_S = 2.0
-#: ... and then comes this much later (s, at least WARM_LEAD_TICKS ticks): the start tick goes
-#: out in the plant's STATUS (control plane), and every node must have it before that sample.
-WARM_LEAD_S = 0.05
-WARM_LEAD_TICKS = 10
 
 
 class WarmStart:
@@ -78,8 +77,7 @@ class WarmStart:
         warm = self.in_a_row >= WARM_ON_TIME
         if not (warm or self.k * self.period >= WARM_MAX_S - 1e-9):
             return False
-        lead = max(WARM_LEAD_TICKS, math.ceil(WARM_LEAD_S / self.period - 1e-9))
-        start = self.start_tick = self.k + lead
+        start = self.start_tick = self.k + warm_start_lead(self.period)
         self.status = {
             "start_tick": start,
             "seconds": round(start * self.period, 6),

@@ -62,15 +62,28 @@ def test_the_plant_schedule_is_the_earliest_send_and_a_late_send_is_overdue():
 
 
 def test_a_warm_start_names_its_start_once_and_a_late_naming_says_which_tick():
-    assert WarmStart(lockstep=True).base == 0
-    ws = WarmStart(lockstep=False)
+    assert WarmStart(lockstep=True, latest_start=100).base == 0
+    ws = WarmStart(lockstep=False, latest_start=100)
     assert ws.base is None and ws.take(3) and ws.take(4)
     assert not ws.take(4) and not ws.take(2)  # handled already: never twice
     assert ws.name_start(10) is None and ws.base == 10
     assert ws.name_start(20) is None and ws.base == 10  # only the first naming counts
-    late = WarmStart(lockstep=False)
+    late = WarmStart(lockstep=False, latest_start=100)
     assert late.take(11)
     assert late.name_start(11) == 11 and late.base == 11
+
+
+def test_a_warm_start_sample_at_the_latest_start_tick_with_no_name_is_unnamed():
+    """The plant names the start by bus.node.latest_start_tick at the latest (WARM_MAX_S, then
+    the lead): a joint still without a name there has lost it, or it comes too late."""
+    from bus.node import WARM_LEAD_TICKS, WARM_MAX_S, latest_start_tick
+
+    assert latest_start_tick(0.002) == round(WARM_MAX_S / 0.002) + 25  # 50 ms lead: 25 ticks
+    assert latest_start_tick(0.01) == round(WARM_MAX_S / 0.01) + WARM_LEAD_TICKS  # at least 10
+    ws = WarmStart(lockstep=False, latest_start=latest_start_tick(0.002))
+    assert not ws.unnamed(1024) and ws.unnamed(1025) and ws.unnamed(5000)
+    ws.name_start(1030)
+    assert not ws.unnamed(1029)  # named (late or not: name_start says)
 
 
 def test_the_trajectory_is_complete_with_its_expected_segments_of_this_joint():

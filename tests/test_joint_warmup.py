@@ -165,3 +165,19 @@ def test_a_start_tick_named_after_its_sample_was_handled_is_a_fault(joint):
     start_at(node, 10)  # sample 10 went by as a warm-start tick: too late to start on it
     assert node.fault is not None and node.fault["kind"] == "warm_start_late"
     assert node.fault["start_tick"] == 10 and node.fault["handled_tick"] == 11
+
+
+def test_a_warm_start_past_the_latest_start_tick_with_no_name_is_a_fault(joint):
+    """The plant names the start by bus.node.latest_start_tick at the latest; a joint that
+    samples that tick still without the name (lost, or seconds late on an overloaded link) stops
+    the run instead of holding the arm through it."""
+    from bus.node import latest_start_tick
+
+    node, clock, _ = joint
+    latest = latest_start_tick(SIM.period)  # 200 + 10 ticks at 10 ms
+    for k in range(latest):
+        tick(node, clock, k, on_time=True)
+    assert node.fault is None
+    tick(node, clock, latest, on_time=True)
+    assert node.fault is not None and node.fault["kind"] == "warm_start_unnamed"
+    assert node.fault["handled_tick"] == latest and node.counters["samples"] == 0

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from bus.model.config import RuntimeConfig, SimConfig
-from bus.node import State, warm_start_tick
+from bus.node import WARM_LEAD_S, WARM_MAX_S, State, warm_start_tick
 from bus.transports.inproc import InProcTransport
 from bus.transports.transport import TransportConfig
 from bus.wire.control_plane import Control
 from bus.wire.messages import KeySpace, MessageType, SampleMsg, decode, encode_command, encode_json
 from plant_sim import node as plant_node
 from plant_sim.node import PlantNode
-from plant_sim.warm_start import WARM_LEAD_S, WARM_MAX_S, WARM_ON_TIME, WarmStart
+from plant_sim.warm_start import WARM_ON_TIME, WarmStart
 
 SIM = SimConfig()
 PERIOD_NS = round(SIM.period * 1e9)
