@@ -557,7 +557,8 @@ class Recorder:
     The tick path keeps its writes (`keep`: one tuple a row) and every ROW_BATCH of them go into
     the arrays together (`flush`, one numpy write per column): a numpy write of one value costs
     ~2 µs on the cold caches a tick finds, a column of a batch about as much. Reading the record
-    (rec[name], npz_bytes) flushes first: it holds every write made, in the order made.
+    (rec[name], npz_bytes) flushes first: it holds every write made (a direct write to the arrays
+    after those kept wins; a row's field is kept once a batch).
     """
 
     def __init__(self, n_ticks: int, fields: dict[str, tuple[int, ...]]):
