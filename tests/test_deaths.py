@@ -5,7 +5,11 @@ naming the role, and leaves no process behind. Lockstep for both phases, realtim
 active one. Realtime at REALTIME_PERIOD (5 ms): what is tested — who notices the death, the safe
 stop, the end, nothing left — does not depend on the period, and 5 ms keeps this VM's realtime
 run out of its warm start's limit even on its slowest hours (at 2 ms a host that stalls misses
-the warm start's 50 on-time ticks in a row for 2 s, and the run stops before the kill).
+the warm start's 50 on-time ticks in a row for 2 s, and the run stops before the kill). And the
+run's own stops are loosened there so that it reaches the kill (REALTIME_LOOSE: a 1 s heartbeat
+timeout, 1000 misses in a row): on such an hour a 150 ms stall of a joint's host stopped the run
+in its warm start; the death itself is the launcher's word in every case, as in lockstep (the
+watchdogs' own tests: tests/test_supervisor_watchdog.py, tests/test_safety.py).
 
 `python tests/test_deaths.py` prints the table of docs/runtime.md (kill → safe-stop decision → end).
 """
@@ -22,6 +26,7 @@ from test_safety import StderrLines
 
 ROLES = ("plant", "dynamics", "joint3", "supervisor")
 REALTIME_PERIOD = "5ms"
+REALTIME_LOOSE = ["--heartbeat-timeout", "1s", "--max-misses", "1000"]
 CASES = [(role, "starting", "lockstep") for role in ROLES]
 CASES += [(role, "configuring", "lockstep") for role in ("plant", "joint3")]
 CASES += [(role, "active", clock) for clock in ("lockstep", "realtime") for role in ROLES]
@@ -44,7 +49,7 @@ def kill_and_measure(role: str, phase: str, clock: str, out: Path) -> dict:
     cmd = [sys.executable, "-m", "deploy.cli", "run", "--trajectory", "T1", "--scheme", "CT3"]
     cmd += ["--clock", clock, "--no-figures", "--out", str(out)]
     if clock == "realtime":
-        cmd += ["--period", REALTIME_PERIOD]
+        cmd += ["--period", REALTIME_PERIOD, *REALTIME_LOOSE]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stderr = StderrLines(proc)
     try:

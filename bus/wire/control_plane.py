@@ -217,8 +217,8 @@ def _converter(hint: Any, meta: Any) -> Converter:
 @dataclass(frozen=True)
 class Fault(Record):
     """A joint's request for a safe stop: `kind` (deadline_misses, tracking_error,
-    warm_start_late, warm_start_unnamed, …) at trajectory tick `tick`; `consecutive` misses in a row, the tracking
-    `error` |q_d − q| (rad), the 1-based `joint`."""
+    warm_start_late, warm_start_unnamed, …) at trajectory tick `tick`; `consecutive` misses in a
+    row, the tracking `error` |q_d − q| (rad), the 1-based `joint`."""
 
     required: ClassVar[tuple[str, ...]] = ("kind", "tick")
     kind: str = _name()
