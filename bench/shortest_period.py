@@ -76,6 +76,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -341,6 +342,18 @@ def stop_client(client: subprocess.Popen) -> int:
         return 0
 
 
+def paced(n: int, period_ns: int) -> Iterator[tuple[int, int]]:
+    """Ticks k = 0 … n−1 with each instant due = t0 + (k+1)·T (perf_counter ns): sleeps until
+    it, yields (k, due). The pacing of the floor's plant and of the bare timer loop, one loop."""
+    due = time.perf_counter_ns()
+    for k in range(n):
+        due += period_ns
+        wait = due - time.perf_counter_ns()
+        if wait > 0:
+            time.sleep(wait / 1e9)
+        yield k, due
+
+
 def timer_floor(period: float, seconds: float, sched_fifo: int = 0, pin: bool = False) -> dict[str, Any]:
     """The bare timer loop (module docstring, 0): this process, at SCHED_FIFO `sched_fifo` and
     with `pin` on the plant's CPU as the floor's plant, sleeping to t0 + kT as that loop does for
@@ -353,12 +366,7 @@ def timer_floor(period: float, seconds: float, sched_fifo: int = 0, pin: bool = 
         set_fifo(sched_fifo)
         pin_to_cpu("plant", pin)
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        due = time.perf_counter_ns()
-        for k in range(n):
-            due += period_ns
-            wait = due - time.perf_counter_ns()
-            if wait > 0:
-                time.sleep(wait / 1e9)
+        for k, due in paced(n, period_ns):
             late_ns[k] = time.perf_counter_ns() - due
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     finally:
@@ -442,12 +450,7 @@ def floor(
         latencies, late = [], 0
         measured = kids + ([server.pid] if server is not None else [])
         cpu0, wall0 = cpu_of(measured) + time.process_time(), time.perf_counter()
-        due = time.perf_counter_ns()
-        for k in range(n):
-            due += period_ns
-            wait = due - time.perf_counter_ns()
-            if wait > 0:
-                time.sleep(wait / 1e9)
+        for k, _ in paced(n, period_ns):
             t0 = time.perf_counter_ns()
             for j in range(1, 7):
                 s.sendto(FRAME.pack(k, 0), ("127.0.0.1", base + j))
