@@ -99,12 +99,17 @@ def active_dynamics(n_ticks: int) -> tuple[DynamicsNode, HandOff]:
     return node, hand_off
 
 
+def p50_p99_us(times_ns: np.ndarray) -> tuple[float, float]:
+    """p50 and p99 (µs) of call times in ns."""
+    return float(np.percentile(times_ns, 50)) / 1e3, float(np.percentile(times_ns, 99)) / 1e3
+
+
 def one_round(
     states: list[list[bytes]], calls: int, keys: list[str], sleep_s: float = 0.0
 ) -> tuple[float, float]:
     """p50 and p99 (µs) of `tick_times`."""
     times = tick_times(states, calls, keys, sleep_s)
-    return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+    return p50_p99_us(times)
 
 
 def tick_times(states: list[list[bytes]], calls: int, keys: list[str], sleep_s: float = 0.0) -> np.ndarray:
@@ -148,7 +153,7 @@ def bare_round(states: list[list[bytes]], calls: int, sleep_s: float = 0.0) -> t
             put[j], put[6 + j], put[12 + j] = q_j, v_j, u_j
         encode(k, sample_time, sim_time, 0, rnea(arm, data, q, v, u), 0)
         times[c] = clock() - t0
-    return float(np.percentile(times, 50)) / 1e3, float(np.percentile(times, 99)) / 1e3
+    return p50_p99_us(times)
 
 
 def stall_floor(length_us: float, calls: int) -> tuple[float, float]:
