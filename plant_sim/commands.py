@@ -44,6 +44,9 @@ from bus.wire.messages import (
 from plant_sim.plant import Plant
 from plant_sim.watchdog import AmplifierWatchdog
 
+Stamps = tuple[int, int, int]  # (send_ns, recv_ns, publish_ns of the sample answered)
+Clock = Callable[[], int]  # CLOCK_MONOTONIC ns now
+
 #: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
 MAX_COMMAND_LATENCY = 1.0
 
@@ -234,6 +237,45 @@ class CommandIntake:
             self.counters["late_commands"] += 1
         self._record_flags(j, row, flags)
         return self._taken(j, kc, k)
+
+    def take_current(
+        self, j: int, k: int, tau_cmd: float, flags: int, ns: Stamps, apply_deadline: float, now_ns: Clock
+    ) -> bool:
+        """Realtime's common input in one frame: a COMMAND τ_cmd (N·m, `flags`) of joint j for
+        the current tick k whose header `addressee` found sound, ns = (its send_ns, its recv_ns,
+        the sample's publish instant; CLOCK_MONOTONIC ns). Taken as `take` takes it, to the bit
+        (the same event, records, counters), and True, if it is j's next input, τ_cmd finite
+        and the axis not braked; else nothing is done and False (then `take` judges it)."""
+        newest, plant = self.newest_cmd_tick, self.plant
+        if self.lockstep or k != self.row_k or k <= newest[j] or not math.isfinite(tau_cmd):
+            return False
+        if plant.is_braked(j):
+            return False
+        newest[j] = k
+        lim = plant.tau_max_floats[j]
+        tau = min(max(tau_cmd, -lim), lim)  # (Plant.clamp_one of a finite τ)
+        send_ns, recv_ns, publish_ns = ns
+        apply_substep = max(0, math.ceil((recv_ns - publish_ns) / self.h_ns))
+        self.pending[j].append((k * self.n_sub + apply_substep, tau))  # in the amplifier from then
+        applied_ns = now_ns()  # (its records after)
+        self.last_tau[j] = tau
+        self.counters["commands"] += 1
+        self.watchdog.newest_usable[j] = k  # (AmplifierWatchdog.usable)
+        row, self._row_written = self.row, True
+        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
+        row["cmd_recv_ns"][j], row["applied_ns"][j], row["tau"][j] = recv_ns, applied_ns, tau
+        row["apply_substep"][j] = apply_substep
+        late = (recv_ns - publish_ns) > apply_deadline * 1e9
+        row["late"][j] = 1.0 if late else 0.0
+        self.counters["late_commands"] += late
+        fallback = flags & FLAG_FALLBACK
+        row["fallback"][j] = 1.0 if fallback else 0.0
+        if fallback:
+            self.fallbacks_per_joint[j] += 1
+        row["saturated"][j] = 1.0 if flags & FLAG_SATURATED else 0.0
+        self.got[j] = True
+        return True
 
     def _not_applied(
         self,

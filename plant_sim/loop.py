@@ -108,6 +108,7 @@ class PlantLoop(RoleNode):
         self.n_sub = sim.substeps_per_tick
         self.h_ns = round(sim.physics_substep * 1e9)
         self.period_ns = round(sim.period * 1e9)
+        self.command_tol = 1e-6 * sim.period  # s: a COMMAND's sample_time off k·T by more is damaged
         self.t0_ns = 0  # realtime: CLOCK_MONOTONIC ns of row 0's sample instant (set at activate)
         self.sample_pub = transport.publisher(self.keys.sample)
         self.start_pub = transport.publisher(self.keys.start, reliable=True)

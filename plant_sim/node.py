@@ -62,12 +62,13 @@ from bus.wire.messages import (
     Message,
     MessageType,
 )
-from plant_sim.commands import addressee, key_joint
+from plant_sim.commands import MAX_COMMAND_LATENCY, addressee, key_joint
 from plant_sim.loop import COUNTERS, PlantLoop
 from plant_sim.safe_stop import SafeStop, stop_ids
 
 _ACTIVE = State.ACTIVE  # (module constants: a lookup costs ~0.1 µs a command otherwise)
 _COMMAND_SIZE, _unpack_command = COMMAND_INLINE.size, COMMAND_INLINE.unpack
+_now_ns = time.monotonic_ns
 
 PLANT_FIELDS: dict[str, tuple[int, ...]] = {
     "q": (6,),
@@ -135,6 +136,20 @@ class PlantNode(PlantLoop):
         if j_key is not None and len(payload) == _COMMAND_SIZE:
             tag, j, k, sample_time, sim_time, send_ns, tau, flags = _unpack_command(payload)
             if tag == COMMAND_TAG and j < 6:
+                # realtime's common case in one more frame: the current tick's, its header sound
+                # (addressee's checks: the key's joint, sample_time = k·T, sim_time in its window)
+                t_k, tol = k * self.sim.period, self.command_tol
+                stamps, deadline = (send_ns, recv_ns, self.last_publish_ns), self.deadlines.apply_deadline
+                if (
+                    j == j_key
+                    and self.state is _ACTIVE
+                    and self.stop is None
+                    and not (self.warming or self.done)
+                    and abs(sample_time - t_k) <= tol
+                    and -tol <= sim_time - t_k <= MAX_COMMAND_LATENCY
+                    and self.intake.take_current(j, k - self.base, tau, flags, stamps, deadline, _now_ns)
+                ):
+                    return
                 self._on_command(j_key, j, k, (sample_time, sim_time, send_ns, recv_ns), tau, flags)
                 return
         super().handle(key, payload, recv_ns)

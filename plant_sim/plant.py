@@ -88,7 +88,7 @@ class Plant:
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         self.tau_max = arm_limits(model_path).tau_max
-        self._tau_max_floats = self.tau_max.tolist()  # (clamp_one: a float, not a numpy scalar)
+        self.tau_max_floats = self.tau_max.tolist()  # (clamp_one: a float, not a numpy scalar)
         self.resolution = 2 * math.pi / (1 << config.encoder_bits) if config.encoder_bits else 0.0
         self.k = 0
         self._tau_held = np.zeros(6)
@@ -101,6 +101,7 @@ class Plant:
         self._brake_c = 2.0 * self.J * safety.brake_bandwidth  # N·m·s/rad
         self._stop_c = self.J * safety.stop_bandwidth  # N·m·s/rad
         self._braked = np.zeros(6, dtype=bool)
+        self._any_braked = False  # (advance's test, as a Python bool)
         self._q_lock = np.zeros(6)
         # joint index → first stuck sample k_s = ⌈t_s/T⌉ (the first k with k·T ≥ t_s)
         self._stuck_from = {
@@ -122,6 +123,7 @@ class Plant:
         self._tau_held[:] = 0.0
         self._tau_applied[:] = 0.0
         self._braked[:] = False
+        self._any_braked = False
         self._q_lock[:] = 0.0
         self.data.qfrc_applied[:] = 0.0
         self._last_counts = self._last_q_meas = None
@@ -165,7 +167,7 @@ class Plant:
 
     def clamp_one(self, joint: int, tau: float) -> float:
         """One amplifier's limit: clip(τ, −tau_max[j], tau_max[j]); non-finite → 0 N·m."""
-        lim = self._tau_max_floats[joint]
+        lim = self.tau_max_floats[joint]
         return min(max(tau, -lim), lim) if math.isfinite(tau) else 0.0
 
     # -- brakes and the stop damping -------------------------------------------------------------
@@ -179,12 +181,14 @@ class Plant:
         if self._braked[joint]:
             return
         self._braked[joint] = True
+        self._any_braked = True
         self._q_lock[joint] = float(self.data.qpos[joint])
         self._tau_held[joint] = 0.0
 
     def release_brakes(self) -> None:
         """Release every brake; the amplifiers then hold 0 N·m until their next command."""
         self._braked[:] = False
+        self._any_braked = False
         self.data.qfrc_applied[:] = 0.0
 
     @property
@@ -243,56 +247,74 @@ class Plant:
         n = self.config.substeps_per_tick
         ctrl = self.data.ctrl
         held = self._tau_held
+        if stop_from is None and not self._any_braked:
+            self._advance_plain(events, n)
+            return
         pending = [list(e) for e in events]
         total = self._tau_sum
         total[:] = 0.0
-        if stop_from is None and not self._braked.any():
-            # the plain path (nothing here may change the physics: bit-identical runs): the held
-            # torques change only at an event's substep, so each stretch between two of those is
-            # one mj_step call of that many substeps (nstep: the same steps, one call)
-            starts = [0, *sorted({s for ev in pending for s, _ in ev if 0 < s < n})]
-            for a, b in zip(starts, [*starts[1:], n], strict=True):
-                for j in range(6):
-                    ev = pending[j]
-                    while ev and ev[0][0] <= a:
-                        tau = ev.pop(0)[1]
+        # a safe stop, or a braked axis: substep by substep
+        braked = self._braked
+        first_stop = n if stop_from is None else stop_from
+        rest = self.config.safety.rest_velocity
+        v = self.data.qvel
+        for i in range(n):
+            stopping = i >= first_stop
+            if stopping:  # brake what is at rest or went through rest in the last substep
+                v_before = v.copy() if self._v_stop is None else self._v_stop
+                for axis in np.flatnonzero(~braked).tolist():
+                    if abs(v[axis]) < rest or v[axis] * v_before[axis] < 0.0:
+                        self.engage_brake(axis)
+                self._v_stop = v.copy()
+            for j in range(6):
+                ev = pending[j]
+                while ev and ev[0][0] <= i:
+                    tau = ev.pop(0)[1]
+                    if not (braked[j] or stopping):
                         held[j] = self.clamp_one(j, tau)
-                ctrl[:] = held
-                for _ in range(b - a):
-                    total += held
-                mujoco.mj_step(self.model, self.data, b - a)
-        else:
-            braked = self._braked
-            first_stop = n if stop_from is None else stop_from
-            rest = self.config.safety.rest_velocity
-            v = self.data.qvel
-            for i in range(n):
-                stopping = i >= first_stop
-                if stopping:  # brake what is at rest or went through rest in the last substep
-                    v_before = v.copy() if self._v_stop is None else self._v_stop
-                    for axis in np.flatnonzero(~braked).tolist():
-                        if abs(v[axis]) < rest or v[axis] * v_before[axis] < 0.0:
-                            self.engage_brake(axis)
-                    self._v_stop = v.copy()
-                for j in range(6):
-                    ev = pending[j]
-                    while ev and ev[0][0] <= i:
-                        tau = ev.pop(0)[1]
-                        if not (braked[j] or stopping):
-                            held[j] = self.clamp_one(j, tau)
-                if stopping:
-                    free = ~braked
-                    held[free] = self.safe_stop_torque()[free]
-                held[braked] = 0.0
-                ctrl[:] = held
-                brake = self.brake_torque()
-                self.data.qfrc_applied[:] = brake
-                total += held
-                total += brake
-                mujoco.mj_step(self.model, self.data)
+            if stopping:
+                free = ~braked
+                held[free] = self.safe_stop_torque()[free]
+            held[braked] = 0.0
+            ctrl[:] = held
+            brake = self.brake_torque()
+            self.data.qfrc_applied[:] = brake
+            total += held
+            total += brake
+            mujoco.mj_step(self.model, self.data)
         self._tau_applied[:] = total / n
         if stop_from is None:
             self._v_stop = None
+        self.k += 1
+
+    def _advance_plain(self, events: list[list[tuple[int, float]]], n: int) -> None:
+        """advance() with no stop and no brake, in Python floats (nothing here may change the
+        physics: bit-identical runs). The held torques change only at an event's substep, so
+        each stretch between two of those is one mj_step call of that many substeps (nstep: the
+        same steps, one call); τ_applied = Σ over the n substeps of the held torques / n."""
+        lims, isfinite = self.tau_max_floats, math.isfinite
+        changes: dict[int, list[tuple[int, float]]] = {}  # substep → (joint, τ) in time order
+        for j, ev in enumerate(events):
+            for s, tau in ev:
+                changes.setdefault(s, []).append((j, tau))
+        held = self._tau_held.tolist()
+        total = [0.0] * 6
+        ctrl, model, data, step = self.data.ctrl, self.model, self.data, mujoco.mj_step
+        a = 0
+        for b in [*sorted(s for s in changes if s < n), n]:
+            if b > a:  # the stretch [a, b) at the held torques
+                ctrl[:] = held
+                for _ in range(b - a):
+                    total = [t + h for t, h in zip(total, held, strict=True)]
+                step(model, data, b - a)
+                a = b
+            if b < n:
+                for j, tau in changes[b]:
+                    lim = lims[j]
+                    held[j] = min(max(tau, -lim), lim) if isfinite(tau) else 0.0  # (clamp_one)
+        self._tau_held[:] = held
+        self._tau_applied[:] = [t / n for t in total]
+        self._v_stop = None
         self.k += 1
 
     @property
