@@ -97,6 +97,7 @@ def measure(period: float, ticks: int, rounds: int, gap: bool) -> tuple[float, f
             msgs = commands(node, k, period)
             if gap:
                 time.sleep(before)
+            node.t0_ns = time.monotonic_ns() - k * node.period_ns  # on time (the bench's sleeps pace it)
             t0 = time.thread_time_ns()
             node.on_timeout()  # (k > 0: period k−1 integrated first) sample k out
             t1 = time.thread_time_ns()

@@ -21,9 +21,10 @@ When a usable command takes effect (an event (absolute substep, τ) in `pending`
 
 What is taken is recorded in the plant record's COMMAND_FIELDS: the current tick's row in Python
 lists (`row_of`; six commands a tick then cost no numpy element writes, ~0.5 µs each on the
-cold caches of a realtime tick), written into the record in one go per field when the next
-tick begins or the run ends (`flush`); an input of an older tick (a late command) straight into
-its row of the record.
+cold caches of a realtime tick), kept as one tuple when the next tick begins or the run ends
+(`flush`: Recorder.keep, written with other ticks' rows, one numpy write a field a batch); an
+input of an older tick (a late command) straight into its row of the record (`rec[field]`
+writes what is kept first, so the later write stands).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from bus.model.config import SimConfig
+from bus.node import Recorder
 from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
@@ -148,7 +150,7 @@ class CommandIntake:
         self.row = blank_row()  # its COMMAND_FIELDS, per joint, until `flush`
         self._row_written = False
 
-    def row_of(self, kc: int, rec: dict[str, np.ndarray]) -> dict[str, Any]:
+    def row_of(self, kc: int, rec: Recorder) -> dict[str, Any]:
         """Where tick kc's inputs are recorded: the current tick's `row` (its lists), or for an
         older tick its rows of `rec` (numpy views: written through)."""
         if kc == self.row_k:
@@ -156,14 +158,14 @@ class CommandIntake:
             return self.row
         return {f: rec[f][kc] for f in COMMAND_FIELDS}
 
-    def flush(self, rec: dict[str, np.ndarray]) -> None:
-        """Write the current tick's `row` into `rec` (one write per field), if anything is in it;
-        later inputs of that tick go straight into `rec` (until new_tick names the next)."""
+    def flush(self, rec: Recorder) -> None:
+        """The current tick's `row` into `rec` (kept: Recorder.keep, one tuple), if anything is
+        in it; later inputs of that tick go straight into `rec` (until new_tick names the next)."""
         if self._row_written:
-            record = 0 <= self.row_k < len(rec["tau"])
-            for field, values in self.row.items():
-                if record:
-                    rec[field][self.row_k] = values
+            row = self.row
+            if 0 <= self.row_k < rec.n:
+                rec.keep(COMMAND_FIELDS, (self.row_k, *[tuple(row[f]) for f in COMMAND_FIELDS]))
+            for field, values in row.items():
                 values[:] = _BLANK[field]  # unfilled again, in place (no new lists a tick)
         self._row_written, self.row_k = False, -1
 
@@ -176,7 +178,7 @@ class CommandIntake:
         self.newest_cmd_tick[j] = kc
         return True
 
-    def take_lost(self, j: int, kc: int, k: int, rec: dict[str, np.ndarray]) -> bool:
+    def take_lost(self, j: int, kc: int, k: int, rec: Recorder) -> bool:
         """A LOST of joint j's command of tick kc (`addressee`), the plant at tick k: held.
         True when this completes the inputs of tick k (lockstep: the period can be integrated)."""
         if not self.owes(j, kc, k):
@@ -195,7 +197,7 @@ class CommandIntake:
         flags: int,
         times: tuple[float, float | None, int, int],
         k: int,
-        rec: dict[str, np.ndarray],
+        rec: Recorder,
         last_publish_ns: int,
         apply_deadline: float,
         now_ns: Callable[[], int],
@@ -287,7 +289,7 @@ class CommandIntake:
         flags: int,
         recv_ns: int,
         send_ns: int,
-        rec: Any,
+        rec: Recorder,
     ) -> bool:
         """Joint j's command of tick kc that no amplifier takes: a bad one (corrupt or a
         non-finite τ: held) or one for a braked axis (0 N·m recorded)."""
@@ -334,7 +336,7 @@ class CommandIntake:
             return all(self.got)
         return False
 
-    def new_tick(self, k: int, rec: dict[str, np.ndarray]) -> None:
+    def new_tick(self, k: int, rec: Recorder) -> None:
         """Tick k's sample goes out: the last tick's row into `rec` (`flush`); no input of tick k
         is in (braked axes' neither)."""
         self.flush(rec)

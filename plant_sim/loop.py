@@ -75,6 +75,12 @@ FREE_RUN_BREATHER = 20e-6
 #: spin: spinning the last 200 µs before each sample cost ~10 % of a core at 2 ms.
 PLANT_TIMER_SLACK_NS = 1000
 
+#: a sample's fields of the plant record, kept together (Recorder.keep): true q, v, q_meas, the
+#: brakes at the sample, its publish instant, how late its wake-up came and whether that was an
+#: overrun (1, else unfilled), + v_meas with a tachometer
+SAMPLE_COLUMNS = ("q", "v", "q_meas", "braked", "publish_ns", "wake_late_ns", "overrun")
+SAMPLE_COLUMNS_V = (*SAMPLE_COLUMNS, "v_meas")
+
 
 def set_timer_slack(ns: int) -> bool:
     """prctl(PR_SET_TIMERSLACK, ns) for the calling thread (Linux); False where it is refused."""
@@ -126,9 +132,9 @@ class PlantLoop(RoleNode):
         self.live = LiveRows(self.live_every, self.counters, self.intake.fallbacks_per_joint)
         self.sample_out = False  # sample self.k has been published
         self.last_publish_ns = 0
+        self.wake_late_ns, self.overrun = -1, math.nan  # realtime: the wake-up's lateness (ns), overrun 1.0
         self.base = 0  # wire tick of the trajectory's tick 0 (row 0): the warm start's s
-        self.warming = False
-        self.warm = WarmStart(self.sim.period)
+        self.warming, self.warm = False, WarmStart(self.sim.period)
         self.wait_started = time.monotonic()
         self._free_due = 0.0
         self.stop: SafeStop | None = None  # a safe stop began (kept once complete, until configure)
@@ -158,22 +164,16 @@ class PlantLoop(RoleNode):
     # -- the tick ------------------------------------------------------------------------------
 
     def _publish_sample(self) -> None:
-        k, stop = self.k, self.stop
+        k, stop, rec = self.k, self.stop, self.rec
+        assert rec is not None  # (configured: every caller's state)
         if not self.lockstep and stop is None:
             self._realtime_watchdog(k)
         s = self.plant.sample()
         if stop is not None:
             stop.record_sample(k, s.q, s.v, s.q_meas)
-            if self.rec is not None:
-                self.intake.flush(self.rec.arrays)  # (the inputs taken before the stop began)
+            self.intake.flush(rec)  # (the inputs taken before the stop began)
         else:
-            rec = self.rec
-            assert rec is not None
-            rec["q"][k], rec["v"][k], rec["q_meas"][k] = s.q, s.v, s.q_meas
-            rec["braked"][k] = self.plant.braked
-            if s.v_meas is not None:
-                rec["v_meas"][k] = s.v_meas
-            self.intake.new_tick(k, rec.arrays)  # lockstep: every input of tick k, braked axes' too
+            self.intake.new_tick(k, rec)  # lockstep: every input of tick k, braked axes' too
             self.watchdog.new_tick()
         sample_time = (k + self.base) * self.sim.period  # of the wire tick
         sim_time = sample_time + self.runtime.latency("sample")
@@ -186,13 +186,18 @@ class PlantLoop(RoleNode):
         self.sample_out, self.last_publish_ns = True, now
         if stop is not None:
             stop.record_publish(k, now)
-        else:
-            assert self.rec is not None
-            self.rec["publish_ns"][k] = now
+        else:  # the sample's record, kept (Recorder.keep: one tuple, not six numpy writes)
+            row = (k, s.q, s.v, s.q_meas, self.plant.braked, now, self.wake_late_ns, self.overrun)
+            if s.v_meas is None:
+                rec.keep(SAMPLE_COLUMNS, row)
+            else:
+                rec.keep(SAMPLE_COLUMNS_V, (*row, s.v_meas))
         self.sample_pub.put(
             encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
         )
         self.yield_cpu()  # the joints' sample handlers on this CPU: before the rest
+        if rec.full:  # the kept rows into the arrays, off the sample's path
+            rec.flush()
         if live is not None and self.live_pub is not None:  # after the sample: off its path
             self.live_pub.put(live)
         if stop is not None:
@@ -218,7 +223,7 @@ class PlantLoop(RoleNode):
         if self.k >= self.n_ticks:
             self.done = True
             assert self.rec is not None
-            self.intake.flush(self.rec.arrays)  # the last tick's inputs
+            self.intake.flush(self.rec)  # the last tick's inputs
             live = self._live(self.k)
             if live is not None and self.live_pub is not None:  # the last row, if it is one
                 self.live_pub.put(live)
@@ -314,9 +319,10 @@ class PlantLoop(RoleNode):
             self.counters["overruns"] += 1
         self.watchdog.sample(on_time=not overrun)
         if not self.stopping:
-            self.rec["wake_late_ns"][self.k] = late_ns
-            if overrun:
-                self.rec["overrun"][self.k] = 1.0
+            self.wake_late_ns, self.overrun = (
+                late_ns,
+                1.0 if overrun else math.nan,
+            )  # (kept with the sample's)
         self._publish_sample()
 
     def _warm_tick(self, now: int) -> bool:

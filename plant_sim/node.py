@@ -104,7 +104,9 @@ class PlantNode(PlantLoop):
         self.run_label = body.label
         self.n_ticks = body.n_ticks
         self.plant.reset(np.asarray(body.q0, dtype=float))  # also releases every brake
-        self.rec = Recorder(self.n_ticks, PLANT_FIELDS)
+        self.rec = Recorder(
+            self.n_ticks, PLANT_FIELDS, flush_when_full=False
+        )  # (flushed after a sample's put)
         self._reset_run_state()
         self.k, self.done = 0, False
         for c in COUNTERS:
@@ -120,7 +122,7 @@ class PlantNode(PlantLoop):
     def on_deactivate(self, body: Control) -> None:
         label = getattr(self, "run_label", "unconfigured")
         if self.rec is not None:
-            self.intake.flush(self.rec.arrays)  # the inputs of the tick the run ended in
+            self.intake.flush(self.rec)  # the inputs of the tick the run ended in
             rows = self.stop.k0 + 1 if self.stop is not None else self.k
             self.send_telemetry(label, "plant.npz", self.rec, ticks=rows, **self.activity_meta())
         if self.stop is not None and self.stop.rec is not None:
@@ -189,7 +191,7 @@ class PlantNode(PlantLoop):
             if tau is not None and self.warming:  # on time? (never taken: the arm is held)
                 self.warm.command(j_key, j, k, tau, times[3], self.deadlines.apply_deadline)
             return
-        intake, k_now, rec = self.intake, self.k, self.rec.arrays  # (six times a tick: no lookups twice)
+        intake, k_now, rec = self.intake, self.k, self.rec  # (no lookups twice)
         j, kc, corrupt = addressee(
             j_key, j, k, times[0], times[1], self.sim.period, self.base, intake.newest_cmd_tick, k_now
         )

@@ -23,10 +23,10 @@ T = SIM.period
 DEADLINE = 0.9 * T
 
 
-def _intake() -> tuple[CommandIntake, dict[str, np.ndarray]]:
+def _intake() -> tuple[CommandIntake, Recorder]:
     counters = dict.fromkeys(("commands", "stale_commands", "late_commands", "bad_commands"), 0)
     intake = CommandIntake(SIM, False, Plant(SIM), AmplifierWatchdog(SIM.safety.watchdog_ticks), counters)
-    return intake, Recorder(20, PLANT_FIELDS).arrays
+    return intake, Recorder(20, PLANT_FIELDS)
 
 
 def _inputs(seed: int) -> list[tuple[int, int, float, int, int, int]]:
@@ -46,7 +46,7 @@ def _inputs(seed: int) -> list[tuple[int, int, float, int, int, int]]:
     return out
 
 
-def _run(fast: bool, seed: int) -> tuple[CommandIntake, dict[str, np.ndarray], list[bool]]:
+def _run(fast: bool, seed: int) -> tuple[CommandIntake, Recorder, list[bool]]:
     intake, rec = _intake()
     taken_fast = []
     k_now = -1

@@ -18,11 +18,11 @@ SIM = SimConfig()
 T = SIM.period
 
 
-def _intake() -> tuple[CommandIntake, dict[str, np.ndarray]]:
+def _intake() -> tuple[CommandIntake, Recorder]:
     plant = Plant(SIM)
     intake = CommandIntake(SIM, False, plant, AmplifierWatchdog(SIM.safety.watchdog_ticks), {})
     intake.counters.update(dict.fromkeys(("commands", "stale_commands", "late_commands"), 0))
-    return intake, Recorder(10, PLANT_FIELDS).arrays
+    return intake, Recorder(10, PLANT_FIELDS)
 
 
 def _take(intake, rec, j: int, kc: int, k: int, tau: float, recv_ns: int, flags: int = 0) -> None:
@@ -62,3 +62,18 @@ def test_an_older_ticks_input_goes_straight_in_and_a_flush_leaves_what_was_writt
     assert rec["tau"][1, :2].tolist() == [0.075, 0.0125]
     assert [f for f in COMMAND_FIELDS if f not in PLANT_FIELDS] == []
     assert not math.isnan(rec["apply_substep"][1, 0])
+
+
+def test_the_plants_record_is_flushed_by_the_plant_and_by_any_read_never_on_its_own():
+    """The plant keeps a sample's and a tick's inputs (Recorder.keep) and flushes them itself
+    after the sample's put (flush_when_full=False): kept rows reach the arrays then, or at any
+    read through rec[name] first, and a write through rec[name] after them stands."""
+    from bus.node import ROW_BATCH
+
+    rec = Recorder(ROW_BATCH + 10, PLANT_FIELDS, flush_when_full=False)
+    for k in range(ROW_BATCH + 5):
+        rec.keep(("publish_ns", "tau"), (k, 1_000 + k, [0.5 * k] * 6))
+    assert rec.full and (rec.arrays["publish_ns"] == -1).all()  # still kept: not on the tick path
+    rec["tau"][3, 0] = -1.0  # a read first puts the kept rows in; then this write stands
+    assert rec.arrays["publish_ns"][: ROW_BATCH + 5].tolist() == [1_000 + k for k in range(ROW_BATCH + 5)]
+    assert rec["tau"][3].tolist() == [-1.0] + [1.5] * 5 and not rec.full
