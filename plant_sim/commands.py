@@ -162,11 +162,9 @@ class CommandIntake:
         """The current tick's `row` into `rec` (kept: Recorder.keep, one tuple), if anything is
         in it; later inputs of that tick go straight into `rec` (until new_tick names the next)."""
         if self._row_written:
-            row = self.row
-            if 0 <= self.row_k < rec.n:
-                rec.keep(COMMAND_FIELDS, (self.row_k, *[tuple(row[f]) for f in COMMAND_FIELDS]))
-            for field, values in row.items():
-                values[:] = _BLANK[field]  # unfilled again, in place (no new lists a tick)
+            if 0 <= self.row_k < rec.n:  # (the row's lists are in COMMAND_FIELDS' order)
+                rec.keep(COMMAND_FIELDS, (self.row_k, *self.row.values()))
+            self.row = {f: list(values) for f, values in _BLANK.items()}  # (those lists kept as they are)
         self._row_written, self.row_k = False, -1
 
     def owes(self, j: int, kc: int, k: int) -> bool:

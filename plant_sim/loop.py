@@ -187,7 +187,7 @@ class PlantLoop(RoleNode):
         if stop is not None:
             stop.record_publish(k, now)
         else:  # the sample's record, kept (Recorder.keep: one tuple, not six numpy writes)
-            row = (k, s.q, s.v, s.q_meas, self.plant.braked, now, self.wake_late_ns, self.overrun)
+            row = (k, s.q, s.v, s.q_meas, tuple(self.plant.braked_axes), now, self.wake_late_ns, self.overrun)
             if s.v_meas is None:
                 rec.keep(SAMPLE_COLUMNS, row)
             else:
@@ -236,7 +236,7 @@ class PlantLoop(RoleNode):
     def _realtime_watchdog(self, k: int) -> None:
         """At sample k: trip every axis with more than M on-time samples after its newest usable
         command."""
-        for j in self.watchdog.realtime(k, self.plant.braked):
+        for j in self.watchdog.realtime(k, self.plant.braked_axes):
             self._trip(j, k)
 
     def _trip(self, j: int, k: int) -> None:

@@ -101,7 +101,7 @@ class Plant:
         self._brake_c = 2.0 * self.J * safety.brake_bandwidth  # N·m·s/rad
         self._stop_c = self.J * safety.stop_bandwidth  # N·m·s/rad
         self._braked = np.zeros(6, dtype=bool)
-        self._any_braked = False  # (advance's test, as a Python bool)
+        self.braked_axes, self._any_braked = [False] * 6, False  # the same in Python (the tick path's)
         self._q_lock = np.zeros(6)
         # joint index → first stuck sample k_s = ⌈t_s/T⌉ (the first k with k·T ≥ t_s)
         self._stuck_from = {
@@ -123,7 +123,7 @@ class Plant:
         self._tau_held[:] = 0.0
         self._tau_applied[:] = 0.0
         self._braked[:] = False
-        self._any_braked = False
+        self.braked_axes[:], self._any_braked = [False] * 6, False
         self._q_lock[:] = 0.0
         self.data.qfrc_applied[:] = 0.0
         self._last_counts = self._last_q_meas = None
@@ -180,7 +180,7 @@ class Plant:
         engaged brake changes nothing (q_lock stays where it first locked)."""
         if self._braked[joint]:
             return
-        self._braked[joint] = True
+        self._braked[joint] = self.braked_axes[joint] = True
         self._any_braked = True
         self._q_lock[joint] = float(self.data.qpos[joint])
         self._tau_held[joint] = 0.0
@@ -188,7 +188,7 @@ class Plant:
     def release_brakes(self) -> None:
         """Release every brake; the amplifiers then hold 0 N·m until their next command."""
         self._braked[:] = False
-        self._any_braked = False
+        self.braked_axes[:], self._any_braked = [False] * 6, False
         self.data.qfrc_applied[:] = 0.0
 
     @property
@@ -198,7 +198,7 @@ class Plant:
 
     def is_braked(self, joint: int) -> bool:
         """Whether axis `joint`'s (0-based) brake is engaged."""
-        return bool(self._braked[joint])
+        return self.braked_axes[joint]
 
     @property
     def q_lock(self) -> np.ndarray:

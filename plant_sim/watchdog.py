@@ -20,6 +20,8 @@ replaced, never mutated, so a reader on another thread sees a whole dict.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 
@@ -65,7 +67,7 @@ class AmplifierWatchdog:
                 out.append(j)
         return out
 
-    def realtime(self, k: int, braked: np.ndarray) -> list[int]:
+    def realtime(self, k: int, braked: Sequence[bool]) -> list[int]:
         """At sample k: the axes (0-based, not `braked`) with more than M on-time samples after
         their newest usable command: due to trip at tick k. Samples not yet reported by `sample`
         count as on time."""
