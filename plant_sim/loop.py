@@ -319,10 +319,8 @@ class PlantLoop(RoleNode):
             self.counters["overruns"] += 1
         self.watchdog.sample(on_time=not overrun)
         if not self.stopping:
-            self.wake_late_ns, self.overrun = (
-                late_ns,
-                1.0 if overrun else math.nan,
-            )  # (kept with the sample's)
+            self.wake_late_ns = late_ns  # (this and the next kept with the sample's record)
+            self.overrun = 1.0 if overrun else math.nan
         self._publish_sample()
 
     def _warm_tick(self, now: int) -> bool:

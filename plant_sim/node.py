@@ -104,9 +104,8 @@ class PlantNode(PlantLoop):
         self.run_label = body.label
         self.n_ticks = body.n_ticks
         self.plant.reset(np.asarray(body.q0, dtype=float))  # also releases every brake
-        self.rec = Recorder(
-            self.n_ticks, PLANT_FIELDS, flush_when_full=False
-        )  # (flushed after a sample's put)
+        # (the plant flushes its record itself, after a sample's put: PlantLoop._publish_sample)
+        self.rec = Recorder(self.n_ticks, PLANT_FIELDS, flush_when_full=False)
         self._reset_run_state()
         self.k, self.done = 0, False
         for c in COUNTERS:
