@@ -72,9 +72,6 @@ def blank_row() -> dict[str, list[Any]]:
     return {f: [-1] * 6 if f.endswith("_ns") else [math.nan] * 6 for f in COMMAND_FIELDS}
 
 
-_BLANK = blank_row()  # (flush copies from it: never written)
-
-
 @functools.lru_cache(maxsize=64)  # (six keys a run; a bound against keys a hostile peer makes up)
 def key_joint(key: str) -> int | None:
     """The 0-based joint a command key names (…/command/{j}, 1-based), None if it names none."""
@@ -164,7 +161,7 @@ class CommandIntake:
         if self._row_written:
             if 0 <= self.row_k < rec.n:  # (the row's lists are in COMMAND_FIELDS' order)
                 rec.keep(COMMAND_FIELDS, (self.row_k, *self.row.values()))
-            self.row = {f: list(values) for f, values in _BLANK.items()}  # (those lists kept as they are)
+            self.row = blank_row()  # (the kept lists stay as they are)
         self._row_written, self.row_k = False, -1
 
     def owes(self, j: int, kc: int, k: int) -> bool:

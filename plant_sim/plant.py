@@ -101,7 +101,7 @@ class Plant:
         self._brake_c = 2.0 * self.J * safety.brake_bandwidth  # N·m·s/rad
         self._stop_c = self.J * safety.stop_bandwidth  # N·m·s/rad
         self._braked = np.zeros(6, dtype=bool)
-        self.braked_axes, self._any_braked = [False] * 6, False  # the same in Python (the tick path's)
+        self.braked_axes = [False] * 6  # the same as Python bools (read on the tick path)
         self._q_lock = np.zeros(6)
         # joint index → first stuck sample k_s = ⌈t_s/T⌉ (the first k with k·T ≥ t_s)
         self._stuck_from = {
@@ -123,7 +123,7 @@ class Plant:
         self._tau_held[:] = 0.0
         self._tau_applied[:] = 0.0
         self._braked[:] = False
-        self.braked_axes[:], self._any_braked = [False] * 6, False
+        self.braked_axes[:] = [False] * 6
         self._q_lock[:] = 0.0
         self.data.qfrc_applied[:] = 0.0
         self._last_counts = self._last_q_meas = None
@@ -181,14 +181,13 @@ class Plant:
         if self._braked[joint]:
             return
         self._braked[joint] = self.braked_axes[joint] = True
-        self._any_braked = True
         self._q_lock[joint] = float(self.data.qpos[joint])
         self._tau_held[joint] = 0.0
 
     def release_brakes(self) -> None:
         """Release every brake; the amplifiers then hold 0 N·m until their next command."""
         self._braked[:] = False
-        self.braked_axes[:], self._any_braked = [False] * 6, False
+        self.braked_axes[:] = [False] * 6
         self.data.qfrc_applied[:] = 0.0
 
     @property
@@ -247,7 +246,7 @@ class Plant:
         n = self.config.substeps_per_tick
         ctrl = self.data.ctrl
         held = self._tau_held
-        if stop_from is None and not self._any_braked:
+        if stop_from is None and True not in self.braked_axes:
             self._advance_plain(events, n)
             return
         pending = [list(e) for e in events]
