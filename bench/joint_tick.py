@@ -98,14 +98,20 @@ def measure(period: float, ticks: int, rounds: int, gap: bool) -> float:
     return statistics.median(means)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def tick_bench_cli(doc: str, argv: list[str] | None) -> tuple[argparse.Namespace, float, str]:
+    """The command line of a role's tick benchmark (this one, bench/plant_tick.py): --period,
+    --ticks, --rounds parsed from argv; returns (the arguments, T in s, the UTC date and time)."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--period", default="2ms", help="the control period T (default %(default)s)")
     p.add_argument("--ticks", type=int, default=1000, help="ticks per round (default %(default)s)")
     p.add_argument("--rounds", type=int, default=3, help="rounds; the median is shown (default %(default)s)")
     args = p.parse_args(argv)
-    period = parse_duration(args.period)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    return args, parse_duration(args.period), when
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, period, when = tick_bench_cli(__doc__ or "", argv)
     print(f"a joint's tick (CT3: SAMPLE + τ(k) handlers), thread CPU per tick; {when}; T = {args.period}")
     warm = measure(period, args.ticks, args.rounds, gap=False)
     loop = measure(period, args.ticks, args.rounds, gap=True)

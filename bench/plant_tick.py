@@ -22,8 +22,6 @@ Usage: .venv/bin/python bench/plant_tick.py [--period 2ms] [--ticks 1000] [--rou
 
 from __future__ import annotations
 
-import argparse
-import datetime
 import math
 import statistics
 import sys
@@ -37,11 +35,11 @@ import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy lo
 # isort: split
 import mujoco  # noqa: E402
 
+from bench.joint_tick import tick_bench_cli  # noqa: E402
 from bus.model.config import RuntimeConfig, SimConfig  # noqa: E402
 from bus.transports.inproc import InProcTransport  # noqa: E402
 from bus.transports.transport import TransportConfig  # noqa: E402
 from bus.wire import messages as m  # noqa: E402
-from deploy.cli import parse_duration  # noqa: E402
 from plant_sim.node import PlantNode  # noqa: E402
 
 COMMAND_GAP_S = 0.0001  # between two commands' arrivals in the loop (six within ~0.6 ms)
@@ -90,32 +88,34 @@ def measure(period: float, ticks: int, rounds: int, gap: bool) -> tuple[float, f
 
     tick_means, wake_means, step_means = [], [], []
     before = period - 6 * COMMAND_GAP_S
-    for r in range(rounds + 1):
-        total = wake = 0
-        steps_ns[0] = 0
-        for k in range(r * ticks, (r + 1) * ticks):
-            msgs = commands(node, k, period)
-            if gap:
-                time.sleep(before)
-            node.t0_ns = time.monotonic_ns() - k * node.period_ns  # on time (the bench's sleeps pace it)
-            t0 = time.thread_time_ns()
-            node.on_timeout()  # (k > 0: period k−1 integrated first) sample k out
-            t1 = time.thread_time_ns()
-            total += t1 - t0
-            wake += t1 - t0
-            for key, payload in msgs:
+    try:
+        for r in range(rounds + 1):
+            total = wake = 0
+            steps_ns[0] = 0
+            for k in range(r * ticks, (r + 1) * ticks):
+                msgs = commands(node, k, period)
                 if gap:
-                    time.sleep(COMMAND_GAP_S)
-                t2 = time.thread_time_ns()
-                node.handle(key, payload, time.monotonic_ns())
-                total += time.thread_time_ns() - t2
-        if r:  # round 0 loads the code: not measured
-            tick_means.append(total / ticks / 1e3)
-            wake_means.append(wake / ticks / 1e3)
-            step_means.append(steps_ns[0] / ticks / 1e3)
-        if r == 0:
-            mujoco.mj_step = timed_step  # the physics floor, from round 1 on (plant_sim.plant calls it so)
-    mujoco.mj_step = step
+                    time.sleep(before)
+                node.t0_ns = time.monotonic_ns() - k * node.period_ns  # on time (the bench's sleeps pace it)
+                t0 = time.thread_time_ns()
+                node.on_timeout()  # (k > 0: period k−1 integrated first) sample k out
+                t1 = time.thread_time_ns()
+                total += t1 - t0
+                wake += t1 - t0
+                for key, payload in msgs:
+                    if gap:
+                        time.sleep(COMMAND_GAP_S)
+                    t2 = time.thread_time_ns()
+                    node.handle(key, payload, time.monotonic_ns())
+                    total += time.thread_time_ns() - t2
+            if r:  # round 0 loads the code: not measured
+                tick_means.append(total / ticks / 1e3)
+                wake_means.append(wake / ticks / 1e3)
+                step_means.append(steps_ns[0] / ticks / 1e3)
+            if r == 0:  # the physics floor, from round 1 on (plant_sim.plant calls mujoco.mj_step)
+                mujoco.mj_step = timed_step
+    finally:
+        mujoco.mj_step = step  # (the module as it was, whatever happened)
     assert node.counters["commands"] == 6 * (rounds + 1) * ticks, node.counters
     assert node.stop is None and plant.k == (rounds + 1) * ticks - 1
     node.close()
@@ -123,13 +123,7 @@ def measure(period: float, ticks: int, rounds: int, gap: bool) -> tuple[float, f
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--period", default="2ms", help="the control period T (default %(default)s)")
-    p.add_argument("--ticks", type=int, default=1000, help="ticks per round (default %(default)s)")
-    p.add_argument("--rounds", type=int, default=3, help="rounds; the median is shown (default %(default)s)")
-    args = p.parse_args(argv)
-    period = parse_duration(args.period)
-    when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    args, period, when = tick_bench_cli(__doc__ or "", argv)
     print(f"the plant's tick (wake-up + six COMMAND handlers), thread CPU a tick; {when}; T = {args.period}")
     print("| how | tick (µs) | its wake-up (µs) | of it, mj_step (µs) |\n| --- | ---: | ---: | ---: |")
     for name, gap in (("back to back (warm)", False), ("as in the loop (sleeps between)", True)):
