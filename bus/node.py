@@ -2,9 +2,11 @@
 
 The lifecycle and the hooks a role implements are bus.lifecycle's (State, TRANSITIONS,
 RoleHooks; State and TRANSITIONS are importable from here too). A command not in TRANSITIONS for
-the current state is refused (reported in STATUS, state unchanged). Each node publishes STATUS
-on `ddarm/status/{node}` every `heartbeat_period` (the heartbeat, from a thread of its own) and
-at once after each transition (with "ack": the command). A role's handlers run in the
+the current state is refused (reported in STATUS, state unchanged). Each node beats on
+`ddarm/status/{node}` every `heartbeat_period` (from a thread of its own: `Node.beat`): its
+STATUS, or while ACTIVE a HEARTBEAT (a few bytes, no JSON) unless what its STATUS says has
+changed or FULL_STATUS_EVERY_S passed; and it publishes STATUS at once after each transition
+(with "ack": the command). A role's handlers run in the
 transport's callback threads, one at a time under the node's lock (so they never need locks of
 their own); `serve()`'s thread runs the role's timed work (deadlines, the realtime plant's
 clock) under the same lock.
@@ -32,12 +34,14 @@ from bus.model.config import RuntimeConfig, SimConfig
 from bus.transports.transport import ProtocolError, ProtocolVersionError, Publisher, Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
+    NODE_NAMES,
     ControlMsg,
     KeySpace,
     Message,
     MessageType,
     StatusMsg,
     decode,
+    encode_heartbeat,
     encode_json,
     encode_telemetry,
     key_kind,
@@ -57,9 +61,9 @@ _FINALIZED = State.FINALIZED
 _thread_id = threading.get_ident
 
 
-#: The nodes of a run, by name: the supervisor (listed first: it is started first, as the hub
-#: peer), the plant, the dynamics server and the six joint boards.
-NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+#: while ACTIVE a node's full STATUS rides its heartbeats at least this often (s), with its
+#: counters; in between its beats are HEARTBEATs unless what the STATUS says changes (Node.beat)
+FULL_STATUS_EVERY_S = 1.0
 
 
 class Node(RoleHooks):
@@ -91,6 +95,9 @@ class Node(RoleHooks):
         self._status_lock = threading.Lock()
         self._status_pub = transport.publisher(self.keys.status(name), reliable=True)
         self._seq = 0
+        self._beats = name in NODE_NAMES  # (a node of a run: it has a HEARTBEAT)
+        self._said: tuple[Any, ...] | None = None  # what the last full STATUS of a beat said
+        self._said_at = -math.inf  # when (CLOCK_MONOTONIC s)
         self._heartbeat = Heartbeat(self)  # (started by serve())
         self._lock = threading.RLock()
         self._wakeup = threading.Condition(self._lock)
@@ -152,6 +159,28 @@ class Node(RoleHooks):
             if self.state != State.ACTIVE:  # asking zenoh for its links can block for ms: not then
                 body["peers"] = self.transport.peer_count()
             self._status_pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
+
+    def beat(self) -> None:
+        """One heartbeat (the Heartbeat thread's, every heartbeat_period). While ACTIVE: a
+        HEARTBEAT (the node, the plant's tick: 41 bytes, no JSON to build here or to read in the
+        supervisor, where 160 STATUS a second cost ~8 % of a core) — unless the state, the error
+        or status_extra() (but its tick) changed since the last full STATUS a beat sent, or
+        FULL_STATUS_EVERY_S passed: then the full STATUS, with the counters. Otherwise the full
+        STATUS every beat (before a run its peer count, which the start waits on, changes)."""
+        extra = dict(self.status_extra())
+        if self.state is State.ACTIVE and self._beats:
+            tick = extra.pop("tick", None)
+            said, now = (self.state, self.last_error, extra), time.monotonic()
+            if said == self._said and now - self._said_at < FULL_STATUS_EVERY_S:
+                with self._status_lock:
+                    self._seq += 1
+                    payload = encode_heartbeat(self.name, self._seq, tick, time.monotonic_ns())
+                self._status_pub.put(payload)
+                return
+            self._said, self._said_at = said, now
+            if tick is not None:
+                extra = {**extra, "tick": tick}
+        self.publish_status(**extra)
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -346,8 +375,9 @@ def release_gc(mode: str) -> None:
 
 
 class Heartbeat(threading.Thread):
-    """`node`'s STATUS every node.heartbeat_period s (read at each beat: a role may set it after
-    construction), each followed by node.check_orphaned(), until `stop`. A daemon thread."""
+    """`node`'s beat (Node.beat: its STATUS, or a HEARTBEAT) every node.heartbeat_period s (read
+    at each beat: a role may set it after construction), each followed by node.check_orphaned(),
+    until `stop`. A daemon thread."""
 
     def __init__(self, node: Node):
         super().__init__(name=f"{node.name}-heartbeat", daemon=True)
@@ -358,7 +388,7 @@ class Heartbeat(threading.Thread):
         node = self.node
         while not self.stopped.wait(node.heartbeat_period):
             try:
-                node.publish_status(**node.status_extra())
+                node.beat()
             except Exception:  # a closed transport at shutdown ends the heartbeat
                 return
             node.check_orphaned()

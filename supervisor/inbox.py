@@ -13,6 +13,7 @@ from bus.transports.transport import ProtocolError, ProtocolVersionError
 from bus.wire.control_plane import Death, Fault
 from bus.wire.messages import (
     ControlMsg,
+    HeartbeatMsg,
     LiveDynamicsMsg,
     LiveJointMsg,
     LivePlantMsg,
@@ -83,6 +84,7 @@ class InboxHandlers:
         }
         self._by_type: dict[type, Callable[[str, Any, int], None]] = {
             StatusMsg: self._on_status,
+            HeartbeatMsg: self._on_heartbeat,
             TelemetryMsg: self._on_telemetry,
             **{t: self._on_misplaced_live for t in _LIVE},
         }
@@ -108,6 +110,8 @@ class InboxHandlers:
         self.sup.status[node] = body
         arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
         self.sup.watchdog.heard(node, arrived, self.sup.watching)
+        if body.tick is not None:
+            self.sup.ticks[node] = body.tick
         if body.ack is not None:
             self.sup.acks[node], self.sup.ack_seen[node] = (body.ack, body.run), arrived
             if body.ack == "deactivate":
@@ -117,6 +121,17 @@ class InboxHandlers:
             self.sup.trouble("error", node, f"{node}: {body.error or 'entered ERROR'}")
         if body.fault is not None:
             self.sup.trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
+
+    def _on_heartbeat(self, key: str, msg: HeartbeatMsg, recv_ns: int) -> None:
+        """A node's heartbeat while ACTIVE (between its full STATUS): it is alive, at its tick."""
+        node = msg.node
+        if node == self.sup.name and key == self.sup.keys.status(self.sup.name):
+            return
+        if node not in self.sup.nodes or key != self.sup.keys.status(node):
+            return self.sup.count("misattributed")
+        self.sup.watchdog.heard(node, recv_ns / 1e9, self.sup.watching)
+        if msg.tick is not None:
+            self.sup.ticks[node] = msg.tick
 
     def _on_telemetry(self, key: str, msg: TelemetryMsg, recv_ns: int) -> None:
         if key != self.sup.keys.telemetry(msg.node):  # a node's file comes on its own key

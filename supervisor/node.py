@@ -6,10 +6,10 @@ writes its telemetry), then assemble the run from the telemetry and score it. At
 writes the run directory (the same files as `ddarm reference`, plus latency and deadline
 statistics) and tells every node to SHUT DOWN.
 
-Health: every node's STATUS is its heartbeat. Before the arm is active, a node in ERROR, a node
-silent for 2 s, or a step that does not finish in time fails the run with a RunFailed naming the
-node and the reason. While the arm is active the watchdog is strict, and every trouble is a
-safe stop (SafetyStop, a RunFailed), driven by this state machine:
+Health: every node's STATUS (or, while ACTIVE, its HEARTBEAT) is its heartbeat. Before the arm
+is active, a node in ERROR, a node silent for 2 s, or a step that does not finish in time fails
+the run with a RunFailed naming the node and the reason. While the arm is active the watchdog is
+strict, and every trouble is a safe stop (SafetyStop, a RunFailed), driven by this state machine:
 
     state      event                                                → action, next state
     WATCHING   a node silent > the heartbeat timeout (150 ms rt) → safe stop  STOPPING
@@ -129,6 +129,7 @@ class SupervisorNode(RoleNode):
         self.safety = Safety(self.watchdog.lost)  # watching, stopping, and what trouble does
         self.stop_record: dict[str, Any] | None = None
         self.status: dict[str, Status] = {}  # each node's newest STATUS
+        self.ticks: dict[str, int] = {}  # each node's newest tick (its STATUS's or HEARTBEAT's)
         self.acks: dict[str, tuple[str, Any]] = {}
         self.ack_seen: dict[str, float] = {}  # node → when its last ack arrived (monotonic s)
         self.step_seconds: dict[str, float] = {}  # wall time of each step waited for, s
@@ -260,9 +261,8 @@ class SupervisorNode(RoleNode):
     # -- what the run reads --------------------------------------------------------------------
 
     def plant_tick(self) -> int:
-        """The plant's tick as its newest STATUS gives it (0 before it has sent one)."""
-        plant = self.status.get("plant")
-        return (plant.tick if plant is not None else None) or 0
+        """The plant's tick as its newest STATUS or HEARTBEAT gives it (0 before it has sent one)."""
+        return self.ticks.get("plant", 0)
 
     def _pid_of(self, node: str) -> int:
         status = self.status.get(node)

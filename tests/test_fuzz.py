@@ -72,6 +72,7 @@ def templates(k: int) -> list[bytes]:
         m.encode_torque(k, t, t, ns, [0.5] * 6, 1000),
         m.encode_segment(Segment(k % 6, 0.0, 1.0, (0.0,) * 6), 0, 1, ns),
         m.encode_lost(m.Header(MessageType.SAMPLE, m.ALL_JOINTS, k, t, t, ns), t, ns),
+        m.encode_heartbeat("plant", k, k, ns),
     ]
     for j in range(6):
         out.append(m.encode_joint_state(j, k, t, t, ns, 0.1, 0.0, 0.0))
@@ -87,8 +88,8 @@ def harmless(payload: bytes) -> bool:
         return True
     except Exception:  # decode must never raise anything else: let the test see it
         raise
-    if isinstance(msg, m.StatusMsg | m.ControlMsg):
-        return False  # a valid CONTROL or STATUS is spoofing, not bad input
+    if isinstance(msg, m.StatusMsg | m.ControlMsg | m.HeartbeatMsg):
+        return False  # a valid CONTROL, STATUS or HEARTBEAT is spoofing, not bad input
     return msg.header.k < 50 or msg.header.k >= 100_000
 
 

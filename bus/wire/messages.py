@@ -26,6 +26,7 @@ in-process reference bit for bit.
 | CONTROL | control | supervisor → all | UTF-8 JSON object: bus.wire.control_plane.Control |
 | STATUS | status/{node} | every node → supervisor | UTF-8 JSON object: bus.wire.control_plane.Status |
 | STATUS | start | plant → joints, dynamics | JSON: node, warm_start {start_tick, ...}; once (realtime) |
+| HEARTBEAT | status/{node} | node → supervisor (ACTIVE) | node u8 (NODE_NAMES index), tick i64 (−1: none) |
 | LOST | the lost message's key | fault layer → receiver (lockstep) | lost type u8 (bus.transports.faults) |
 | TELEMETRY | telemetry/{node} | plant, dynamics, joints → supervisor | u32 n, n bytes JSON meta, a file |
 | LIVE | live/{node} | plant, dynamics, joints → supervisor | source u8, then its fields (below) |
@@ -36,6 +37,14 @@ The six encoder readings of a sample travel in one message: each zenoh put costs
 and six puts in a row would delay the sixth joint's sample (a CAN wiring link would send a
 frame per joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share
 one network.
+
+HEARTBEAT is a node's heartbeat while it is ACTIVE (bus.node.Node.beat): the same key as its
+STATUS, 41 bytes, no JSON for the node to build or for the supervisor to read (a STATUS costs
+each ~100–300 µs of CPU on a cold cache here, and the eight nodes beat 20 times a second); the
+full STATUS goes out instead whenever what it says (state, error, the role's status fields but
+the tick) has changed since the last one, and at least once a second with the counters. The
+header's k is the node's STATUS sequence number. `decode` refuses an unknown node index, a tick
+below −1 and a joint index other than ALL_JOINTS.
 
 TELEMETRY carries a node's telemetry file of one run ({node, label, file, sha256} and the bytes)
 to the supervisor, which writes it into the run directory (so hosts need not share a file
@@ -102,6 +111,13 @@ class MessageType(IntEnum):
     LOST = 8
     TELEMETRY = 9
     LIVE = 10
+    HEARTBEAT = 11
+
+
+#: The nodes of a run, by name: the supervisor (listed first: it is started first, as the hub
+#: peer), the plant, the dynamics server and the six joint boards; a HEARTBEAT names its node by
+#: its index here.
+NODE_NAMES = ("supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
 
 
 class LiveSource(IntEnum):
@@ -133,6 +149,7 @@ PAYLOADS = {
     MessageType.COMMAND: struct.Struct("<dB"),
     MessageType.SEGMENT: struct.Struct("<HHdd6d"),
     MessageType.LOST: struct.Struct("<B"),
+    MessageType.HEARTBEAT: struct.Struct("<Bq"),
 }
 
 
@@ -194,6 +211,15 @@ class StatusMsg:
 
     header: Header
     status: Status
+
+
+class HeartbeatMsg(NamedTuple):
+    """A node's heartbeat while ACTIVE: `node` (its name; the key's, or it is misattributed) and
+    `tick`, the plant's tick k (None for the other nodes)."""
+
+    header: Header
+    node: str
+    tick: int | None
 
 
 @dataclass(frozen=True)
@@ -295,6 +321,7 @@ Message = (
     | CommandMsg
     | SegmentMsg
     | StatusMsg
+    | HeartbeatMsg
     | ControlMsg
     | LostMsg
     | TelemetryMsg
@@ -444,6 +471,22 @@ def encode_lost(lost: Header, sim_time: float, send_ns: int) -> bytes:
     return _header(MessageType.LOST, lost.joint, lost.k, lost.sample_time, sim_time, send_ns) + PAYLOADS[
         MessageType.LOST
     ].pack(lost.type)
+
+
+_HEARTBEAT_MESSAGE = struct.Struct(HEADER.format + PAYLOADS[MessageType.HEARTBEAT].format.lstrip("<"))
+_NODE_INDEX = {name: i for i, name in enumerate(NODE_NAMES)}
+
+
+def encode_heartbeat(node: str, seq: int, tick: int | None, send_ns: int) -> bytes:
+    """HEARTBEAT of `node` (a name in NODE_NAMES, else ValueError), STATUS sequence number `seq`,
+    the plant's tick (None: none)."""
+    index = _NODE_INDEX.get(node)
+    if index is None:
+        raise ValueError(f"{node!r} is not a node of a run (NODE_NAMES): it has no HEARTBEAT")
+    tick = -1 if tick is None else tick
+    return _HEARTBEAT_MESSAGE.pack(
+        PROTOCOL_VERSION, MessageType.HEARTBEAT, ALL_JOINTS, seq, 0.0, 0.0, send_ns, index, tick
+    )
 
 
 def encode_json(t: MessageType, body: dict[str, Any], send_ns: int, k: int = 0) -> bytes:
@@ -702,10 +745,13 @@ def decode(payload: bytes) -> Message:
     if len(body) != layout.size:
         raise ProtocolError(f"{mtype.name}: payload of {len(body)} bytes, expected {layout.size}")
     if joint >= 6 and not (
-        mtype in (MessageType.TORQUE, MessageType.SAMPLE, MessageType.LOST) and joint == ALL_JOINTS
+        mtype in (MessageType.TORQUE, MessageType.SAMPLE, MessageType.LOST, MessageType.HEARTBEAT)
+        and joint == ALL_JOINTS
     ):
         raise ProtocolError(f"{mtype.name}: joint index {joint} out of range")
     v = layout.unpack(body)
+    if mtype == MessageType.HEARTBEAT:
+        return _heartbeat(head, *v)
     if mtype == MessageType.LOST:
         try:
             return LostMsg(head, MessageType(v[0]))
@@ -728,6 +774,16 @@ def decode(payload: bytes) -> Message:
     ):
         raise ProtocolError(f"SEGMENT for joint {joint + 1}: non-finite or negative field")
     return SegmentMsg(head, v[0], v[1], seg)
+
+
+def _heartbeat(head: Header, index: int, tick: int) -> HeartbeatMsg:
+    if head.joint != ALL_JOINTS:
+        raise ProtocolError(f"HEARTBEAT: joint index {head.joint}, expected all joints")
+    if index >= len(NODE_NAMES):
+        raise ProtocolError(f"HEARTBEAT: unknown node index {index}")
+    if tick < -1:
+        raise ProtocolError(f"HEARTBEAT: tick {tick}")
+    return HeartbeatMsg(head, NODE_NAMES[index], None if tick == -1 else tick)
 
 
 @dataclass(frozen=True)
