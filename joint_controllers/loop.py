@@ -99,7 +99,7 @@ class JointLoop(RoleNode):
         self.pending: tuple[int, float, float, int] | None = None  # k, sample_time, sim_time, deadline_ns
         self.pending_overdue = False  # the pending tick's sample came out late (catch-up)
         self.last_k = -1  # the newest row whose sample was handled
-        # the pending tick's sample and τ arrival, recorded once its command is out (`_write_rows`)
+        # the pending tick's sample and τ arrival, recorded with its command (`_command`)
         self.sample_row: tuple[int, JointState, int, int] | None = None
         self.torque_row: tuple[int, int, int] | None = None
         self.fault: dict[str, Any] | None = None
@@ -155,19 +155,19 @@ class JointLoop(RoleNode):
         if self.pending is not None:  # the previous tick never got its torque: fall back now
             self._fallback(host_stalled=self.pending_overdue or overdue)
         self.pending_overdue = overdue
-        self.counters["samples"] += 1
-        self.misses.sampled(recv_ns)
         st = self.controller.update(k, q, None if math.isnan(v) else v)
-        if self.with_dynamics:  # the state out first: the records are off its path
+        if self.with_dynamics:  # the state out first: the counts and records are off its path
             state_sim_time, now = sim_time + self.state_latency, time.monotonic_ns()
             self.state_pub.put(
                 encode_joint_state(self.joint, wire_k, sample_time, state_sim_time, now, st.q, st.v_hat, st.u)
             )
             self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
             self.yield_cpu()  # the other joints' samples, the dynamics server: before the rest
-            self.sample_row = (k, st, recv_ns, send_ns)  # recorded after the command (_write_rows)
+            self.sample_row = (k, st, recv_ns, send_ns)  # recorded with the command (_command)
         else:
             self.rec.sample(k, st, recv_ns, send_ns)
+        self.counters["samples"] += 1
+        self.misses.sampled(recv_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
         if not self.with_dynamics:
@@ -191,7 +191,7 @@ class JointLoop(RoleNode):
             return
         _, sample_time, _, _ = self.pending
         assert self.rec is not None
-        self.torque_row = (k, recv_ns, send_ns)  # recorded after the command (_write_rows)
+        self.torque_row = (k, recv_ns, send_ns)  # recorded with the command (_command)
         deadline_sim = sample_time + self.deadlines.torque_wait
         if not self.realtime and sim_time > deadline_sim + 1e-12:
             self.rec["late_torque"][k] = 1.0
@@ -230,8 +230,11 @@ class JointLoop(RoleNode):
         """COMMAND τ (clamped to the limit) for wire tick wire_k. Of row k (wire tick k + base):
         recorded, then LIVE of the row if due; k None (a warm-start tick): nothing recorded."""
         assert self.controller is not None and self.rec is not None
-        tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
-        if saturated:
+        limit = self.controller.tau_max
+        if -limit <= tau <= limit:  # (the controller's torque_command, inline: a call less)
+            saturated = False
+        else:  # beyond the limit, or not finite (NaN, ±inf: 0.0, never to an amplifier)
+            tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
             flags |= FLAG_SATURATED
         now = time.monotonic_ns()
         sim_time += self.command_latency
@@ -239,9 +242,14 @@ class JointLoop(RoleNode):
         self.yield_cpu()  # the other joints' τ, the plant: before the records
         if k is None:
             return
-        self._write_rows()
         fallback = bool(flags & FLAG_FALLBACK)
-        self.rec.command(k, tau, fallback, saturated, now)
+        sample_row, torque_row = self.sample_row, self.torque_row
+        if sample_row is not None and sample_row[0] == k and (torque_row is None or torque_row[0] == k):
+            self.sample_row = self.torque_row = None  # the tick's row whole: one write
+            self.rec.row(sample_row, torque_row, tau, fallback, saturated, now)
+        else:
+            self._write_rows()
+            self.rec.command(k, tau, fallback, saturated, now)
         if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
             misses = self.counters["deadline_misses"]
             live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)

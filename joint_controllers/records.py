@@ -48,6 +48,9 @@ SAMPLE_COLUMNS = (
 )
 TORQUE_COLUMNS = ("torque_recv_ns", "torque_latency_ns")
 COMMAND_COLUMNS = ("tau", "fallback", "saturated", "command_sent_ns")
+#: a tick's row whole (JointRecorder.row): its sample, its τ's arrival (or not) and its command
+ROW_COLUMNS = SAMPLE_COLUMNS + TORQUE_COLUMNS + COMMAND_COLUMNS
+ROW_COLUMNS_NO_TORQUE = SAMPLE_COLUMNS + COMMAND_COLUMNS
 
 
 class JointRecorder(Recorder):
@@ -72,6 +75,30 @@ class JointRecorder(Recorder):
     def command(self, k: int, tau: float, fallback: bool, saturated: bool, sent_ns: int) -> None:
         """Row k's command: τ sent (N·m, clamped), its flags, its send time."""
         self.keep(COMMAND_COLUMNS, (k, tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns))
+
+    def row(
+        self,
+        sample: tuple[int, JointState, int, int],
+        torque: tuple[int, int, int] | None,
+        tau: float,
+        fallback: bool,
+        saturated: bool,
+        sent_ns: int,
+    ) -> None:
+        """Row k whole, in one write: what `sample(*sample)`, `torque(*torque)` (None: no τ(k)
+        came) and `command(k, tau, fallback, saturated, sent_ns)` write, of the same k."""
+        k, st, recv_ns, send_ns = sample
+        _, _, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = st
+        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+        flags = (1.0 if fallback else 0.0, 1.0 if saturated else 0.0)
+        if torque is None:
+            values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, tau, *flags, sent_ns)
+            self.keep(ROW_COLUMNS_NO_TORQUE, values)
+            return
+        _, t_recv, t_send = torque
+        t_latency = t_recv - t_send if t_send else LATENCY_NOT_MEASURED
+        values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, t_recv, t_latency)
+        self.keep(ROW_COLUMNS, (*values, tau, *flags, sent_ns))
 
     def live(
         self,
