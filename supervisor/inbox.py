@@ -6,18 +6,21 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from bus.transports.transport import ProtocolError, ProtocolVersionError
 from bus.wire.control_plane import Death, Fault
 from bus.wire.messages import (
+    HEARTBEAT_SIZE,
     ControlMsg,
     HeartbeatMsg,
     LiveDynamicsMsg,
     LiveJointMsg,
     LivePlantMsg,
     Message,
+    MessageType,
     StatusMsg,
     TelemetryMsg,
     decode,
@@ -73,10 +76,14 @@ class InboxHandlers:
     """What each message in a SupervisorNode's inbox does: a table from key (the launcher's
     death reports, the operator's e-stops: raw payloads) and else from message type (STATUS,
     TELEMETRY, a LIVE off its key) to a short handler that updates the node and reports trouble
-    to it (`sup.trouble`). Handlers run in the node's loop; `on_live` in a transport thread."""
+    to it (`sup.trouble`). Handlers run in the node's loop; `on_live` and `file_beat` in a
+    transport thread: a node's HEARTBEAT is filed in `beats` without waking the loop (the eight
+    nodes' 160 a second would each wake it), and the loop takes them (`take_beats`) each time it
+    looks, before a message of its inbox and before its watchdog's check."""
 
     def __init__(self, sup: SupervisorNode):
         self.sup = sup
+        self.beats: deque[tuple[str, int, int | None]] = deque()  # (node, recv_ns, tick), filed
         # the inbox's dispatch: raw payloads by key, decoded messages by type
         self._by_key: dict[str, Callable[[bytes, int, str], None]] = {
             self.sup.keys.died: self._on_death,
@@ -111,7 +118,7 @@ class InboxHandlers:
         arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
         self.sup.watchdog.heard(node, arrived, self.sup.watching)
         if body.tick is not None:
-            self.sup.ticks[node] = body.tick
+            self.sup.heard_tick(node, body.tick, recv_ns)
         if body.ack is not None:
             self.sup.acks[node], self.sup.ack_seen[node] = (body.ack, body.run), arrived
             if body.ack == "deactivate":
@@ -122,8 +129,36 @@ class InboxHandlers:
         if body.fault is not None:
             self.sup.trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
 
+    def file_beat(self, key: str, payload: bytes, recv_ns: int) -> bool:
+        """(A transport thread.) A well-formed HEARTBEAT of a node of the run on its own key, filed
+        for `take_beats`: True. Anything else is not filed (False: the inbox's, where it is
+        handled and counted)."""
+        if len(payload) != HEARTBEAT_SIZE or payload[1] != MessageType.HEARTBEAT:
+            return False
+        try:
+            msg = decode(payload)
+        except ProtocolError:  # (another version too)
+            return False
+        if not isinstance(msg, HeartbeatMsg) or msg.node not in self.sup.nodes:
+            return False
+        if key != self.sup.keys.status(msg.node):
+            return False
+        self.beats.append((msg.node, recv_ns, msg.tick))
+        return True
+
+    def take_beats(self) -> None:
+        """The HEARTBEATs filed since the last look, in arrival order: each its node's heartbeat
+        (the watchdog's), at its tick."""
+        beats, watchdog, watching = self.beats, self.sup.watchdog, self.sup.watching
+        while beats:
+            node, recv_ns, tick = beats.popleft()
+            watchdog.heard(node, recv_ns / 1e9, watching)
+            if tick is not None:
+                self.sup.heard_tick(node, tick, recv_ns)
+
     def _on_heartbeat(self, key: str, msg: HeartbeatMsg, recv_ns: int) -> None:
-        """A node's heartbeat while ACTIVE (between its full STATUS): it is alive, at its tick."""
+        """A HEARTBEAT that came through the inbox (not filed: `file_beat`): its node's
+        heartbeat, if it is its node's."""
         node = msg.node
         if node == self.sup.name and key == self.sup.keys.status(self.sup.name):
             return
@@ -131,7 +166,7 @@ class InboxHandlers:
             return self.sup.count("misattributed")
         self.sup.watchdog.heard(node, recv_ns / 1e9, self.sup.watching)
         if msg.tick is not None:
-            self.sup.ticks[node] = msg.tick
+            self.sup.heard_tick(node, msg.tick, recv_ns)
 
     def _on_telemetry(self, key: str, msg: TelemetryMsg, recv_ns: int) -> None:
         if key != self.sup.keys.telemetry(msg.node):  # a node's file comes on its own key

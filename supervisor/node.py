@@ -129,7 +129,7 @@ class SupervisorNode(RoleNode):
         self.safety = Safety(self.watchdog.lost)  # watching, stopping, and what trouble does
         self.stop_record: dict[str, Any] | None = None
         self.status: dict[str, Status] = {}  # each node's newest STATUS
-        self.ticks: dict[str, int] = {}  # each node's newest tick (its STATUS's or HEARTBEAT's)
+        self.ticks: dict[str, tuple[int, int]] = {}  # node → (recv_ns, tick) of its newest tick said
         self.acks: dict[str, tuple[str, Any]] = {}
         self.ack_seen: dict[str, float] = {}  # node → when its last ack arrived (monotonic s)
         self.step_seconds: dict[str, float] = {}  # wall time of each step waited for, s
@@ -137,7 +137,9 @@ class SupervisorNode(RoleNode):
         self._count_lock = threading.Lock()  # counters: this loop and the live callbacks
         self.control_pub = transport.publisher(self.keys.control, reliable=True)
         self.segment_pubs = [transport.publisher(self.keys.segment(j), reliable=True) for j in range(6)]
-        for key in (f"{self.keys.prefix}/status/*", self.keys.estop, self.keys.died, self.keys.telemetry_all):
+        # status/*: the nodes' HEARTBEATs filed for the loop, the rest into its inbox
+        transport.subscribe(f"{self.keys.prefix}/status/*", self._on_status_key)
+        for key in (self.keys.estop, self.keys.died, self.keys.telemetry_all):
             self.listen(key)
         if live is not None:
             transport.subscribe(self.keys.live_all, self.handlers.on_live)
@@ -170,6 +172,13 @@ class SupervisorNode(RoleNode):
     def check_orphaned(self) -> None:
         """The supervisor is nobody's orphan (it hears its own STATUS anyway)."""
 
+    def _on_status_key(self, key: str, payload: bytes) -> None:
+        """(A transport thread.) A node's HEARTBEAT filed without waking the loop
+        (InboxHandlers.file_beat); anything else on status/* into the inbox."""
+        recv_ns = time.monotonic_ns()
+        if not self.handlers.file_beat(key, payload, recv_ns):
+            self.inbox.put((key, payload, recv_ns))
+
     # -- the loop ------------------------------------------------------------------------------
 
     def send(self, command: str, **body: Any) -> None:
@@ -196,6 +205,7 @@ class SupervisorNode(RoleNode):
         )
         last_check = time.monotonic()
         while not until():
+            self.handlers.take_beats()  # (filed by the transport's threads: before any check)
             now = time.monotonic()
             if now > end:
                 raise self._timed_out(timeout, what)
@@ -213,6 +223,7 @@ class SupervisorNode(RoleNode):
                 )
             except queue.Empty:
                 continue
+            self.handlers.take_beats()  # the ones that came before it first
             self.handlers.dispatch(key, payload, recv_ns, what)
 
     def _timed_out(self, timeout: float, what: str) -> StepTimeout:
@@ -262,7 +273,14 @@ class SupervisorNode(RoleNode):
 
     def plant_tick(self) -> int:
         """The plant's tick as its newest STATUS or HEARTBEAT gives it (0 before it has sent one)."""
-        return self.ticks.get("plant", 0)
+        return self.ticks.get("plant", (0, 0))[1]
+
+    def heard_tick(self, node: str, tick: int, recv_ns: int) -> None:
+        """`node` said it is at `tick` in a message that arrived at recv_ns: its newest tick,
+        unless a message that arrived later said one already (HEARTBEATs and the inbox's STATUS
+        are taken apart)."""
+        if recv_ns >= self.ticks.get(node, (0, 0))[0]:
+            self.ticks[node] = (recv_ns, tick)
 
     def _pid_of(self, node: str) -> int:
         status = self.status.get(node)

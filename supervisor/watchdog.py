@@ -56,9 +56,14 @@ class HeartbeatWatchdog:
         self.own_stalls, self.longest_own_stall, self.gaps = 0, 0.0, {}
 
     def heard(self, node: str, arrived: float, watching: bool) -> None:
-        """A heartbeat of `node` that arrived at `arrived` (s); its gap kept while `watching`."""
-        if watching and node in self.last_seen:
-            self.gaps.setdefault(node, []).append(arrived - self.last_seen[node])
+        """A heartbeat of `node` that arrived at `arrived` (s); its gap kept while `watching`. One
+        that arrived before the newest heard (the loop takes HEARTBEATs and the inbox's STATUS
+        apart) says nothing new: ignored."""
+        seen = self.last_seen.get(node)
+        if seen is not None and arrived < seen:
+            return
+        if watching and seen is not None:
+            self.gaps.setdefault(node, []).append(arrived - seen)
         self.last_seen[node] = arrived
 
     def stalled(self, gap: float, now: float, limit: float) -> bool:

@@ -1,6 +1,7 @@
 """Heartbeats while ACTIVE: a HEARTBEAT (node, the plant's tick; no JSON) between full STATUS,
 the full STATUS whenever what it says changes or FULL_STATUS_EVERY_S passes (bus.node.Node.beat),
-and the supervisor taking a HEARTBEAT as its node's heartbeat, at its tick (supervisor.inbox)."""
+and the supervisor taking a HEARTBEAT as its node's heartbeat, at its tick, filed from the
+transport's thread without a hand-off to its loop (supervisor.inbox)."""
 
 import struct
 import time
@@ -114,10 +115,11 @@ def test_the_supervisor_takes_a_heartbeat_as_its_nodes_and_its_tick(bus, tmp_pat
         plant.state, plant.extra["tick"] = State.ACTIVE, 0
         plant.beat()
         plant.extra["tick"] = 321
-        plant.beat()  # a heartbeat
-        sup.pump(lambda: sup.plant_tick() == 321, 2.0, "the plant's heartbeat")
+        plant.beat()  # a heartbeat: filed, not in the inbox (which holds the full STATUS of tick 0)
+        assert sup.inbox.qsize() == 1 and list(sup.handlers.beats)[0][::2] == ("plant", 321)
+        sup.pump(lambda: sup.plant_tick() == 321 and sup.inbox.empty(), 2.0, "the plant's heartbeat")
         assert sup.watchdog.last_seen["plant"] > first
-        assert sup.status["plant"].tick == 0  # the STATUS is the last full one
+        assert sup.status["plant"].tick == 0  # the STATUS is the last full one; its older tick lost
         # a heartbeat on another node's key is not that node's
         bus.publisher("ddarm/status/joint1").put(m.encode_heartbeat("plant", 9, 999, time.monotonic_ns()))
         sup.pump(lambda: sup.counters.get("misattributed", 0) == 1, 2.0, "the misattributed heartbeat")

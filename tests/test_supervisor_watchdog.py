@@ -68,3 +68,11 @@ def test_the_report_gives_each_peer_s_gap_percentiles_in_ms():
     assert report["period_ms"] == 20.0 and report["heartbeat_timeout_ms"] == 150.0
     assert report["gaps_ms"]["plant"]["n"] == 10 and report["gaps_ms"]["plant"]["p50"] == 20.0
     assert report["own_stalls"] == 0 and report["own_longest_stall_ms"] == 0.0
+
+
+def test_a_heartbeat_that_arrived_before_the_newest_heard_says_nothing_new():
+    wd = HeartbeatWatchdog(0.05, 0.15)
+    wd.heard("plant", 10.0, True)
+    wd.heard("plant", 10.05, True)
+    wd.heard("plant", 10.02, True)  # taken after the newer one (a HEARTBEAT and a STATUS apart)
+    assert wd.last_seen["plant"] == 10.05 and [round(g, 3) for g in wd.gaps["plant"]] == [0.05]

@@ -475,6 +475,7 @@ def encode_lost(lost: Header, sim_time: float, send_ns: int) -> bytes:
 
 _HEARTBEAT_MESSAGE = struct.Struct(HEADER.format + PAYLOADS[MessageType.HEARTBEAT].format.lstrip("<"))
 _NODE_INDEX = {name: i for i, name in enumerate(NODE_NAMES)}
+HEARTBEAT_SIZE = _HEARTBEAT_MESSAGE.size  # bytes of a HEARTBEAT, whole
 
 
 def encode_heartbeat(node: str, seq: int, tick: int | None, send_ns: int) -> bytes:
