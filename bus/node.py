@@ -3,7 +3,7 @@
 The lifecycle and the hooks a role implements are bus.lifecycle's (State, TRANSITIONS,
 RoleHooks; State and TRANSITIONS are importable from here too). A command not in TRANSITIONS for
 the current state is refused (reported in STATUS, state unchanged). Each node beats on
-`ddarm/status/{node}` every `heartbeat_period` (from a thread of its own: `Node.beat`): its
+`ddarm/status/{node}` every `heartbeat_period` (from a thread of its own: `Heartbeat.beat`): its
 STATUS, or while ACTIVE a HEARTBEAT (a few bytes, no JSON) unless what its STATUS says has
 changed or FULL_STATUS_EVERY_S passed; and it publishes STATUS at once after each transition
 (with "ack": the command). A role's handlers run in the
@@ -62,7 +62,7 @@ _thread_id = threading.get_ident
 
 
 #: while ACTIVE a node's full STATUS rides its heartbeats at least this often (s), with its
-#: counters; in between its beats are HEARTBEATs unless what the STATUS says changes (Node.beat)
+#: counters; in between its beats are HEARTBEATs unless what the STATUS says changes (Heartbeat.beat)
 FULL_STATUS_EVERY_S = 1.0
 
 
@@ -95,9 +95,6 @@ class Node(RoleHooks):
         self._status_lock = threading.Lock()
         self._status_pub = transport.publisher(self.keys.status(name), reliable=True)
         self._seq = 0
-        self._beats = name in NODE_NAMES  # (a node of a run: it has a HEARTBEAT)
-        self._said: tuple[Any, ...] | None = None  # what the last full STATUS of a beat said
-        self._said_at = -math.inf  # when (CLOCK_MONOTONIC s)
         self._heartbeat = Heartbeat(self)  # (started by serve())
         self._lock = threading.RLock()
         self._wakeup = threading.Condition(self._lock)
@@ -159,28 +156,6 @@ class Node(RoleHooks):
             if self.state != State.ACTIVE:  # asking zenoh for its links can block for ms: not then
                 body["peers"] = self.transport.peer_count()
             self._status_pub.put(encode_json(MessageType.STATUS, body, time.monotonic_ns()))
-
-    def beat(self) -> None:
-        """One heartbeat (the Heartbeat thread's, every heartbeat_period). While ACTIVE: a
-        HEARTBEAT (the node, the plant's tick: 41 bytes, no JSON to build here or to read in the
-        supervisor, where 160 STATUS a second cost ~8 % of a core) — unless the state, the error
-        or status_extra() (but its tick) changed since the last full STATUS a beat sent, or
-        FULL_STATUS_EVERY_S passed: then the full STATUS, with the counters. Otherwise the full
-        STATUS every beat (before a run its peer count, which the start waits on, changes)."""
-        extra = dict(self.status_extra())
-        if self.state is State.ACTIVE and self._beats:
-            tick = extra.pop("tick", None)
-            said, now = (self.state, self.last_error, extra), time.monotonic()
-            if said == self._said and now - self._said_at < FULL_STATUS_EVERY_S:
-                with self._status_lock:
-                    self._seq += 1
-                    payload = encode_heartbeat(self.name, self._seq, tick, time.monotonic_ns())
-                self._status_pub.put(payload)
-                return
-            self._said, self._said_at = said, now
-            if tick is not None:
-                extra = {**extra, "tick": tick}
-        self.publish_status(**extra)
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -375,23 +350,49 @@ def release_gc(mode: str) -> None:
 
 
 class Heartbeat(threading.Thread):
-    """`node`'s beat (Node.beat: its STATUS, or a HEARTBEAT) every node.heartbeat_period s (read
-    at each beat: a role may set it after construction), each followed by node.check_orphaned(),
+    """`node`'s beat (`beat`: its STATUS, or a HEARTBEAT) every node.heartbeat_period s (read at
+    each beat: a role may set it after construction), each followed by node.check_orphaned(),
     until `stop`. A daemon thread."""
 
     def __init__(self, node: Node):
         super().__init__(name=f"{node.name}-heartbeat", daemon=True)
         self.node = node
         self.stopped = threading.Event()
+        self.beats = node.name in NODE_NAMES  # (a node of a run: it has a HEARTBEAT)
+        self.said: tuple[Any, ...] | None = None  # what the last full STATUS of a beat said
+        self.said_at = -math.inf  # when (CLOCK_MONOTONIC s)
 
     def run(self) -> None:
         node = self.node
         while not self.stopped.wait(node.heartbeat_period):
             try:
-                node.beat()
+                self.beat()
             except Exception:  # a closed transport at shutdown ends the heartbeat
                 return
             node.check_orphaned()
+
+    def beat(self) -> None:
+        """One beat. While the node is ACTIVE: a HEARTBEAT (the node, the plant's tick: 41
+        bytes, no JSON to build here or to read in the supervisor, where 160 STATUS a second
+        cost ~8 % of a core) — unless its state, its error or its status_extra() (but the tick)
+        changed since the last full STATUS a beat sent, or FULL_STATUS_EVERY_S passed: then the
+        full STATUS, with the counters. Otherwise the full STATUS every beat (before a run its
+        peer count, which the start waits on, changes)."""
+        node = self.node
+        extra = dict(node.status_extra())
+        if node.state is State.ACTIVE and self.beats:
+            tick = extra.pop("tick", None)
+            said, now = (node.state, node.last_error, extra), time.monotonic()
+            if said == self.said and now - self.said_at < FULL_STATUS_EVERY_S:
+                with node._status_lock:
+                    node._seq += 1
+                    payload = encode_heartbeat(node.name, node._seq, tick, time.monotonic_ns())
+                node._status_pub.put(payload)
+                return
+            self.said, self.said_at = said, now
+            if tick is not None:
+                extra = {**extra, "tick": tick}
+        node.publish_status(**extra)
 
     def stop(self, join: bool) -> None:
         """No beat after this one; with join, wait (at most 1 s) for the thread to end."""

@@ -243,29 +243,20 @@ class JointLoop(RoleNode):
         if k is None:
             return
         fallback = bool(flags & FLAG_FALLBACK)
-        sample_row, torque_row = self.sample_row, self.torque_row
-        if sample_row is not None and sample_row[0] == k and (torque_row is None or torque_row[0] == k):
-            self.sample_row = self.torque_row = None  # the tick's row whole: one write
-            self.rec.row(sample_row, torque_row, tau, fallback, saturated, now)
-        else:
-            self._write_rows()
-            self.rec.command(k, tau, fallback, saturated, now)
+        self._write_rows((k, tau, fallback, saturated, now))
         if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
             misses = self.counters["deadline_misses"]
             live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
             self.live_pub.put(live)
 
-    def _write_rows(self) -> None:
+    def _write_rows(self, command: tuple[int, float, bool, bool, int] | None = None) -> None:
         """Record the pending tick's sample and τ arrival, held while its command was due (with
         the dynamics server, a joint's records wait until its command is out: on the tick's path
-        they would hold up the joints and the dynamics server queued behind this joint's CPU)."""
+        they would hold up the joints and the dynamics server queued behind this joint's CPU),
+        and `command` (k, τ, fallback, saturated, sent_ns) if given (JointRecorder.rows)."""
         assert self.rec is not None
-        if self.sample_row is not None:
-            self.rec.sample(*self.sample_row)
-            self.sample_row = None
-        if self.torque_row is not None:
-            self.rec.torque(*self.torque_row)
-            self.torque_row = None
+        self.rec.rows(self.sample_row, self.torque_row, command)
+        self.sample_row = self.torque_row = None
 
     def _warm_sample(
         self, wire_k: int, sample_time: float, sim_time: float, q: float, v: float, recv_ns: int

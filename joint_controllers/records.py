@@ -76,6 +76,25 @@ class JointRecorder(Recorder):
         """Row k's command: τ sent (N·m, clamped), its flags, its send time."""
         self.keep(COMMAND_COLUMNS, (k, tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns))
 
+    def rows(
+        self,
+        sample: tuple[int, JointState, int, int] | None,
+        torque: tuple[int, int, int] | None,
+        command: tuple[int, float, bool, bool, int] | None,
+    ) -> None:
+        """What a tick leaves to record, each part if there (`sample`'s, `torque`'s and
+        `command`'s arguments): the three of one row k in one write (`row`), else each apart."""
+        if command is not None and sample is not None and sample[0] == command[0]:
+            if torque is None or torque[0] == command[0]:
+                self.row(sample, torque, *command[1:])
+                return
+        if sample is not None:
+            self.sample(*sample)
+        if torque is not None:
+            self.torque(*torque)
+        if command is not None:
+            self.command(*command)
+
     def row(
         self,
         sample: tuple[int, JointState, int, int],
@@ -97,8 +116,8 @@ class JointRecorder(Recorder):
             return
         _, t_recv, t_send = torque
         t_latency = t_recv - t_send if t_send else LATENCY_NOT_MEASURED
-        values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, t_recv, t_latency)
-        self.keep(ROW_COLUMNS, (*values, tau, *flags, sent_ns))
+        torque_values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, t_recv, t_latency)
+        self.keep(ROW_COLUMNS, (*torque_values, tau, *flags, sent_ns))
 
     def live(
         self,

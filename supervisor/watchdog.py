@@ -1,7 +1,7 @@
 """The supervisor's heartbeat watchdog, pure: every time is passed in (CLOCK_MONOTONIC s), no
 transport, no clock read, no raise.
 
-Each node's STATUS or HEARTBEAT (bus.node.Node.beat) is its heartbeat. A peer is silent when, at
+Each node's STATUS or HEARTBEAT (bus.node.Heartbeat.beat) is its heartbeat. A peer is silent when, at
 a check at `now`,
 
     counted = now − max(last_seen, stall_end) > limit

@@ -1,5 +1,5 @@
 """Heartbeats while ACTIVE: a HEARTBEAT (node, the plant's tick; no JSON) between full STATUS,
-the full STATUS whenever what it says changes or FULL_STATUS_EVERY_S passes (bus.node.Node.beat),
+the full STATUS whenever what it says changes or FULL_STATUS_EVERY_S passes (bus.node.Heartbeat.beat),
 and the supervisor taking a HEARTBEAT as its node's heartbeat, at its tick, filed from the
 transport's thread without a hand-off to its loop (supervisor.inbox)."""
 
@@ -9,7 +9,7 @@ import time
 import pytest
 
 from bus.model.config import RuntimeConfig, SimConfig
-from bus.node import FULL_STATUS_EVERY_S, Node, State
+from bus.node import FULL_STATUS_EVERY_S, Heartbeat, Node, State
 from bus.transports.inproc import InProcTransport
 from bus.transports.transport import ProtocolError, TransportConfig
 from bus.wire import messages as m
@@ -17,11 +17,16 @@ from supervisor.node import SupervisorNode
 
 
 class Beating(Node):
-    """A node whose status_extra the test sets (`extra`)."""
+    """A node whose status_extra the test sets (`extra`), beating when the test says (`beat`:
+    its Heartbeat's beat, the thread not started)."""
 
     def __init__(self, transport, name="plant"):
         super().__init__(name, transport)
         self.extra = {"tick": 0, "done": False}
+        self.heart = Heartbeat(self)
+
+    def beat(self):
+        self.heart.beat()
 
     def status_extra(self):
         return dict(self.extra)
@@ -87,7 +92,7 @@ def test_while_active_the_beats_are_heartbeats_until_what_the_status_says_change
     node.last_error = "went wrong"
     node.beat()
     assert got[-1][0] == "status" and got[-1][1]["error"] == "went wrong"
-    node._said_at -= FULL_STATUS_EVERY_S  # a second without a full one: the next is full, with the counters
+    node.heart.said_at -= FULL_STATUS_EVERY_S  # a second without a full one: full, with the counters
     node.beat()
     assert got[-1][0] == "status" and got[-1][1]["counters"]["malformed"] == 3
     node.state = State.INACTIVE

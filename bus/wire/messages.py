@@ -38,7 +38,7 @@ and six puts in a row would delay the sixth joint's sample (a CAN wiring link wo
 frame per joint). The prefix "ddarm" can be changed (KeySpace) so that several runs can share
 one network.
 
-HEARTBEAT is a node's heartbeat while it is ACTIVE (bus.node.Node.beat): the same key as its
+HEARTBEAT is a node's heartbeat while it is ACTIVE (bus.node.Heartbeat.beat): the same key as its
 STATUS, 41 bytes, no JSON for the node to build or for the supervisor to read (a STATUS costs
 each ~100–300 µs of CPU on a cold cache here, and the eight nodes beat 20 times a second); the
 full STATUS goes out instead whenever what it says (state, error, the role's status fields but
