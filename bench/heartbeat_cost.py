@@ -3,9 +3,11 @@
 While the arm is active every node beats every 50 ms on its status key (160 beats a second
 reach the supervisor). This starts eight publisher processes (named as the run's nodes, each
 on its own key, zenoh peers on loopback, paced at --period) and measures this process's CPU
-per message received, for --seconds each, three ways:
+per message received, for --seconds each, four ways:
 
 * floor: a bare zenoh subscriber whose callback does nothing: zenoh-python's delivery alone;
+* loop alone: a real SupervisorNode and no publisher: its loop's own CPU (`pump`, idle: it
+  looks at least every 20 ms), which the next two ways include;
 * heartbeat: a real SupervisorNode fed HEARTBEATs (bus.wire.messages.encode_heartbeat), as the
   nodes beat while ACTIVE: filed from zenoh's thread (supervisor.inbox.InboxHandlers.file_beat),
   taken by its loop (`pump`) when it looks;
@@ -13,9 +15,9 @@ per message received, for --seconds each, three ways:
   a joint, with its counters), as every beat was before 2026-12-22: into its inbox, a hand-off
   to its loop, decoded into a typed record there.
 
-The supervisor's loop runs in both (idle: not watching, it looks at least every 20 ms), so the
-difference between the two is the messages'. It also prints each publisher's CPU per beat (the
-encode and the zenoh put). Figures are of this machine on this day (the date is printed).
+Per message: the way's CPU less the loop alone's, over the messages (the floor's: all of it). It
+also prints each publisher's CPU per beat (the encode and the zenoh put). Figures are of this
+machine on this day (the date is printed).
 
 Usage: .venv/bin/python bench/heartbeat_cost.py [--seconds 10] [--period 50ms]
 """
@@ -25,7 +27,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
+import math
 import subprocess
 import sys
 import tempfile
@@ -71,7 +73,7 @@ with open_transport(TransportConfig(connect=(hub,), listen=("tcp/127.0.0.1:0",))
             pub.put(m.encode_heartbeat(node, seq, seq if node == "plant" else None, time.monotonic_ns()))
         cpu += time.thread_time_ns() - t0
         beats += 1
-        due += period
+        due = max(due + period, time.monotonic())  # (late: no catching up, as a node's heartbeat)
         time.sleep(max(0.0, due - time.monotonic()))
 print(round(cpu / beats / 1e3, 1), flush=True)
 """
@@ -80,8 +82,9 @@ print(round(cpu / beats / 1e3, 1), flush=True)
 def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
     """This process's CPU per message received (µs) and the publishers' per beat, for `mode`."""
     received = [0]
-    hub_port = 30000 + os.getpid() % 20000
-    hub = f"tcp/127.0.0.1:{hub_port}"
+    from deploy.launch import free_port
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
     with open_transport(TransportConfig(listen=(hub,))) as bus:
         sup = None
         if mode == "floor":
@@ -105,11 +108,15 @@ def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
                 text=True,
                 cwd=ROOT,
             )
-            for node in NODES
+            for node in (NODES if mode != "loop alone" else ())
         ]
-        stop = threading.Event()
+        stop, warm = threading.Event(), threading.Event()
         try:
-            time.sleep(2.0)  # linked, beating
+            if sup is None:
+                time.sleep(2.0)  # linked, beating
+            else:  # the loop running meanwhile: what came during the warm-up is taken before
+                threading.Timer(2.0, warm.set).start()
+                sup.pump(warm.is_set, 10.0, "the publishers to beat")
             count0 = received[0]
             cpu0, wall0 = time.process_time(), time.monotonic()
             if sup is None:
@@ -119,7 +126,7 @@ def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
                 sup.pump(stop.is_set, seconds + 5.0, "the benchmark's seconds")
             cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
             n = received[0] - count0
-            beat_cpu = [float(p.communicate(timeout=seconds + 30)[0].split()[-1]) for p in pubs]
+            beat_cpu = [float(p.communicate(timeout=seconds + 30)[0].split()[-1]) for p in pubs] or [math.nan]
         finally:
             for p in pubs:
                 if p.poll() is None:
@@ -131,7 +138,7 @@ def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
         "messages_per_s": round(n / wall, 1),
         "cpu_per_message_us": round(cpu / max(n, 1) * 1e6, 1),
         "cpu_share_of_a_core": round(cpu / wall, 4),
-        "publisher_cpu_per_beat_us": round(sorted(beat_cpu)[len(beat_cpu) // 2], 1),
+        "publisher_cpu_per_beat_us": None if not pubs else round(sorted(beat_cpu)[len(beat_cpu) // 2], 1),
     }
 
 
@@ -145,16 +152,26 @@ def main(argv: list[str] | None = None) -> int:
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"heartbeats of {len(NODES)} nodes every {args.period} to the supervisor over zenoh; {now}")
     results = {}
-    for mode in ("floor", "heartbeat", "status"):
+    for mode in ("floor", "loop alone", "heartbeat", "status"):
         print(f"  {mode} …", flush=True)
         results[mode] = measure(mode, args.seconds, period)
-    print("| way | messages/s | CPU per message (µs) | CPU (% of a core) | publisher CPU per beat (µs) |")
+    idle = results["loop alone"]["cpu_share_of_a_core"]
+    for mode in ("heartbeat", "status"):  # less the loop's own
+        r = results[mode]
+        r["cpu_per_message_less_loop_us"] = round(
+            (r["cpu_share_of_a_core"] - idle) / r["messages_per_s"] * 1e6, 1
+        )
+    print(
+        "| way | messages/s | CPU (% of a core) | CPU per message (µs; less the loop alone's) "
+        "| publisher CPU per beat (µs) |"
+    )
     print("| --- | ---: | ---: | ---: | ---: |")
     for mode, r in results.items():
-        print(
-            f"| {mode} | {r['messages_per_s']:.0f} | {r['cpu_per_message_us']:.0f} | "
-            f"{100 * r['cpu_share_of_a_core']:.1f} | {r['publisher_cpu_per_beat_us']:.0f} |"
-        )
+        per = r.get("cpu_per_message_less_loop_us", r["cpu_per_message_us"] if mode == "floor" else None)
+        beat = r["publisher_cpu_per_beat_us"]
+        cells = [f"{r['messages_per_s']:.0f}", f"{100 * r['cpu_share_of_a_core']:.1f}"]
+        cells += ["—" if per is None else f"{per:.0f}", "—" if beat is None else f"{beat:.0f}"]
+        print(f"| {mode} | " + " | ".join(cells) + " |")
     if args.json:
         args.json.write_text(json.dumps({"date": now, "period": args.period, "results": results}, indent=1))
     return 0

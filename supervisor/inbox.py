@@ -13,14 +13,17 @@ from typing import TYPE_CHECKING, Any
 from bus.transports.transport import ProtocolError, ProtocolVersionError
 from bus.wire.control_plane import Death, Fault
 from bus.wire.messages import (
+    ALL_JOINTS,
+    HEARTBEAT_INLINE,
     HEARTBEAT_SIZE,
+    HEARTBEAT_TAG,
+    NODE_NAMES,
     ControlMsg,
     HeartbeatMsg,
     LiveDynamicsMsg,
     LiveJointMsg,
     LivePlantMsg,
     Message,
-    MessageType,
     StatusMsg,
     TelemetryMsg,
     decode,
@@ -84,6 +87,7 @@ class InboxHandlers:
     def __init__(self, sup: SupervisorNode):
         self.sup = sup
         self.beats: deque[tuple[str, int, int | None]] = deque()  # (node, recv_ns, tick), filed
+        self._beat_keys = {n: sup.keys.status(n) for n in sup.nodes}  # each node's own key
         # the inbox's dispatch: raw payloads by key, decoded messages by type
         self._by_key: dict[str, Callable[[bytes, int, str], None]] = {
             self.sup.keys.died: self._on_death,
@@ -130,20 +134,19 @@ class InboxHandlers:
             self.sup.trouble("fault", node, fault_message(node, body.fault), fault=body.fault.to_json())
 
     def file_beat(self, key: str, payload: bytes, recv_ns: int) -> bool:
-        """(A transport thread.) A well-formed HEARTBEAT of a node of the run on its own key, filed
-        for `take_beats`: True. Anything else is not filed (False: the inbox's, where it is
+        """(A transport thread.) A well-formed HEARTBEAT of a node of the run on its own key, read
+        inline (bus.wire.messages.HEARTBEAT_INLINE: what `decode` takes, without it), filed for
+        `take_beats`: True. Anything else is not filed (False: the inbox's, where it is decoded,
         handled and counted)."""
-        if len(payload) != HEARTBEAT_SIZE or payload[1] != MessageType.HEARTBEAT:
+        if len(payload) != HEARTBEAT_SIZE:
             return False
-        try:
-            msg = decode(payload)
-        except ProtocolError:  # (another version too)
+        tag, joint, _, _, _, _, index, tick = HEARTBEAT_INLINE.unpack(payload)
+        if tag != HEARTBEAT_TAG or joint != ALL_JOINTS or index >= len(NODE_NAMES) or tick < -1:
             return False
-        if not isinstance(msg, HeartbeatMsg) or msg.node not in self.sup.nodes:
+        node = NODE_NAMES[index]
+        if key != self._beat_keys.get(node):  # (a node of the run, on its own key)
             return False
-        if key != self.sup.keys.status(msg.node):
-            return False
-        self.beats.append((msg.node, recv_ns, msg.tick))
+        self.beats.append((node, recv_ns, None if tick == -1 else tick))
         return True
 
     def take_beats(self) -> None:

@@ -132,3 +132,29 @@ def test_the_supervisor_takes_a_heartbeat_as_its_nodes_and_its_tick(bus, tmp_pat
         plant.close()
     finally:
         sup.close()
+
+
+def test_the_supervisor_files_inline_exactly_the_heartbeats_decode_takes(bus, tmp_path):
+    sup = SupervisorNode(bus, SimConfig(), RuntimeConfig(), tmp_path)
+    try:
+        keys = [f"ddarm/status/{n}" for n in m.NODE_NAMES] + ["ddarm/status/other"]
+        bases = [m.encode_heartbeat(n, 3, t, 5) for n in ("plant", "joint4", "supervisor") for t in (None, 7)]
+        variants = []
+        for base in bases:
+            variants += [base, base[:-1], base + b"\0"]
+            variants += [base[:i] + bytes([base[i] ^ 0x41]) + base[i + 1 :] for i in range(len(base))]
+        for payload in variants:
+            try:
+                msg = m.decode(payload)
+            except ProtocolError:
+                msg = None
+            for key in keys:
+                want = (
+                    isinstance(msg, m.HeartbeatMsg) and msg.node in sup.nodes and key.endswith(f"/{msg.node}")
+                )
+                sup.handlers.beats.clear()
+                assert sup.handlers.file_beat(key, payload, 11) == want, (key, payload.hex())
+                if want:
+                    assert list(sup.handlers.beats) == [(msg.node, 11, msg.tick)]
+    finally:
+        sup.close()

@@ -476,6 +476,14 @@ def encode_lost(lost: Header, sim_time: float, send_ns: int) -> bytes:
 _HEARTBEAT_MESSAGE = struct.Struct(HEADER.format + PAYLOADS[MessageType.HEARTBEAT].format.lstrip("<"))
 _NODE_INDEX = {name: i for i, name in enumerate(NODE_NAMES)}
 HEARTBEAT_SIZE = _HEARTBEAT_MESSAGE.size  # bytes of a HEARTBEAT, whole
+#: HEARTBEAT read inline by its receiver (the supervisor, from zenoh's thread), as STATE_INLINE:
+#: for a payload of HEARTBEAT_SIZE bytes, HEARTBEAT_INLINE.unpack(payload) → (tag, joint, k,
+#: sample_time, sim_time, send_ns, node index, tick); a well-formed HEARTBEAT of this protocol
+#: version iff tag == HEARTBEAT_TAG, joint == ALL_JOINTS, index < len(NODE_NAMES) and tick ≥ −1,
+#: as `decode` takes it (tests/test_heartbeats.py).
+HEARTBEAT_INLINE = struct.Struct("<HHIddqBq")
+HEARTBEAT_TAG = PROTOCOL_VERSION | MessageType.HEARTBEAT << 8
+assert HEARTBEAT_INLINE.size == HEARTBEAT_SIZE
 
 
 def encode_heartbeat(node: str, seq: int, tick: int | None, send_ns: int) -> bytes:
