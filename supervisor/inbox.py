@@ -114,15 +114,11 @@ class InboxHandlers:
         """A node's heartbeat, acks, clock reply, ERROR and fault (a STATUS speaks for its key's
         node; its own, which status/* matches too, is nobody else's, not misattributed)."""
         body, node = msg.status, msg.status.node
-        if node == self.sup.name and key == self.sup.keys.status(self.sup.name):
+        if not self._attributed(key, node):
             return
-        if node not in self.sup.nodes or key != self.sup.keys.status(node):
-            return self.sup.count("misattributed")
         self.sup.status[node] = body
         arrived = recv_ns / 1e9  # when it arrived, not when we got round to it
-        self.sup.watchdog.heard(node, arrived, self.sup.watching)
-        if body.tick is not None:
-            self.sup.heard_tick(node, body.tick, recv_ns)
+        self._heard(node, recv_ns, body.tick)
         if body.ack is not None:
             self.sup.acks[node], self.sup.ack_seen[node] = (body.ack, body.run), arrived
             if body.ack == "deactivate":
@@ -152,24 +148,33 @@ class InboxHandlers:
     def take_beats(self) -> None:
         """The HEARTBEATs filed since the last look, in arrival order: each its node's heartbeat
         (the watchdog's), at its tick."""
-        beats, watchdog, watching = self.beats, self.sup.watchdog, self.sup.watching
+        beats = self.beats
         while beats:
-            node, recv_ns, tick = beats.popleft()
-            watchdog.heard(node, recv_ns / 1e9, watching)
-            if tick is not None:
-                self.sup.heard_tick(node, tick, recv_ns)
+            self._heard(*beats.popleft())
 
     def _on_heartbeat(self, key: str, msg: HeartbeatMsg, recv_ns: int) -> None:
         """A HEARTBEAT that came through the inbox (not filed: `file_beat`): its node's
         heartbeat, if it is its node's."""
-        node = msg.node
+        if self._attributed(key, msg.node):
+            self._heard(msg.node, recv_ns, msg.tick)
+
+    def _attributed(self, key: str, node: str) -> bool:
+        """A STATUS or HEARTBEAT naming `node` came on `key`: is it that node's, a node of the run
+        on its own key? The supervisor's own (status/* matches it too) is nobody else's: False,
+        not counted; any other mismatch is counted misattributed."""
         if node == self.sup.name and key == self.sup.keys.status(self.sup.name):
-            return
+            return False
         if node not in self.sup.nodes or key != self.sup.keys.status(node):
-            return self.sup.count("misattributed")
+            self.sup.count("misattributed")
+            return False
+        return True
+
+    def _heard(self, node: str, recv_ns: int, tick: int | None) -> None:
+        """`node`'s heartbeat (a STATUS or HEARTBEAT) arrived at recv_ns: the watchdog's, and its
+        tick if it says one."""
         self.sup.watchdog.heard(node, recv_ns / 1e9, self.sup.watching)
-        if msg.tick is not None:
-            self.sup.heard_tick(node, msg.tick, recv_ns)
+        if tick is not None:
+            self.sup.heard_tick(node, tick, recv_ns)
 
     def _on_telemetry(self, key: str, msg: TelemetryMsg, recv_ns: int) -> None:
         if key != self.sup.keys.telemetry(msg.node):  # a node's file comes on its own key
