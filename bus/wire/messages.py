@@ -473,7 +473,7 @@ def encode_lost(lost: Header, sim_time: float, send_ns: int) -> bytes:
     ].pack(lost.type)
 
 
-_HEARTBEAT_MESSAGE = struct.Struct(HEADER.format + PAYLOADS[MessageType.HEARTBEAT].format.lstrip("<"))
+_HEARTBEAT_MESSAGE = _whole(MessageType.HEARTBEAT)
 _NODE_INDEX = {name: i for i, name in enumerate(NODE_NAMES)}
 HEARTBEAT_SIZE = _HEARTBEAT_MESSAGE.size  # bytes of a HEARTBEAT, whole
 #: HEARTBEAT read inline by its receiver (the supervisor, from zenoh's thread), as STATE_INLINE:
