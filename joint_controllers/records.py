@@ -109,15 +109,14 @@ class JointRecorder(Recorder):
         k, st, recv_ns, send_ns = sample
         _, _, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = st
         latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        flags = (1.0 if fallback else 0.0, 1.0 if saturated else 0.0)
+        head = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency)  # (SAMPLE_COLUMNS)
+        tail = (tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns)  # (COMMAND_COLUMNS)
         if torque is None:
-            values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, tau, *flags, sent_ns)
-            self.keep(ROW_COLUMNS_NO_TORQUE, values)
+            self.keep(ROW_COLUMNS_NO_TORQUE, (*head, *tail))
             return
         _, t_recv, t_send = torque
         t_latency = t_recv - t_send if t_send else LATENCY_NOT_MEASURED
-        torque_values = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency, t_recv, t_latency)
-        self.keep(ROW_COLUMNS, (*torque_values, tau, *flags, sent_ns))
+        self.keep(ROW_COLUMNS, (*head, t_recv, t_latency, *tail))
 
     def live(
         self,
