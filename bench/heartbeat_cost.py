@@ -41,20 +41,20 @@ sys.path.insert(0, str(ROOT))
 from bus.model.config import RuntimeConfig, SimConfig  # noqa: E402
 from bus.transports.faults import parse_duration  # noqa: E402
 from bus.transports.transport import TransportConfig, open_transport  # noqa: E402
+from bus.wire.messages import NODE_NAMES  # noqa: E402
 
-NODES = ("plant", "dynamics", *(f"joint{j}" for j in range(1, 7)))
+NODES = NODE_NAMES[1:]  # the nodes that beat to the supervisor
 
-#: one publisher: beats on ddarm/status/NODE every PERIOD s for SECONDS s (a HEARTBEAT or a joint's
-#: STATUS), then prints its CPU per beat (µs) and exits
+#: one publisher (argv: NODE MODE HUB PERIOD SECONDS COUNTERS): beats on ddarm/status/NODE every
+#: PERIOD s for SECONDS s (a HEARTBEAT, or a joint's STATUS with the COUNTERS named, a JSON list),
+#: then prints its CPU per beat (µs) and exits
 PUBLISHER = """
-import os, sys, time
+import json, os, sys, time
 from bus.transports.transport import TransportConfig, open_transport
 from bus.wire import messages as m
 node, mode, hub = sys.argv[1:4]
 period, seconds = float(sys.argv[4]), float(sys.argv[5])
-counters = dict.fromkeys(("malformed", "wrong_version", "deadline_misses", "late_torques", "samples", "stray",
-    "lost_samples", "stall_misses", "stale_samples", "bad_torques", "warmup_misses", "warm_start_samples",
-    "warm_start_misses"), 0)
+counters = dict.fromkeys(json.loads(sys.argv[6]), 0)  # a joint's (bus.node's and its own)
 with open_transport(TransportConfig(connect=(hub,), listen=("tcp/127.0.0.1:0",))) as bus:
     pub = bus.publisher(f"ddarm/status/{node}", reliable=True)
     time.sleep(1.0)  # linked
@@ -83,6 +83,9 @@ def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
     """This process's CPU per message received (µs) and the publishers' per beat, for `mode`."""
     received = [0]
     from deploy.launch import free_port
+    from joint_controllers.loop import JOINT_COUNTERS
+
+    counters = json.dumps(["malformed", "wrong_version", *JOINT_COUNTERS])  # a joint's STATUS counters
 
     hub = f"tcp/127.0.0.1:{free_port()}"
     with open_transport(TransportConfig(listen=(hub,))) as bus:
@@ -103,7 +106,7 @@ def measure(mode: str, seconds: float, period: float) -> dict[str, float]:
         wire = "status" if mode == "status" else "heartbeat"
         pubs = [
             subprocess.Popen(
-                [sys.executable, "-c", PUBLISHER, node, wire, hub, str(period), str(seconds + 2.0)],
+                [sys.executable, "-c", PUBLISHER, node, wire, hub, str(period), str(seconds + 2.0), counters],
                 stdout=subprocess.PIPE,
                 text=True,
                 cwd=ROOT,
@@ -158,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     idle = results["loop alone"]["cpu_share_of_a_core"]
     for mode in ("heartbeat", "status"):  # less the loop's own
         r = results[mode]
+        if not r["messages_per_s"]:
+            print(f"{mode}: no message arrived in {args.seconds:g} s (the publishers never linked)")
+            return 1
         r["cpu_per_message_less_loop_us"] = round(
             (r["cpu_share_of_a_core"] - idle) / r["messages_per_s"] * 1e6, 1
         )
