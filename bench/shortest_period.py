@@ -76,7 +76,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -205,6 +205,25 @@ def _compute_dynamics(base: int) -> None:
             tau = model.torque("CT", qvu[0], qvu[1], qvu[2])
             for i in range(1, 7):
                 s.sendto(STATE.pack(k, 1, float(tau[i - 1]), 0.0, 0.0), ("127.0.0.1", base + i))
+
+
+def _physics_period(period: float) -> Callable[[], None]:
+    """One period of the plant's physics, as a call: mujoco.mj_step on plant_sim.plant.Plant's
+    model (RK4, its substep, contacts off), `substeps_per_tick` steps in one call, the motors
+    holding the arm against its bias forces (gravity, Coriolis: it stays near q = 0, off its
+    joint limits, as a run's arm stays within them)."""
+    import mujoco
+
+    from plant_sim.plant import Plant
+
+    plant = Plant(SimConfig(period=period))
+    model, data, n = plant.model, plant.data, plant.config.substeps_per_tick
+
+    def integrate() -> None:
+        data.ctrl[:] = data.qfrc_bias
+        mujoco.mj_step(model, data, n)
+
+    return integrate
 
 
 def compute_alone(period: float, calls: int = 3000, gap_calls: int = 500) -> dict[str, float]:
@@ -398,12 +417,16 @@ def floor(
     stream: bool = False,
     compute: bool = False,
     pin: bool = False,
+    physics: bool = False,
 ) -> dict[str, Any]:
     """The CT tick's floor at `period` (module docstring, 1): p50/p99 µs, late share, CPU share;
     its eight processes SCHED_FIFO at `sched_fifo` (0: the normal scheduler) and, with `pin`,
     each on the CPU of the runs' node in its place (`pin_to_cpu`). With `compute`, the
     joints and the dynamics server do our critical path's compute and only that (`_compute_joint`,
-    `_compute_dynamics`): what is left between it and a run is the runtime's. With `stream`, the
+    `_compute_dynamics`): what is left between it and a run is the runtime's. With `physics`
+    too, the floor's plant integrates each period before its sample goes out, as the plant does
+    (`_physics_period`: MuJoCo's mj_step on the plant's model, its substeps): the tick's whole
+    compute, no bookkeeping, codec or link of ours. With `stream`, the
     live view's floor runs beside it (bench/live_stream_floor.py and a client subscribed to it);
     its server's CPU is then counted with the eight, and `live_messages` is the client's count."""
     base = 30000 + os.getpid() % 20000
@@ -444,6 +467,7 @@ def floor(
     try:
         set_fifo(sched_fifo)  # the floor's plant: this process, for the floor only
         pin_to_cpu("plant", pin)
+        integrate = _physics_period(period) if physics else None
         time.sleep(1.0 if compute else 0.3)  # (the compute floor's models built)
         n = int(seconds / period)
         period_ns = round(period * 1e9)
@@ -451,6 +475,8 @@ def floor(
         measured = kids + ([server.pid] if server is not None else [])
         cpu0, wall0 = cpu_of(measured) + time.process_time(), time.perf_counter()
         for k, _ in paced(n, period_ns):
+            if integrate is not None:  # the period just ended, before the sample (as the plant)
+                integrate()
             t0 = time.perf_counter_ns()
             for j in range(1, 7):
                 s.sendto(FRAME.pack(k, 0), ("127.0.0.1", base + j))
@@ -636,11 +662,14 @@ def format_table(results: list[dict]) -> str:
     lines = [
         "| link | trajectory | T (ms) | completed | sample → applied p50 / p99 (µs) | floor p50 / p99 (µs) "
         "| floor + our compute p50 / p99 (µs) | p50 ours / floor | misses per tick "
-        "| late share: ours / floor | warm start (s) | CPU of 2 cores: ours / floor / floor + our compute |",
+        "| late share: ours / floor | warm start (s) "
+        "| CPU of 2 cores: ours / floor / floor + our compute / the same + the plant's physics |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         o, f, c = r["ours"], r["floor"], r["floor"]["with_compute"]
+        cp = r["floor"].get("with_compute_physics")  # (not in --json files from before 2026-12-22 06:20)
+        physics_cpu = f" / {100 * cp['cpu_share']:.0f} %" if cp else ""
         ratio = o["sample_to_applied_p50_us"] / f["p50_us"] if f["p50_us"] else float("nan")
         lines.append(
             f"| {r.get('link', 'zenoh')} | {r.get('trajectory', 'T1')} | {r['period_ms']:g} "
@@ -650,7 +679,8 @@ def format_table(results: list[dict]) -> str:
             f"| {c['p50_us']:.0f} / {c['p99_us']:.0f} | {ratio:.1f}× "
             f"| {o['misses_per_tick']:.3f} | {o['late_share']:.3f} / {f['late_share']:.3f} "
             f"| {o['warm_start_s']:.2f} "
-            f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % / {100 * c['cpu_share']:.0f} % |"
+            f"| {100 * o['cpu_share']:.0f} % / {100 * f['cpu_share']:.0f} % "
+            f"/ {100 * c['cpu_share']:.0f} %{physics_cpu} |"
         )
     return "\n".join(lines)
 
@@ -739,6 +769,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         fl["with_compute"] = floor(
             period, args.floor_seconds, args.sched_fifo, compute=True, pin=args.pin_cpus
+        )
+        print(f"  T = {period * 1e3:g} ms: the same with the plant's physics …", file=sys.stderr, flush=True)
+        fl["with_compute_physics"] = floor(
+            period, args.floor_seconds, args.sched_fifo, compute=True, pin=args.pin_cpus, physics=True
         )
         if args.live:
             print(
