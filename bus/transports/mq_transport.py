@@ -16,7 +16,8 @@ itself, with its next deadline as the timeout, so a tick message costs one wake-
 thread. Sends never block on tick data: a full inbox is a counted drop (`drops`, by link and
 receiver; a blocking send into a full queue deadlocked the CT chain at 1 ms: the dynamics and
 the joints each waiting on the other's inbox); reliable publishers (lockstep, the trajectory's
-segments) wait up to RELIABLE_WAIT_S for room, then count a drop. A queue holds INBOX_DEPTH
+segments) wait up to RELIABLE_WAIT_S for room, then count a drop (and an inbox that made them wait
+that long in vain is tried without a wait until it takes one again). A queue holds INBOX_DEPTH
 messages where the host allows it (`fs.mqueue.msg_max`, 10 by default, bounds it; root may raise
 it), else msg_max.
 
@@ -140,13 +141,16 @@ class MqPublisher(Publisher):
         self.targets: list[Any] = [transport.queue_to(node, reliable) for node in self.names]  # None: not yet
         self.link = key.split("/")[1]
         self.prefix = key.encode() + b"\0"
-        self.timeout = RELIABLE_WAIT_S if reliable else None
         self._busy = posix_ipc.BusyError
+        self._interrupted = posix_ipc.SignalError
 
     def put(self, payload: bytes) -> None:
         if self._closed:
             raise BusError(f"{self!r} is closed")
-        message, timeout = self.prefix + payload, self.timeout
+        message = self.prefix + payload
+        if self.blocking:
+            self._put_waiting(message)
+            return
         for i, queue in enumerate(self.targets):
             if queue is None:  # its owner has not created it (yet), or has gone: a drop
                 node = self.names[i]
@@ -155,11 +159,37 @@ class MqPublisher(Publisher):
                     self.transport.count_drop(self.link, node)
                     continue
             try:
-                queue.send(message, timeout)
+                queue.send(message, None)
             except self._busy:
                 self.transport.count_drop(self.link, self.names[i])
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
+
+    def _put_waiting(self, message: bytes) -> None:
+        """A reliable put: wait up to RELIABLE_WAIT_S for room in each inbox, then a counted drop;
+        an inbox that made this transport wait that long in vain (its reader dead or stuck:
+        MqTransport.stalled) is tried without a wait until it takes a message again, so a dead
+        peer costs its senders one wait, not one a message. A signal ending the wait is a drop
+        too (the process is being stopped: its handler runs next)."""
+        stalled = self.transport.stalled
+        for i, queue in enumerate(self.targets):
+            node = self.names[i]
+            if queue is None:
+                queue = self.targets[i] = self.transport.queue_to(node, True)
+                if queue is None:
+                    self.transport.count_drop(self.link, node)
+                    continue
+            try:
+                queue.send(message, 0 if node in stalled else RELIABLE_WAIT_S)
+            except self._busy:
+                stalled.add(node)
+                self.transport.count_drop(self.link, node)
+            except self._interrupted:
+                self.transport.count_drop(self.link, node)
+            except ValueError as e:
+                raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
+            else:
+                stalled.discard(node)
 
 
 class MqTransport(Transport):
@@ -173,6 +203,7 @@ class MqTransport(Transport):
         self.node = config.mq_node
         self.drops: dict[str, dict[str, int]] = {link: {} for link in self.links}
         self._queues: dict[tuple[str, bool], Any] = {}  # (node, blocking) → its inbox, opened
+        self.stalled: set[str] = set()  # receivers a reliable put waited on in vain (MqPublisher)
         # key off the wire → (the key, the callback) of the one subscription it matches, for
         # receive_one's short path; emptied when a subscription comes or goes
         self._single: dict[bytes, tuple[str, Callback]] = {}
