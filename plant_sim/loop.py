@@ -117,6 +117,9 @@ class PlantLoop(RoleNode):
         self.command_tol = 1e-6 * sim.period  # s: a COMMAND's sample_time off k·T by more is damaged
         self.t0_ns = 0  # realtime: CLOCK_MONOTONIC ns of row 0's sample instant (set at activate)
         self.sample_pub = transport.publisher(self.keys.sample)
+        # a safe stop's samples never wait for room: the plant runs on its own then, and in
+        # lockstep its reliable sends and the joints' into its inbox would wait on each other (mq)
+        self.stop_sample_pub = transport.publisher(self.keys.sample, reliable=False)
         self.start_pub = transport.publisher(self.keys.start, reliable=True)
         self.command_joint = {self.keys.command(j): j for j in range(6)}  # key → joint (PlantNode.handle)
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
@@ -192,7 +195,7 @@ class PlantLoop(RoleNode):
                 rec.keep(SAMPLE_COLUMNS, row)
             else:
                 rec.keep(SAMPLE_COLUMNS_V, (*row, s.v_meas))
-        self.sample_pub.put(
+        (self.sample_pub if stop is None else self.stop_sample_pub).put(
             encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
         )
         self.yield_cpu()  # the joints' sample handlers on this CPU: before the rest
