@@ -93,6 +93,72 @@ def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
         inbox.close()
 
 
+def test_a_reliable_put_waits_once_on_an_inbox_nobody_reads_then_tries_it_without_a_wait(monkeypatch):
+    """Lockstep's reliable sends: a full inbox is waited on up to RELIABLE_WAIT_S; one that made
+    the sender wait that long in vain (its reader dead) is then tried without a wait, each put a
+    counted drop, until it takes a message again: then the sender waits on it as before."""
+    monkeypatch.setattr(mq_transport, "RELIABLE_WAIT_S", 0.05)
+    ns = f"t{os.getpid()}r"
+    sender = link(ns, "joint1")
+    inbox = posix_ipc.MessageQueue(
+        queue_name(ns, "dynamics"),
+        posix_ipc.O_CREAT,
+        max_messages=2,
+        max_message_size=mq_transport.MESSAGE_SIZE,
+    )
+    sends = []
+    try:
+        pub = sender.publisher(KEYS.joint_state(0), reliable=True)
+        target = pub.targets[0]
+        real_send = target.send
+        pub.targets[0] = type("Spy", (), {"send": lambda _, m, t: (sends.append(t), real_send(m, t))})()
+        for _ in range(2):
+            pub.put(b"in")
+        assert inbox.current_messages == 2 and not sender.stalled
+        pub.put(b"waited on")  # full: waits RELIABLE_WAIT_S, then a drop
+        assert sender.stalled == {"dynamics"} and sender.drops == {"fieldbus": {"dynamics": 1}}
+        for _ in range(3):
+            pub.put(b"not waited on")
+        assert sends == [0.05, 0.05, 0.05, 0, 0, 0]  # (seconds: the wait each send was given)
+        assert sender.drops == {"fieldbus": {"dynamics": 4}} and inbox.current_messages == 2
+        inbox.receive(0)  # read again: room for one
+        pub.put(b"taken")
+        assert not sender.stalled and inbox.current_messages == 2
+        pub.put(b"waited on again")
+        assert sends[-2:] == [0, 0.05] and sender.stalled == {"dynamics"}
+    finally:
+        sender.close()
+        inbox.unlink()
+        inbox.close()
+
+
+def test_a_signal_during_a_reliable_put_is_a_counted_drop_and_its_handler_runs(monkeypatch):
+    monkeypatch.setattr(mq_transport, "RELIABLE_WAIT_S", 2.0)
+    ns = f"t{os.getpid()}i"
+    sender = link(ns, "joint1")
+    inbox = posix_ipc.MessageQueue(
+        queue_name(ns, "dynamics"),
+        posix_ipc.O_CREAT,
+        max_messages=1,
+        max_message_size=mq_transport.MESSAGE_SIZE,
+    )
+    handled = []
+    previous = signal.signal(signal.SIGALRM, lambda signum, frame: handled.append(signum))
+    try:
+        pub = sender.publisher(KEYS.joint_state(0), reliable=True)
+        pub.put(b"in")
+        signal.setitimer(signal.ITIMER_REAL, 0.05)
+        pub.put(b"interrupted")  # posix_ipc's SignalError: not raised to the node
+        assert handled == [signal.SIGALRM] and sender.drops == {"fieldbus": {"dynamics": 1}}
+        assert not sender.stalled  # (not waited on in vain: its reader may be alive)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+        sender.close()
+        inbox.unlink()
+        inbox.close()
+
+
 def test_a_signal_during_the_inbox_wait_is_a_wake_up_with_nothing_and_its_handler_runs():
     ns = f"t{os.getpid()}s"
     dyn = link(ns, "dynamics")
