@@ -3,7 +3,7 @@
     ddarm reference --trajectory T1 --scheme all     the paper's experiment, in one process
     ddarm run --trajectory T1 --scheme CT3,RCT3,IJC3 --clock lockstep|realtime
                                                      the same, as nine processes (the tick
-                                                     over same-host queues in realtime, else
+                                                     over same-host queues on one host, else
                                                      zenoh; the control plane over zenoh)
     ddarm role plant|dynamics|supervisor|joint       one role as its own process
 
@@ -377,7 +377,7 @@ def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
         "links": p.add_argument_group(
             "links",
             "what the fieldbus (supervisor, dynamics server, joints) and the wiring (joints <-> plant) "
-            "ride: auto (default: mq, this host's POSIX message queues, in realtime when every node is "
+            "ride: auto (default: mq, this host's POSIX message queues, when every node is "
             "on one host, else zenoh), zenoh, mq, or a CAN link can|canfd:INTERFACE:CHANNEL[:PORT], "
             "INTERFACE one of socketcan (vcan0, can0), udp_multicast (a group such as 239.74.163.2; "
             "for kernels without SocketCAN), virtual. Frames: bus/can/ddarm.dbc (classic) or "

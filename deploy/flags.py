@@ -185,7 +185,7 @@ RUNTIME_FLAGS = (
          f"{_LOCKSTEP.heartbeat().timeout:g}s lockstep)", parse_duration, group="faults"),
     Flag("runtime.tracking_error_limit", "--tracking-limit", "|q_d − q| beyond this (rad) → safe stop "
          "(default {default})", float, dest="tracking_error_limit", shown="{:g}".format, group="faults"),
-    Flag("runtime.links.fieldbus", "--fieldbus", "auto (default: mq in realtime when every node is on this "
+    Flag("runtime.links.fieldbus", "--fieldbus", "auto (default: mq when every node is on this "
          "host, else zenoh), zenoh, mq (same-host POSIX message queues), or a CAN link, e.g. "
          "can:socketcan:vcan0", group="links", extra={"metavar": "LINK"}),
     Flag("runtime.links.wiring", "--wiring", "as --fieldbus; e.g. can:udp_multicast:239.74.163.2:43114",

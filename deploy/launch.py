@@ -170,14 +170,14 @@ def secured_links(runtime: RuntimeConfig, transport: TransportConfig) -> Runtime
 
 
 def same_host_links(runtime: RuntimeConfig, topology: Topology, run_dir: Path) -> RuntimeConfig:
-    """Resolve the links: "auto" is "mq" in realtime when every node is on one host, else
+    """Resolve the links: "auto" is "mq" when every node is on one host (either clock), else
     "zenoh"; "mq" gets this run's own queues (mq:NAMESPACE, from the launcher's pid and the run
     directory: two runs never cross), and the queues a killed run left are removed first
     (bus.transports.mq_transport.clean_stale). LaunchFailed for mq when the nodes are not all on one host."""
     import os
 
     hosts = {topology.placement[n] for n in NODE_NAMES}
-    auto = "mq" if runtime.clock == "realtime" and len(hosts) == 1 else "zenoh"
+    auto = "mq" if len(hosts) == 1 else "zenoh"
     runtime = dataclasses.replace(
         runtime, links={name: (auto if spec == "auto" else spec) for name, spec in runtime.links.items()}
     )

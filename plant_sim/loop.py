@@ -117,8 +117,7 @@ class PlantLoop(RoleNode):
         self.command_tol = 1e-6 * sim.period  # s: a COMMAND's sample_time off k·T by more is damaged
         self.t0_ns = 0  # realtime: CLOCK_MONOTONIC ns of row 0's sample instant (set at activate)
         self.sample_pub = transport.publisher(self.keys.sample)
-        # a safe stop's samples never wait for room: the plant runs on its own then, and in
-        # lockstep its reliable sends and the joints' into its inbox would wait on each other (mq)
+        # a stop's samples never wait: the plant and the joints would wait on each other's inbox (mq)
         self.stop_sample_pub = transport.publisher(self.keys.sample, reliable=False)
         self.start_pub = transport.publisher(self.keys.start, reliable=True)
         self.command_joint = {self.keys.command(j): j for j in range(6)}  # key → joint (PlantNode.handle)

@@ -25,10 +25,11 @@ def reference(scheme: str, sim: SimConfig = SIM):
 
 @pytest.mark.timeout(600)
 def test_lockstep_nine_schemes_reproduce_the_reference(tmp_path):
+    # over zenoh on every link, as between hosts (on one host the tick links default to this
+    # host's queues: tests/test_mq_runs.py runs the nine schemes over those)
     schemes = [Scheme.parse(s) for s in ALL_SCHEMES]
-    run_dir, summary = run_distributed(
-        "T1", schemes, SIM, RuntimeConfig(clock="lockstep"), out_base=tmp_path, quiet=True
-    )
+    runtime = RuntimeConfig(clock="lockstep", links={"fieldbus": "zenoh", "wiring": "zenoh"})
+    run_dir, summary = run_distributed("T1", schemes, SIM, runtime, out_base=tmp_path, quiet=True)
     runs = read_mcap(run_dir / "timeseries.mcap")
     for entry in summary["schemes"]:
         name = entry["scheme"]
@@ -52,6 +53,7 @@ def test_lockstep_nine_schemes_reproduce_the_reference(tmp_path):
         assert entry["deadline_misses"]["total"] == 0
     for key in ("ticks", "deadline_misses", "latency_us"):
         assert key in summary
+    assert summary["links"] == {"fieldbus": "zenoh", "wiring": "zenoh", "control plane": "zenoh"}
     for name in (
         "summary.json",
         "provenance.json",

@@ -223,8 +223,11 @@ def test_a_fuzzed_bus_crashes_no_node_and_loses_no_tick(tmp_path):
     sim = SimConfig()
     fuzzer = Fuzzer(tmp_path)
     fuzzer.start()
+    # the tick links on zenoh too (on one host they default to this host's queues): the fuzzer
+    # speaks zenoh, a peer on the bus, and its bad messages must reach every node's tick handlers
+    runtime = RuntimeConfig(links={"fieldbus": "zenoh", "wiring": "zenoh"})
     run_dir, summary = run_distributed(
-        "T1", [Scheme.parse("CT3")], sim, RuntimeConfig(), out_base=tmp_path, quiet=True, figures=False
+        "T1", [Scheme.parse("CT3")], sim, runtime, out_base=tmp_path, quiet=True, figures=False
     )
     fuzzer.join(timeout=60)
     assert fuzzer.error is None, fuzzer.error

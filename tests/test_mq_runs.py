@@ -42,12 +42,12 @@ def assert_matches_reference(run_dir, summary, sim: SimConfig = SIM) -> None:
 
 
 @pytest.mark.timeout(600)
-def test_lockstep_nine_schemes_over_mq_reproduce_the_reference(tmp_path):
-    run_dir, summary = run_distributed(
+def test_lockstep_nine_schemes_over_mq_the_default_on_one_host_reproduce_the_reference(tmp_path):
+    run_dir, summary = run_distributed(  # the links left "auto": every node is on this host
         can_lane.TRAJECTORY,
         [Scheme.parse(s) for s in ALL_SCHEMES],
         SIM,
-        RuntimeConfig(clock="lockstep", links=MQ),
+        RuntimeConfig(clock="lockstep"),
         out_base=tmp_path,
         quiet=True,
         figures=False,

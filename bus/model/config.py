@@ -297,8 +297,8 @@ class RuntimeConfig:
     sim_latency: simulated latency added on a hop in lockstep, s, by hop name (sample, state,
       torque, command). Used to show that a tick of extra delay changes the result.
     links: what each link rides, by name: "fieldbus" (supervisor, dynamics server, joints) and
-      "wiring" (joints ↔ plant), each "auto" (the default: the launcher picks "mq" in realtime
-      when every node is on one host, else "zenoh"), "zenoh", "mq" (same-host POSIX message
+      "wiring" (joints ↔ plant), each "auto" (the default: the launcher picks "mq" when every
+      node is on one host, either clock, else "zenoh"), "zenoh", "mq" (same-host POSIX message
       queues, bus.transports.mq_transport; the launcher names them "mq:NAMESPACE"), or a CAN link such as
       "can:socketcan:vcan0",
       "can:udp_multicast:239.74.163.2:43114" or "canfd:..." (bus.transports.can_transport). CAN frames
