@@ -9,6 +9,10 @@ Sent as joint{j}.npz at deactivate (bus.node.RoleNode.send_telemetry).
 
 from __future__ import annotations
 
+import struct
+
+import numpy as np
+
 from bus.node import Recorder
 from bus.wire.messages import LATENCY_NOT_MEASURED, encode_live_joint
 from joint_controllers.controller import JointState
@@ -50,16 +54,37 @@ TORQUE_COLUMNS = ("torque_recv_ns", "torque_latency_ns")
 COMMAND_COLUMNS = ("tau", "fallback", "saturated", "command_sent_ns")
 #: a tick's row whole (JointRecorder.row): its sample, its τ's arrival (or not) and its command
 ROW_COLUMNS = SAMPLE_COLUMNS + TORQUE_COLUMNS + COMMAND_COLUMNS
-ROW_COLUMNS_NO_TORQUE = SAMPLE_COLUMNS + COMMAND_COLUMNS
+#: the record's storage, one row a tick: ROW_COLUMNS first, in their order (`row` writes them with
+#: one struct.pack_into), then what no row write fills
+STORAGE = ROW_COLUMNS + tuple(f for f in JOINT_FIELDS if f not in ROW_COLUMNS)
+
+
+def _packer(columns: tuple[str, ...]) -> struct.Struct:
+    """The little-endian layout of `columns` as they lie in a STORAGE row: int64 *_ns, else float64."""
+    return struct.Struct("<" + "".join("q" if c.endswith("_ns") else "d" for c in columns))
+
+
+ROW = _packer(ROW_COLUMNS)
+SAMPLE_PART, COMMAND_PART = _packer(SAMPLE_COLUMNS), _packer(COMMAND_COLUMNS)
+COMMAND_AT = _packer(SAMPLE_COLUMNS + TORQUE_COLUMNS).size  # COMMAND_COLUMNS' byte offset in a row
 
 
 class JointRecorder(Recorder):
-    """The JOINT_FIELDS of `n_ticks` rows, allocated at configure; the writes below fill row k
-    in the loop, each once per tick, kept as one tuple a write until they go into the arrays
-    together (bus.node.Recorder.keep: a numpy write per value would be 17 a tick)."""
+    """The JOINT_FIELDS of `n_ticks` rows, allocated at configure as one table (STORAGE: a row's
+    fields side by side; `arrays` are its columns); the writes below fill row k in the loop,
+    each once per tick: a whole row straight into its place (`row`), a part kept as one tuple
+    until the parts go into the columns together (bus.node.Recorder.keep: a numpy write per
+    value would be 17 a tick)."""
 
     def __init__(self, n_ticks: int):
         super().__init__(n_ticks, JOINT_FIELDS)
+        dtype = np.dtype([(f, self.arrays[f].dtype) for f in STORAGE])
+        self.table = np.empty(n_ticks, dtype)  # row k's fields side by side (STORAGE)
+        for f in STORAGE:
+            self.table[f] = self.arrays[f]  # (Recorder's fill: NaN, −1)
+        self.arrays = {f: self.table[f] for f in JOINT_FIELDS}  # views: rec[name] is the table's column
+        self._bytes = self.table.view(np.uint8).data  # (struct.pack_into's buffer: bytes of the rows)
+        self._itemsize = dtype.itemsize
 
     def sample(self, k: int, st: JointState, recv_ns: int, send_ns: int) -> None:
         """Row k's sample: the controller's result `st`, received at recv_ns, sent at send_ns
@@ -104,19 +129,42 @@ class JointRecorder(Recorder):
         saturated: bool,
         sent_ns: int,
     ) -> None:
-        """Row k whole, in one write: what `sample(*sample)`, `torque(*torque)` (None: no τ(k)
-        came) and `command(k, tau, fallback, saturated, sent_ns)` write, of the same k."""
+        """Row k whole, written at once into its place in the table (struct.pack_into: no kept
+        tuple, no flush): what `sample(*sample)`, `torque(*torque)` (None: no τ(k) came) and
+        `command(k, tau, fallback, saturated, sent_ns)` write, of the same k."""
         k, st, recv_ns, send_ns = sample
         _, _, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = st
         latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        head = (k, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency)  # (SAMPLE_COLUMNS)
-        tail = (tau, 1.0 if fallback else 0.0, 1.0 if saturated else 0.0, sent_ns)  # (COMMAND_COLUMNS)
+        at = k * self._itemsize
+        fb, sat = 1.0 if fallback else 0.0, 1.0 if saturated else 0.0
         if torque is None:
-            self.keep(ROW_COLUMNS_NO_TORQUE, (*head, *tail))
+            SAMPLE_PART.pack_into(
+                self._bytes, at, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency
+            )
+            COMMAND_PART.pack_into(self._bytes, at + COMMAND_AT, tau, fb, sat, sent_ns)
             return
         _, t_recv, t_send = torque
         t_latency = t_recv - t_send if t_send else LATENCY_NOT_MEASURED
-        self.keep(ROW_COLUMNS, (*head, t_recv, t_latency, *tail))
+        ROW.pack_into(
+            self._bytes,
+            at,
+            q,
+            q_hat,
+            v_hat,
+            q_d,
+            v_d,
+            a_d,
+            u,
+            tau_ijc,
+            recv_ns,
+            latency,
+            t_recv,
+            t_latency,
+            tau,
+            fb,
+            sat,
+            sent_ns,
+        )
 
     def live(
         self,
