@@ -186,7 +186,7 @@ class MqPublisher(Publisher):
                 self.transport.count_drop(self.link, node)
             except self._interrupted:
                 self.transport.count_drop(self.link, node)
-            except ValueError as e:
+            except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
             else:
                 stalled.discard(node)
