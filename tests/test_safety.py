@@ -252,18 +252,11 @@ class StderrLines:
 
 @pytest.mark.timeout(300)
 def test_estop_command_and_ctrl_c_trigger_the_same_safe_stop(tmp_path):
-    cmd = [
-        sys.executable,
-        "-m",
-        "deploy.cli",
-        "run",
-        "--trajectory",
-        "T1",
-        "--scheme",
-        "CT3",
-        "--out",
-        str(tmp_path),
-    ]
+    # the tick links on zenoh (~3.5 ms a lockstep tick here): `ddarm estop` is a new process, and
+    # its 1-2 s to start and be heard must fit in the run after tick 100; over this host's
+    # queues (the default, ~0.75 ms a tick) T1 is over ~1.4 s after it
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "--trajectory", "T1", "--scheme", "CT3"]
+    cmd += ["--fieldbus", "zenoh", "--wiring", "zenoh", "--out", str(tmp_path)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stderr = StderrLines(proc)
     try:
