@@ -2,6 +2,7 @@
 wildcard subscriptions, a full inbox counted as a drop (never a blocked send), namespaces that
 never cross, and the queues of a dead run removed before the next."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -26,6 +27,25 @@ def registry(tmp_path, monkeypatch):
 
 def link(namespace, node, name="fieldbus"):
     return MqTransport(TransportConfig(mq_link=f"mq:{namespace}", mq_node=node), name)
+
+
+@contextlib.contextmanager
+def joint1_and_an_unread_dynamics_inbox(ns, depth):
+    """Joint 1's link and the dynamics server's inbox, `depth` messages deep, made here and never
+    read (as a dead or stuck server leaves it); both closed, the inbox unlinked, after."""
+    sender = link(ns, "joint1")
+    inbox = posix_ipc.MessageQueue(
+        queue_name(ns, "dynamics"),
+        posix_ipc.O_CREAT,
+        max_messages=depth,
+        max_message_size=mq_transport.MESSAGE_SIZE,
+    )
+    try:
+        yield sender, inbox
+    finally:
+        sender.close()
+        inbox.unlink()
+        inbox.close()
 
 
 def wait_for(predicate, timeout=5.0):
@@ -71,15 +91,7 @@ def test_a_message_reaches_every_reader_of_its_key_and_wildcards_match(tmp_path)
 
 
 def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
-    ns = f"t{os.getpid()}b"
-    sender = link(ns, "joint1")
-    inbox = posix_ipc.MessageQueue(
-        queue_name(ns, "dynamics"),
-        posix_ipc.O_CREAT,
-        max_messages=4,
-        max_message_size=mq_transport.MESSAGE_SIZE,
-    )
-    try:
+    with joint1_and_an_unread_dynamics_inbox(f"t{os.getpid()}b", 4) as (sender, inbox):
         pub = sender.publisher(KEYS.joint_state(0), reliable=False)
         started = time.monotonic()
         for _ in range(10):  # nobody reads the dynamics' inbox (4 deep here)
@@ -87,10 +99,6 @@ def test_a_full_inbox_is_a_counted_drop_not_a_blocked_send():
         assert time.monotonic() - started < 0.5
         assert inbox.current_messages == 4 and sender.drops == {"fieldbus": {"dynamics": 6}}
         assert sender.stats()["drops"] == {"dynamics": 6}
-    finally:
-        sender.close()
-        inbox.unlink()
-        inbox.close()
 
 
 def test_a_reliable_put_waits_once_on_an_inbox_nobody_reads_then_tries_it_without_a_wait(monkeypatch):
@@ -98,19 +106,10 @@ def test_a_reliable_put_waits_once_on_an_inbox_nobody_reads_then_tries_it_withou
     the sender wait that long in vain (its reader dead) is then tried without a wait, each put a
     counted drop, until it takes a message again: then the sender waits on it as before."""
     monkeypatch.setattr(mq_transport, "RELIABLE_WAIT_S", 0.05)
-    ns = f"t{os.getpid()}r"
-    sender = link(ns, "joint1")
-    inbox = posix_ipc.MessageQueue(
-        queue_name(ns, "dynamics"),
-        posix_ipc.O_CREAT,
-        max_messages=2,
-        max_message_size=mq_transport.MESSAGE_SIZE,
-    )
     sends = []
-    try:
+    with joint1_and_an_unread_dynamics_inbox(f"t{os.getpid()}r", 2) as (sender, inbox):
         pub = sender.publisher(KEYS.joint_state(0), reliable=True)
-        target = pub.targets[0]
-        real_send = target.send
+        real_send = pub.targets[0].send
         pub.targets[0] = type("Spy", (), {"send": lambda _, m, t: (sends.append(t), real_send(m, t))})()
         for _ in range(2):
             pub.put(b"in")
@@ -126,37 +125,23 @@ def test_a_reliable_put_waits_once_on_an_inbox_nobody_reads_then_tries_it_withou
         assert not sender.stalled and inbox.current_messages == 2
         pub.put(b"waited on again")
         assert sends[-2:] == [0, 0.05] and sender.stalled == {"dynamics"}
-    finally:
-        sender.close()
-        inbox.unlink()
-        inbox.close()
 
 
 def test_a_signal_during_a_reliable_put_is_a_counted_drop_and_its_handler_runs(monkeypatch):
     monkeypatch.setattr(mq_transport, "RELIABLE_WAIT_S", 2.0)
-    ns = f"t{os.getpid()}i"
-    sender = link(ns, "joint1")
-    inbox = posix_ipc.MessageQueue(
-        queue_name(ns, "dynamics"),
-        posix_ipc.O_CREAT,
-        max_messages=1,
-        max_message_size=mq_transport.MESSAGE_SIZE,
-    )
     handled = []
     previous = signal.signal(signal.SIGALRM, lambda signum, frame: handled.append(signum))
     try:
-        pub = sender.publisher(KEYS.joint_state(0), reliable=True)
-        pub.put(b"in")
-        signal.setitimer(signal.ITIMER_REAL, 0.05)
-        pub.put(b"interrupted")  # posix_ipc's SignalError: not raised to the node
-        assert handled == [signal.SIGALRM] and sender.drops == {"fieldbus": {"dynamics": 1}}
-        assert not sender.stalled  # (not waited on in vain: its reader may be alive)
+        with joint1_and_an_unread_dynamics_inbox(f"t{os.getpid()}i", 1) as (sender, _):
+            pub = sender.publisher(KEYS.joint_state(0), reliable=True)
+            pub.put(b"in")
+            signal.setitimer(signal.ITIMER_REAL, 0.05)
+            pub.put(b"interrupted")  # posix_ipc's SignalError: not raised to the node
+            assert handled == [signal.SIGALRM] and sender.drops == {"fieldbus": {"dynamics": 1}}
+            assert not sender.stalled  # (not waited on in vain: its reader may be alive)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
-        sender.close()
-        inbox.unlink()
-        inbox.close()
 
 
 def test_a_signal_during_the_inbox_wait_is_a_wake_up_with_nothing_and_its_handler_runs():
