@@ -23,7 +23,6 @@ from supervisor.trajectory import load_trajectory
 
 V1 = load_trajectory(can_lane.TRAJECTORY)  # every joint moving, 246 ticks a scheme
 SIM = can_lane.SIM
-MQ = {"fieldbus": "mq", "wiring": "mq"}
 
 
 def reference(scheme: str, sim: SimConfig):
