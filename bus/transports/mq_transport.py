@@ -152,18 +152,23 @@ class MqPublisher(Publisher):
             self._put_waiting(message)
             return
         for i, queue in enumerate(self.targets):
-            if queue is None:  # its owner has not created it (yet), or has gone: a drop
-                node = self.names[i]
-                queue = self.targets[i] = self.transport.queue_to(node, self.blocking)
-                if queue is None:
-                    self.transport.count_drop(self.link, node)
-                    continue
+            if queue is None and (queue := self._reopen(i)) is None:
+                continue
             try:
                 queue.send(message, None)
             except self._busy:
                 self.transport.count_drop(self.link, self.names[i])
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
+
+    def _reopen(self, i: int) -> Any:
+        """Target i's inbox, opened now if its owner has created it since; None if it has not
+        (yet), or has gone: then a counted drop."""
+        node = self.names[i]
+        queue = self.targets[i] = self.transport.queue_to(node, self.blocking)
+        if queue is None:
+            self.transport.count_drop(self.link, node)
+        return queue
 
     def _put_waiting(self, message: bytes) -> None:
         """A reliable put: wait up to RELIABLE_WAIT_S for room in each inbox, then a counted drop;
@@ -174,11 +179,8 @@ class MqPublisher(Publisher):
         stalled = self.transport.stalled
         for i, queue in enumerate(self.targets):
             node = self.names[i]
-            if queue is None:
-                queue = self.targets[i] = self.transport.queue_to(node, True)
-                if queue is None:
-                    self.transport.count_drop(self.link, node)
-                    continue
+            if queue is None and (queue := self._reopen(i)) is None:
+                continue
             try:
                 queue.send(message, 0 if node in stalled else RELIABLE_WAIT_S)
             except self._busy:
