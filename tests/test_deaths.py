@@ -50,6 +50,8 @@ def kill_and_measure(role: str, phase: str, clock: str, out: Path) -> dict:
     cmd += ["--clock", clock, "--no-figures", "--out", str(out)]
     if clock == "realtime":
         cmd += ["--period", REALTIME_PERIOD, *REALTIME_LOOSE]
+    else:  # tick links on zenoh (~3.5 ms a tick): over this host's queues (the default, ~0.75 ms)
+        cmd += ["--fieldbus", "zenoh", "--wiring", "zenoh"]  # T1 can end before a kill at tick 100
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stderr = StderrLines(proc)
     try:
