@@ -23,6 +23,8 @@ exact model. The errors are in `mismatch_record()` for the run's outputs.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +86,16 @@ class InverseDynamics:
             return pin.rnea(self.model, self.data, q, v, u)
         if torque_law == "RCT":
             return pin.rnea(self.model, self.data, q, self._zero, u)
+        raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
+
+    def torque_of(self, torque_law: str) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+        """`torque` for one law, bound: f(q, v, u) → τ, the same RNEA pass and array, without
+        the law's lookup on each call (the dynamics server's tick binds it at configure)."""
+        model, data, zero = self.model, self.data, self._zero
+        if torque_law == "CT":
+            return functools.partial(pin.rnea, model, data)
+        if torque_law == "RCT":
+            return lambda q, v, u: pin.rnea(model, data, q, zero, u)
         raise ValueError(f"the dynamics server computes CT or RCT torques, not {torque_law!r}")
 
     def parts(

@@ -46,6 +46,7 @@ from dynamics_server.model import InverseDynamics
 MAX_TICKS_AHEAD = 1000
 _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a state)
 _STATE_SIZE, _unpack_state = STATE_INLINE.size, STATE_INLINE.unpack
+_now_ns = time.monotonic_ns
 
 
 #: the mask of a tick whose six inputs are in (bit j: joint j's)
@@ -114,6 +115,8 @@ class DynamicsNode(RoleNode):
         self.run_label = body.label
         self.scheme = Scheme.parse(body.scheme)
         self.torque_law, self.uses_server = self.scheme.torque_law, self.scheme.uses_dynamics_server
+        if self.uses_server:
+            self.torque_fn = self.model.torque_of(self.torque_law)  # τ = f(q, v̂, u), bound
         self.n_ticks = body.n_ticks
         self.spare += self.slots.values()
         self.slots = {}
@@ -155,6 +158,8 @@ class DynamicsNode(RoleNode):
             slot = self._open_slot(k, sample_time)
             if slot is None:
                 return
+        if not slot.mask:  # the tick's first input (its slot may be opened ahead: _open_next)
+            slot.sample_time = sample_time
         put = slot.put
         put[j], put[6 + j], put[12 + j] = q, v_hat, u
         slot.latency_ns[j] = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
@@ -213,16 +218,16 @@ class DynamicsNode(RoleNode):
         """τ(k) for wire tick k, published; recorded in row k − base (none in the warm start, while
         the base is not named or k is before it: computed and sent all the same, not counted)."""
         assert self.rec is not None
-        t0 = time.perf_counter_ns()
-        tau = self.model.torque(self.torque_law, slot.q, slot.v, slot.u)  # its parts after the send
+        t0 = _now_ns()  # (one clock, CLOCK_MONOTONIC: the ID's end is τ's send time)
+        tau = self.torque_fn(slot.q, slot.v, slot.u)  # (InverseDynamics.torque_of) its parts after the send
         if self.busy_ns:  # a slow Marinco (fault injection, realtime): busy
             end = t0 + self.busy_ns
-            while time.perf_counter_ns() < end:
+            while _now_ns() < end:
                 pass
-        id_ns = time.perf_counter_ns() - t0
+        send_ns = _now_ns()
         sim_time = slot.sim_time + self.torque_delay
-        payload = encode_torque(k, slot.sample_time, sim_time, time.monotonic_ns(), tau, id_ns)
-        compute_ns = time.perf_counter_ns() - t0  # inverse dynamics + encode
+        payload = encode_torque(k, slot.sample_time, sim_time, send_ns, tau, send_ns - t0)
+        compute_ns = _now_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
         self.yield_cpu()  # the joints' τ handlers on this CPU: before the records
@@ -255,12 +260,27 @@ class DynamicsNode(RoleNode):
                 )
         if self.slots:  # older ticks still open: they never complete
             self._drop_before(k)
+        self._open_next(k + 1)
+
+    def _open_next(self, k: int) -> None:
+        """Tick k's slot opened ahead, after τ(k − 1) is out: its first input only files itself
+        (the checks of `_open_slot` made here, off the tick's path; nothing is counted for it
+        while no input comes, and `_drop_before` drops it uncounted if none ever does)."""
+        base = self.base
+        if k in self.slots or not self.uses_server or (base is not None and k - base >= self.n_ticks):
+            return
+        slot = self.spare.pop() if self.spare else _Slot()
+        slot.reset(0.0)
+        self.slots[k] = slot
 
     def _drop_before(self, k: int) -> None:
         """Drop the open ticks before k (counted incomplete; the hops that came recorded)."""
         assert self.rec is not None
         for old in [t for t in self.slots if t < k]:
             partial = self.slots.pop(old)
+            if not partial.mask:  # opened ahead (_open_next), no input came: no tick of anyone's
+                self.spare.append(partial)
+                continue
             self.counters["incomplete"] += 1
             if self.base is not None and 0 <= old - self.base < self.n_ticks:
                 self.rec.keep(("state_latency_ns",), (old - self.base, partial.latency_ns))

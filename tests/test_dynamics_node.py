@@ -26,6 +26,11 @@ def send_tick(node, k: int, joints=range(6), recv_ns: int = 5_000) -> None:
         node.handle(KEYS[j], payload, recv_ns)
 
 
+def filed(node) -> list[int]:
+    """The ticks with an input in their slot (a slot opened ahead holds none)."""
+    return [k for k, slot in node.slots.items() if slot.mask]
+
+
 def test_six_states_give_the_models_torque_and_the_row_records_the_inputs_and_hops():
     node, hand_off = active_dynamics(4)
     send_tick(node, 0, joints=range(5))
@@ -57,7 +62,7 @@ def test_an_incomplete_tick_is_dropped_counted_and_keeps_its_hops_a_stale_or_far
     assert node.counters["stale_inputs"] == 1
     send_tick(node, 2 + 2000, joints=[0])  # no joint is that far ahead
     send_tick(node, 10, joints=[0])  # past the run's rows
-    assert node.counters["stray"] == 2 and not node.slots
+    assert node.counters["stray"] == 2 and not filed(node)
     node.close()
 
 
@@ -68,7 +73,7 @@ def test_a_damaged_state_is_never_filed_and_a_lost_one_holds_the_last_ticks_inpu
     good = m.encode_joint_state(4, 1, T, T, 1, 0.5, 0.5, 0.5)
     node.handle(KEYS[4], bytes([good[0], good[1] ^ 0x41]) + good[2:], 0)  # the type byte flipped
     node.handle(KEYS[4], good[:-1], 0)  # one byte short
-    assert node.counters["malformed"] == 2 and not node.slots
+    assert node.counters["malformed"] == 2 and not filed(node)
     header = m.Header(m.MessageType.JOINT_STATE, 4, 1, T, T, 0)
     node.handle(KEYS[4], m.encode_lost(header, T, 0), 0)  # joint 5 lost
     send_tick(node, 1, joints=[0, 1, 2, 3, 5])
@@ -76,4 +81,19 @@ def test_a_damaged_state_is_never_filed_and_a_lost_one_holds_the_last_ticks_inpu
     q[4], v[4], u[4] = q0[4], v0[4], u0[4]
     assert node.counters["lost_inputs"] == 1
     np.testing.assert_array_equal(m.decode(hand_off.payload).tau, node.model.torque("CT", q, v, u))
+    node.close()
+
+
+def test_the_next_ticks_slot_opened_ahead_is_neither_counted_nor_recorded_when_no_input_comes():
+    node, hand_off = active_dynamics(10)
+    send_tick(node, 0)
+    assert 1 in node.slots and not filed(node)  # opened ahead, after τ(0)
+    send_tick(node, 2)  # tick 1 never came: not an incomplete tick of anyone's
+    assert m.decode(hand_off.payload).header.k == 2
+    assert node.counters["incomplete"] == 0 and node.counters["computed"] == 2
+    assert (node.rec["state_latency_ns"][1] == -1).all() and np.isnan(node.rec["tau"][1]).all()
+    send_tick(node, 3, joints=[1])  # into the slot opened ahead: its sample time is the input's
+    assert node.slots[3].sample_time == 3 * T
+    send_tick(node, 9)  # the last row: nothing opened past the run
+    assert 10 not in node.slots
     node.close()
