@@ -587,15 +587,14 @@ class Recorder:
 
     The tick path keeps its writes (`keep`: one tuple a row) and every ROW_BATCH of them go into
     the arrays together (`flush`, one numpy write per column): a numpy write of one value costs
-    ~2 µs on the cold caches a tick finds, a column of a batch about as much. With
-    flush_when_full=False the owner flushes once `full`, where it is off its tick path. Reading
-    the record (rec[name], npz_bytes) flushes first: it holds every write made (a write through
-    rec[name] after those kept wins; a row's field is kept once a batch).
+    ~2 µs on the cold caches a tick finds, a column of a batch about as much. Reading the record
+    (rec[name], npz_bytes) flushes first: it holds every write made (a write through rec[name]
+    after those kept wins; a row's field is kept once a batch). A role whose rows are whole can
+    write them straight into one table instead (joint_controllers.records, plant_sim.records).
     """
 
-    def __init__(self, n_ticks: int, fields: dict[str, tuple[int, ...]], flush_when_full: bool = True):
+    def __init__(self, n_ticks: int, fields: dict[str, tuple[int, ...]]):
         self.n = n_ticks
-        self.flush_when_full = flush_when_full  # False: the owner flushes (`full`) off its tick path
         self.arrays = {
             name: np.full(
                 (n_ticks, *shape),
@@ -615,13 +614,8 @@ class Recorder:
             rows = self._kept[columns] = []
         rows.append(row)
         self._n_kept += 1
-        if self._n_kept >= ROW_BATCH and self.flush_when_full:
+        if self._n_kept >= ROW_BATCH:
             self.flush()
-
-    @property
-    def full(self) -> bool:
-        """ROW_BATCH rows or more are kept (a flush is due)."""
-        return self._n_kept >= ROW_BATCH
 
     def flush(self) -> None:
         """The kept writes into the arrays: per set of columns, one numpy write per column."""

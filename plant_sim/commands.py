@@ -19,12 +19,9 @@ When a usable command takes effect (an event (absolute substep, τ) in `pending`
   realtime  at the substep of its arrival after the published sample; late if it arrived more
             than apply_deadline after its sample was published.
 
-What is taken is recorded in the plant record's COMMAND_FIELDS: the current tick's row in Python
-lists (`row_of`; six commands a tick then cost no numpy element writes, ~0.5 µs each on the
-cold caches of a realtime tick), kept as one tuple when the next tick begins or the run ends
-(`flush`: Recorder.keep, written with other ticks' rows, one numpy write a field a batch); an
-input of an older tick (a late command) straight into its row of the record (`rec[field]`
-writes what is kept first, so the later write stands).
+What is taken is recorded in the plant record's COMMAND_FIELDS (plant_sim.records): a usable
+command's cell whole, in place (PlantRecorder.command: one struct.pack_into); the rare inputs
+(LOST, bad, for a braked axis) field by field through the record's columns.
 """
 
 from __future__ import annotations
@@ -37,13 +34,13 @@ from typing import Any
 import numpy as np
 
 from bus.model.config import SimConfig
-from bus.node import Recorder
 from bus.wire.messages import (
     FLAG_FALLBACK,
     FLAG_SATURATED,
     LATENCY_NOT_MEASURED,
 )
 from plant_sim.plant import Plant
+from plant_sim.records import COMMAND_FIELDS, PlantRecorder
 from plant_sim.watchdog import AmplifierWatchdog
 
 Stamps = tuple[int, int, int]  # (send_ns, recv_ns, publish_ns of the sample answered)
@@ -52,24 +49,12 @@ Clock = Callable[[], int]  # CLOCK_MONOTONIC ns now
 #: A COMMAND whose sim_time is more than this after its sample (s) is damaged, not late.
 MAX_COMMAND_LATENCY = 1.0
 
-#: the plant record's per-joint fields (plant_sim.node.PLANT_FIELDS) that the intake writes
-COMMAND_FIELDS = (
-    "cmd_recv_ns",
-    "cmd_latency_ns",
-    "applied_ns",
-    "tau",
-    "apply_substep",
-    "late",
-    "fallback",
-    "saturated",
-    "lost",
-    "bad",
-)
 
-
-def blank_row() -> dict[str, list[Any]]:
-    """A tick's COMMAND_FIELDS as the Recorder leaves them unfilled: -1 for *_ns, else NaN."""
-    return {f: [-1] * 6 if f.endswith("_ns") else [math.nan] * 6 for f in COMMAND_FIELDS}
+def cmd_latency_ns(recv_ns: int, send_ns: int) -> int:
+    """A command's hop, recv_ns − send_ns; LATENCY_NOT_MEASURED without a send time or for one
+    past int64's range (a damaged send_ns)."""
+    latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
+    return latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
 
 
 @functools.lru_cache(maxsize=64)  # (six keys a run; a bound against keys a hostile peer makes up)
@@ -123,7 +108,7 @@ def addressee(
 
 class CommandIntake:
     """The six amplifiers' inputs over one run: what each took, when, and which are in for the
-    current tick. Writes the plant record's command fields (plant_sim.node.PLANT_FIELDS)."""
+    current tick. Writes the plant record's command fields (plant_sim.records.PLANT_FIELDS)."""
 
     def __init__(
         self,
@@ -143,26 +128,14 @@ class CommandIntake:
         self.newest_cmd_tick = [-1] * 6  # newest tick with a command or LOST (dups are stale)
         self.last_tau = [0.0] * 6  # the torque each amplifier last took, N·m
         self.fallbacks_per_joint = np.zeros(6, dtype=np.int64)  # fallback commands taken, by joint
-        self.row_k = -1  # the tick whose inputs `row` holds (new_tick)
-        self.row = blank_row()  # its COMMAND_FIELDS, per joint, until `flush`
-        self._row_written = False
+        self.row_k = -1  # the current tick (new_tick), recorded in `rec`
+        self.rec: PlantRecorder | None = None
 
-    def row_of(self, kc: int, rec: Recorder) -> dict[str, Any]:
-        """Where tick kc's inputs are recorded: the current tick's `row` (its lists), or for an
-        older tick its rows of `rec` (numpy views: written through)."""
-        if kc == self.row_k:
-            self._row_written = True
-            return self.row
-        return {f: rec[f][kc] for f in COMMAND_FIELDS}
-
-    def flush(self, rec: Recorder) -> None:
-        """The current tick's `row` into `rec` (kept: Recorder.keep, one tuple), if anything is
-        in it; later inputs of that tick go straight into `rec` (until new_tick names the next)."""
-        if self._row_written:
-            if 0 <= self.row_k < rec.n:  # (the row's lists are in COMMAND_FIELDS' order)
-                rec.keep(COMMAND_FIELDS, (self.row_k, *self.row.values()))
-            self.row = blank_row()  # (the kept lists stay as they are)
-        self._row_written, self.row_k = False, -1
+    @staticmethod
+    def row_of(kc: int, rec: PlantRecorder) -> dict[str, Any]:
+        """Tick kc's COMMAND_FIELDS in `rec`, each its (6,) row of the column (a numpy view:
+        written through), for the inputs recorded field by field."""
+        return {f: rec.arrays[f][kc] for f in COMMAND_FIELDS}
 
     def owes(self, j: int, kc: int, k: int) -> bool:
         """Whether an input of tick kc is joint j's next (else it is stale: counted, not taken);
@@ -173,7 +146,7 @@ class CommandIntake:
         self.newest_cmd_tick[j] = kc
         return True
 
-    def take_lost(self, j: int, kc: int, k: int, rec: Recorder) -> bool:
+    def take_lost(self, j: int, kc: int, k: int, rec: PlantRecorder) -> bool:
         """A LOST of joint j's command of tick kc (`addressee`), the plant at tick k: held.
         True when this completes the inputs of tick k (lockstep: the period can be integrated)."""
         if not self.owes(j, kc, k):
@@ -192,7 +165,7 @@ class CommandIntake:
         flags: int,
         times: tuple[float, float | None, int, int],
         k: int,
-        rec: Recorder,
+        rec: PlantRecorder,
         last_publish_ns: int,
         apply_deadline: float,
         now_ns: Callable[[], int],
@@ -224,15 +197,23 @@ class CommandIntake:
         self.last_tau[j] = tau
         self.counters["commands"] += 1
         self.watchdog.usable(j, kc)
-        row = self.row_of(kc, rec)
-        self._record_arrival(j, row, recv_ns, send_ns)
-        row["applied_ns"][j] = applied_ns
-        row["tau"][j] = tau
-        row["apply_substep"][j] = substep - kc * self.n_sub
-        row["late"][j] = 1.0 if late else 0.0
         if late:
             self.counters["late_commands"] += 1
-        self._record_flags(j, row, flags)
+        fallback = flags & FLAG_FALLBACK
+        if fallback:
+            self.fallbacks_per_joint[j] += 1
+        rec.command(
+            kc,
+            j,
+            recv_ns,
+            cmd_latency_ns(recv_ns, send_ns),
+            applied_ns,
+            tau,
+            substep - kc * self.n_sub,
+            1.0 if late else 0.0,
+            1.0 if fallback else 0.0,
+            1.0 if flags & FLAG_SATURATED else 0.0,
+        )
         return self._taken(j, kc, k)
 
     def take_current(
@@ -258,19 +239,24 @@ class CommandIntake:
         self.last_tau[j] = tau
         self.counters["commands"] += 1
         self.watchdog.newest_usable[j] = k  # (AmplifierWatchdog.usable)
-        row, self._row_written = self.row, True
-        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
-        row["cmd_recv_ns"][j], row["applied_ns"][j], row["tau"][j] = recv_ns, applied_ns, tau
-        row["apply_substep"][j] = apply_substep
         late = (recv_ns - publish_ns) > apply_deadline * 1e9
-        row["late"][j] = 1.0 if late else 0.0
         self.counters["late_commands"] += late
         fallback = flags & FLAG_FALLBACK
-        row["fallback"][j] = 1.0 if fallback else 0.0
         if fallback:
             self.fallbacks_per_joint[j] += 1
-        row["saturated"][j] = 1.0 if flags & FLAG_SATURATED else 0.0
+        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED  # (cmd_latency_ns, inline)
+        self.rec.command(  # type: ignore[union-attr]  (new_tick named it with row_k)
+            k,
+            j,
+            recv_ns,
+            latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED,
+            applied_ns,
+            tau,
+            apply_substep,
+            1.0 if late else 0.0,
+            1.0 if fallback else 0.0,
+            1.0 if flags & FLAG_SATURATED else 0.0,
+        )
         self.got[j] = True
         return True
 
@@ -284,7 +270,7 @@ class CommandIntake:
         flags: int,
         recv_ns: int,
         send_ns: int,
-        rec: Recorder,
+        rec: PlantRecorder,
     ) -> bool:
         """Joint j's command of tick kc that no amplifier takes: a bad one (corrupt or a
         non-finite τ: held) or one for a braked axis (0 N·m recorded)."""
@@ -306,8 +292,7 @@ class CommandIntake:
     @staticmethod
     def _record_arrival(j: int, row: dict[str, Any], recv_ns: int, send_ns: int) -> None:
         row["cmd_recv_ns"][j] = recv_ns
-        latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        row["cmd_latency_ns"][j] = latency if abs(latency) < 2**62 else LATENCY_NOT_MEASURED
+        row["cmd_latency_ns"][j] = cmd_latency_ns(recv_ns, send_ns)
 
     def _record_flags(self, j: int, row: dict[str, Any], flags: int) -> None:
         """The flags of joint j's usable command in its tick's `row`: fallback (counted per
@@ -331,11 +316,10 @@ class CommandIntake:
             return all(self.got)
         return False
 
-    def new_tick(self, k: int, rec: Recorder) -> None:
-        """Tick k's sample goes out: the last tick's row into `rec` (`flush`); no input of tick k
-        is in (braked axes' neither)."""
-        self.flush(rec)
-        self.row_k = k
+    def new_tick(self, k: int, rec: PlantRecorder) -> None:
+        """Tick k's sample goes out (its inputs into `rec`); no input of tick k is in (braked
+        axes' neither)."""
+        self.row_k, self.rec = k, rec
         self.got[:] = (False,) * 6
 
     def events(self, k: int) -> list[list[tuple[int, float]]]:

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from bus.model.config import RuntimeConfig, SimConfig
-from bus.node import Recorder, RoleNode, State
+from bus.node import RoleNode, State
 from bus.transports.transport import Transport
 from bus.wire.messages import (
     KeySpace,
@@ -44,6 +44,7 @@ from bus.wire.messages import (
 from plant_sim.commands import CommandIntake
 from plant_sim.live import LiveRows
 from plant_sim.plant import Plant
+from plant_sim.records import PlantRecorder
 from plant_sim.safe_stop import SafeStop
 from plant_sim.warm_start import WarmStart
 from plant_sim.watchdog import AmplifierWatchdog
@@ -74,12 +75,6 @@ FREE_RUN_BREATHER = 20e-6
 #: (prctl PR_SET_TIMERSLACK of the serving thread; the kernel's default is 50 µs). A wait, not a
 #: spin: spinning the last 200 µs before each sample cost ~10 % of a core at 2 ms.
 PLANT_TIMER_SLACK_NS = 1000
-
-#: a sample's fields of the plant record, kept together (Recorder.keep): true q, v, q_meas, the
-#: brakes at the sample, its publish instant, how late its wake-up came and whether that was an
-#: overrun (1, else unfilled), + v_meas with a tachometer
-SAMPLE_COLUMNS = ("q", "v", "q_meas", "braked", "publish_ns", "wake_late_ns", "overrun")
-SAMPLE_COLUMNS_V = (*SAMPLE_COLUMNS, "v_meas")
 
 
 def set_timer_slack(ns: int) -> bool:
@@ -124,7 +119,7 @@ class PlantLoop(RoleNode):
         self.listen(self.keys.command_all)  # one subscription (one callback thread), not six
         self.lockstep = runtime.clock == "lockstep"
         self.k, self.n_ticks, self.done = 0, 0, False
-        self.rec: Recorder | None = None
+        self.rec: PlantRecorder | None = None
         self.counters.update({c: 0 for c in COUNTERS})
         self._reset_run_state()
 
@@ -173,7 +168,6 @@ class PlantLoop(RoleNode):
         s = self.plant.sample()
         if stop is not None:
             stop.record_sample(k, s.q, s.v, s.q_meas)
-            self.intake.flush(rec)  # (the inputs taken before the stop began)
         else:
             self.intake.new_tick(k, rec)  # lockstep: every input of tick k, braked axes' too
             self.watchdog.new_tick()
@@ -188,18 +182,13 @@ class PlantLoop(RoleNode):
         self.sample_out, self.last_publish_ns = True, now
         if stop is not None:
             stop.record_publish(k, now)
-        else:  # the sample's record, kept (Recorder.keep: one tuple, not six numpy writes)
-            row = (k, s.q, s.v, s.q_meas, tuple(self.plant.braked_axes), now, self.wake_late_ns, self.overrun)
-            if s.v_meas is None:
-                rec.keep(SAMPLE_COLUMNS, row)
-            else:
-                rec.keep(SAMPLE_COLUMNS_V, (*row, s.v_meas))
+        else:  # the sample's record, in its row (PlantRecorder.sample: one write)
+            braked = self.plant.braked_axes
+            rec.sample(k, s.q, s.v, s.q_meas, braked, now, self.wake_late_ns, self.overrun, s.v_meas)
         (self.sample_pub if stop is None else self.stop_sample_pub).put(
             encode_sample(k + self.base, sample_time, sim_time, now, s.counts, s.q_meas, v_meas)
         )
         self.yield_cpu()  # the joints' sample handlers on this CPU: before the rest
-        if rec.full:  # the kept rows into the arrays, off the sample's path
-            rec.flush()
         if live is not None and self.live_pub is not None:  # after the sample: off its path
             self.live_pub.put(live)
         if stop is not None:
@@ -224,8 +213,6 @@ class PlantLoop(RoleNode):
                 self._trip(j, self.k)
         if self.k >= self.n_ticks:
             self.done = True
-            assert self.rec is not None
-            self.intake.flush(self.rec)  # the last tick's inputs
             live = self._live(self.k)
             if live is not None and self.live_pub is not None:  # the last row, if it is one
                 self.live_pub.put(live)

@@ -52,7 +52,7 @@ import time
 
 import numpy as np
 
-from bus.node import Recorder, State
+from bus.node import State
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
     COMMAND_INLINE,
@@ -64,32 +64,12 @@ from bus.wire.messages import (
 )
 from plant_sim.commands import MAX_COMMAND_LATENCY, addressee, key_joint
 from plant_sim.loop import COUNTERS, PlantLoop
+from plant_sim.records import PlantRecorder
 from plant_sim.safe_stop import SafeStop, stop_ids
 
 _ACTIVE = State.ACTIVE  # (module constants: a lookup costs ~0.1 µs a command otherwise)
 _COMMAND_SIZE, _unpack_command = COMMAND_INLINE.size, COMMAND_INLINE.unpack
 _now_ns = time.monotonic_ns
-
-PLANT_FIELDS: dict[str, tuple[int, ...]] = {
-    "q": (6,),
-    "v": (6,),
-    "q_meas": (6,),
-    "v_meas": (6,),
-    "tau": (6,),
-    "fallback": (6,),
-    "saturated": (6,),
-    "late": (6,),
-    "lost": (6,),
-    "bad": (6,),
-    "braked": (6,),
-    "apply_substep": (6,),
-    "publish_ns": (),
-    "wake_late_ns": (),
-    "overrun": (),
-    "cmd_recv_ns": (6,),
-    "cmd_latency_ns": (6,),
-    "applied_ns": (6,),
-}
 
 
 class PlantNode(PlantLoop):
@@ -104,8 +84,7 @@ class PlantNode(PlantLoop):
         self.run_label = body.label
         self.n_ticks = body.n_ticks
         self.plant.reset(np.asarray(body.q0, dtype=float))  # also releases every brake
-        # (the plant flushes its record itself, after a sample's put: PlantLoop._publish_sample)
-        self.rec = Recorder(self.n_ticks, PLANT_FIELDS, flush_when_full=False)
+        self.rec = PlantRecorder(self.n_ticks)  # (PLANT_FIELDS: plant_sim.records)
         self._reset_run_state()
         self.k, self.done = 0, False
         for c in COUNTERS:
@@ -121,7 +100,6 @@ class PlantNode(PlantLoop):
     def on_deactivate(self, body: Control) -> None:
         label = getattr(self, "run_label", "unconfigured")
         if self.rec is not None:
-            self.intake.flush(self.rec)  # the inputs of the tick the run ended in
             rows = self.stop.k0 + 1 if self.stop is not None else self.k
             self.send_telemetry(label, "plant.npz", self.rec, ticks=rows, **self.activity_meta())
         if self.stop is not None and self.stop.rec is not None:

@@ -11,11 +11,10 @@ import mujoco
 import numpy as np
 
 from bus.model.config import SimConfig
-from bus.node import Recorder
 from bus.wire.messages import FLAG_FALLBACK, FLAG_SATURATED
 from plant_sim.commands import CommandIntake, addressee
-from plant_sim.node import PLANT_FIELDS
 from plant_sim.plant import Plant
+from plant_sim.records import PLANT_FIELDS, PlantRecorder
 from plant_sim.watchdog import AmplifierWatchdog
 
 SIM = SimConfig()
@@ -23,10 +22,10 @@ T = SIM.period
 DEADLINE = 0.9 * T
 
 
-def _intake() -> tuple[CommandIntake, Recorder]:
+def _intake() -> tuple[CommandIntake, PlantRecorder]:
     counters = dict.fromkeys(("commands", "stale_commands", "late_commands", "bad_commands"), 0)
     intake = CommandIntake(SIM, False, Plant(SIM), AmplifierWatchdog(SIM.safety.watchdog_ticks), counters)
-    return intake, Recorder(20, PLANT_FIELDS)
+    return intake, PlantRecorder(20)
 
 
 def _inputs(seed: int) -> list[tuple[int, int, float, int, int, int]]:
@@ -46,7 +45,7 @@ def _inputs(seed: int) -> list[tuple[int, int, float, int, int, int]]:
     return out
 
 
-def _run(fast: bool, seed: int) -> tuple[CommandIntake, Recorder, list[bool]]:
+def _run(fast: bool, seed: int) -> tuple[CommandIntake, PlantRecorder, list[bool]]:
     intake, rec = _intake()
     taken_fast = []
     k_now = -1
@@ -66,7 +65,6 @@ def _run(fast: bool, seed: int) -> tuple[CommandIntake, Recorder, list[bool]]:
             intake.take(
                 j2, kc, corrupt, tau, flags, times, k, rec, last_publish, DEADLINE, lambda r=recv_ns: r + 7
             )
-    intake.flush(rec)
     return intake, rec, taken_fast
 
 

@@ -88,10 +88,9 @@ def test_the_warm_start_ends_on_warm_on_time_ticks_in_a_row_and_names_the_start_
     assert [s.header.k for s in samples] == list(range(start + 1))  # the wire tick ran on
     assert node.k == 0 and node.base == start  # wire tick s is row 0 ...
     assert samples[-1].header.sample_time == pytest.approx(start * SIM.period)
-    tick(node, clock, samples, tau=0.05)  # (a tick's row is in the record once the next begins)
+    tick(node, clock, samples, tau=0.05)
     assert node.rec["tau"][0].tolist() == node.plant.clamp(np.full(6, 5.0)).tolist()  # ... its commands
     assert node.k == 1 and samples[-1].header.k == start + 1
-    node.intake.flush(node.rec)  # (or the run ends: deactivate flushes)
     assert node.rec["tau"][1].tolist() == [0.05] * 6
     assert node.counters["late_commands"] == 0 and node.counters["warm_start_commands"] == 6 * start
     assert node.counters["watchdog_trips"] == 0
