@@ -224,8 +224,8 @@ class CommandIntake:
         the sample's publish instant; CLOCK_MONOTONIC ns). Taken as `take` takes it, to the bit
         (the same event, records, counters), and True, if it is j's next input, τ_cmd finite
         and the axis not braked; else nothing is done and False (then `take` judges it)."""
-        newest, plant = self.newest_cmd_tick, self.plant
-        if self.lockstep or k != self.row_k or k <= newest[j] or not math.isfinite(tau_cmd):
+        newest, plant, rec = self.newest_cmd_tick, self.plant, self.rec
+        if self.lockstep or k != self.row_k or k <= newest[j] or not math.isfinite(tau_cmd) or rec is None:
             return False
         if plant.is_braked(j):
             return False
@@ -245,7 +245,7 @@ class CommandIntake:
         if fallback:
             self.fallbacks_per_joint[j] += 1
         latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED  # (cmd_latency_ns, inline)
-        self.rec.command(  # type: ignore[union-attr]  (new_tick named it with row_k)
+        rec.command(
             k,
             j,
             recv_ns,
