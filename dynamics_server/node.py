@@ -18,6 +18,7 @@ In lockstep the output's sim_time is the latest input's sim_time plus the torque
 
 from __future__ import annotations
 
+import struct
 import time
 from typing import Any
 
@@ -45,7 +46,7 @@ from dynamics_server.model import InverseDynamics
 #: an input this many ticks past the newest τ sent is no joint's (counted stray, never held)
 MAX_TICKS_AHEAD = 1000
 _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a state)
-_STATE_SIZE, _unpack_state = STATE_INLINE.size, STATE_INLINE.unpack
+_unpack_state, _StructError = STATE_INLINE.unpack, struct.error
 _now_ns = time.monotonic_ns
 
 
@@ -146,10 +147,11 @@ class DynamicsNode(RoleNode):
         """JOINT_STATE by the fast path: read inline (bus.wire.messages.STATE_INLINE: no call, no
         object) and filed in its tick's slot (the sixth completes it: `_compute`); anything else
         the general way (`decode`, which counts what it drops)."""
-        if len(payload) != _STATE_SIZE:
+        try:
+            tag, j, k, sample_time, sim_time, send_ns, q, v_hat, u = _unpack_state(payload)
+        except _StructError:  # not a JOINT_STATE's length
             super().handle(key, payload, recv_ns)
             return
-        tag, j, k, sample_time, sim_time, send_ns, q, v_hat, u = _unpack_state(payload)
         if tag != STATE_TAG or j >= 6:
             super().handle(key, payload, recv_ns)
             return
@@ -158,15 +160,16 @@ class DynamicsNode(RoleNode):
             slot = self._open_slot(k, sample_time)
             if slot is None:
                 return
-        if not slot.mask:  # the tick's first input (its slot may be opened ahead: _open_next)
+        mask = slot.mask
+        if not mask:  # the tick's first input (its slot may be opened ahead: _open_next)
             slot.sample_time = sample_time
         put = slot.put
         put[j], put[6 + j], put[12 + j] = q, v_hat, u
         slot.latency_ns[j] = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
         if sim_time > slot.sim_time:
             slot.sim_time = sim_time
-        slot.mask |= 1 << j
-        if slot.mask == ALL_SIX:
+        slot.mask = mask = mask | 1 << j
+        if mask == ALL_SIX:
             self._compute(k, slot, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
