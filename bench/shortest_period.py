@@ -14,6 +14,12 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
     JointController.update on its sample and the clamp on its τ, the dynamics server's
     InverseDynamics.torque once the six states are in): "floor + our compute"; what a run costs
     beyond it is the runtime's (links, codecs, nodes, records, the plant's physics, the supervisor);
+    and the same with the plant's physics too (MuJoCo's mj_step of each period before each sample).
+    The floors are measured right before each group of runs (a trajectory over a link, `floors`),
+    so a group's limits are of the host in the same minutes as its runs: this host's speed drifts
+    by tens of percent within an hour (two invocations 20 min apart, 2026-12-22 08:38 and 09:02
+    UTC: the floor's p50 238 then 166 µs, its CPU 9 then 6 %, while our runs' moved 354 → 367 µs
+    and 29.5 → 29.7 %);
  2. `--runs` (default 10) runs of `ddarm run --clock realtime --period T --trajectory T1
     --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
     the warm start), for each --link (mq: this host's POSIX message queues, the realtime
@@ -685,6 +691,27 @@ def format_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def floors(period: float, args: argparse.Namespace, group: str) -> dict[str, Any]:
+    """The floor chain at `period` (--floor-seconds each): bare, with our critical path's compute,
+    with that and the plant's physics (and with --live the live view's floor beside it), measured
+    right before a group of runs (`group`: its trajectory and link), so each group's limits come
+    from the host as it was in the same minutes: its speed drifts by tens of percent within an
+    hour, more than the runs' figures move between two groups."""
+    t, fifo, pin = f"{period * 1e3:g} ms", args.sched_fifo, args.pin_cpus
+    print(f"  T = {t}, {group}: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True)
+    fl: dict[str, Any] = dict(floor(period, args.floor_seconds, fifo, pin=pin))
+    print(
+        f"  T = {t}, {group}: the floor with our critical path's compute in it …", file=sys.stderr, flush=True
+    )
+    fl["with_compute"] = floor(period, args.floor_seconds, fifo, compute=True, pin=pin)
+    print(f"  T = {t}, {group}: the same with the plant's physics …", file=sys.stderr, flush=True)
+    fl["with_compute_physics"] = floor(period, args.floor_seconds, fifo, compute=True, pin=pin, physics=True)
+    if args.live:
+        print(f"  T = {t}, {group}: the floor with the live view's floor beside it …", file=sys.stderr)
+        fl["with_stream"] = floor(period, args.floor_seconds, fifo, stream=True, pin=pin)
+    return fl
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
@@ -758,32 +785,9 @@ def main(argv: list[str] | None = None) -> int:
         compute = compute_alone(period)
         print(f"  T = {period * 1e3:g} ms: the timer loop …", file=sys.stderr, flush=True)
         timers[period] = timer_floor(period, args.floor_seconds, args.sched_fifo, pin=args.pin_cpus)
-        print(
-            f"  T = {period * 1e3:g} ms: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True
-        )
-        fl: dict[str, Any] = dict(floor(period, args.floor_seconds, args.sched_fifo, pin=args.pin_cpus))
-        print(
-            f"  T = {period * 1e3:g} ms: the floor with our critical path's compute in it …",
-            file=sys.stderr,
-            flush=True,
-        )
-        fl["with_compute"] = floor(
-            period, args.floor_seconds, args.sched_fifo, compute=True, pin=args.pin_cpus
-        )
-        print(f"  T = {period * 1e3:g} ms: the same with the plant's physics …", file=sys.stderr, flush=True)
-        fl["with_compute_physics"] = floor(
-            period, args.floor_seconds, args.sched_fifo, compute=True, pin=args.pin_cpus, physics=True
-        )
-        if args.live:
-            print(
-                f"  T = {period * 1e3:g} ms: the floor with the live view's floor beside it …",
-                file=sys.stderr,
-            )
-            fl["with_stream"] = floor(
-                period, args.floor_seconds, args.sched_fifo, stream=True, pin=args.pin_cpus
-            )
         for trajectory in args.trajectories.split(","):
             for link in links:
+                fl = floors(period, args, f"{trajectory}, {link}")  # right before the group's runs
                 print(
                     f"  T = {period * 1e3:g} ms, {trajectory}, {link}: {args.runs} runs …",
                     file=sys.stderr,
