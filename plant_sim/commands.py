@@ -327,10 +327,16 @@ class CommandIntake:
         `pending` (an event due before the period takes effect at its substep 0)."""
         start, end = k * self.n_sub, (k + 1) * self.n_sub
         events: list[list[tuple[int, float]]] = []
+        pending = self.pending
         for j in range(6):
-            now_ev = [(max(0, s - start), tau) for s, tau in self.pending[j] if s < end]
-            self.pending[j] = [(s, tau) for s, tau in self.pending[j] if s >= end]
-            events.append(now_ev)
+            ev = pending[j]
+            if len(ev) == 1 and ev[0][0] < end:  # the common case: the tick's one command, due
+                s, tau = ev[0]
+                events.append([(s - start if s > start else 0, tau)])
+                pending[j] = []
+                continue
+            events.append([(max(0, s - start), tau) for s, tau in ev if s < end])
+            pending[j] = [(s, tau) for s, tau in ev if s >= end]
         return events
 
     def stop_events(self, k: int, first: bool) -> list[list[tuple[int, float]]]:

@@ -94,6 +94,7 @@ class Plant:
         self._tau_held = np.zeros(6)
         self._tau_sum = np.zeros(6)  # Σ over the last period's substeps of motor + brake torque
         self._tau_applied = np.zeros(6)
+        self._stretches: list[tuple[tuple[float, ...], int]] = []  # the plain path's, unsummed
         safety = config.safety
         self.J = TABLE1_J.copy()
         self.brake_capacity = np.asarray(safety.brake_torque, dtype=float)
@@ -122,6 +123,7 @@ class Plant:
         self.k = 0
         self._tau_held[:] = 0.0
         self._tau_applied[:] = 0.0
+        self._stretches = []
         self._braked[:] = False
         self.braked_axes[:] = [False] * 6
         self._q_lock[:] = 0.0
@@ -282,6 +284,7 @@ class Plant:
             total += brake
             mujoco.mj_step(self.model, self.data)
         self._tau_applied[:] = total / n
+        self._stretches = []
         if stop_from is None:
             self._v_stop = None
         self.k += 1
@@ -290,21 +293,25 @@ class Plant:
         """advance() with no stop and no brake, in Python floats (nothing here may change the
         physics: bit-identical runs). The held torques change only at an event's substep, so
         each stretch between two of those is one mj_step call of that many substeps (nstep: the
-        same steps, one call); τ_applied = Σ over the n substeps of the held torques / n."""
+        same steps, one call); τ_applied = Σ over the n substeps of the held torques / n, summed
+        when it is read (`tau_applied`: the stretches kept, the same sums in the same order)."""
         lims, isfinite = self.tau_max_floats, math.isfinite
         changes: dict[int, list[tuple[int, float]]] = {}  # substep → (joint, τ) in time order
         for j, ev in enumerate(events):
             for s, tau in ev:
-                changes.setdefault(s, []).append((j, tau))
+                at = changes.get(s)
+                if at is None:
+                    changes[s] = [(j, tau)]
+                else:
+                    at.append((j, tau))
         held = self._tau_held.tolist()
-        total = [0.0] * 6
+        stretches = []
         ctrl, model, data, step = self.data.ctrl, self.model, self.data, mujoco.mj_step
         a = 0
-        for b in [*sorted(s for s in changes if s < n), n]:
+        for b in [*sorted(s for s in changes if s < n), n] if changes else (n,):
             if b > a:  # the stretch [a, b) at the held torques
                 ctrl[:] = held
-                for _ in range(b - a):
-                    total = [t + h for t, h in zip(total, held, strict=True)]
+                stretches.append((tuple(held), b - a))
                 step(model, data, b - a)
                 a = b
             if b < n:
@@ -312,7 +319,7 @@ class Plant:
                     lim = lims[j]
                     held[j] = min(max(tau, -lim), lim) if isfinite(tau) else 0.0  # (clamp_one)
         self._tau_held[:] = held
-        self._tau_applied[:] = [t / n for t in total]
+        self._stretches = stretches
         self._v_stop = None
         self.k += 1
 
@@ -324,4 +331,12 @@ class Plant:
     @property
     def tau_applied(self) -> np.ndarray:
         """The mean over the last integrated period of each axis's motor + brake torque, N·m."""
+        if self._stretches:  # the plain path's: Σ over its substeps (as each was stepped) / n
+            total = [0.0] * 6
+            for held, length in self._stretches:
+                for _ in range(length):
+                    total = [t + h for t, h in zip(total, held, strict=True)]
+            n = self.config.substeps_per_tick
+            self._tau_applied[:] = [t / n for t in total]
+            self._stretches = []
         return self._tau_applied.copy()
