@@ -202,18 +202,9 @@ class CommandIntake:
         fallback = flags & FLAG_FALLBACK
         if fallback:
             self.fallbacks_per_joint[j] += 1
-        rec.command(
-            kc,
-            j,
-            recv_ns,
-            cmd_latency_ns(recv_ns, send_ns),
-            applied_ns,
-            tau,
-            substep - kc * self.n_sub,
-            1.0 if late else 0.0,
-            1.0 if fallback else 0.0,
-            1.0 if flags & FLAG_SATURATED else 0.0,
-        )
+        latency, at = cmd_latency_ns(recv_ns, send_ns), substep - kc * self.n_sub
+        marks = (1.0 if late else 0.0, 1.0 if fallback else 0.0, 1.0 if flags & FLAG_SATURATED else 0.0)
+        rec.command(kc, j, recv_ns, latency, applied_ns, tau, at, *marks)  # (late, fallback, saturated)
         return self._taken(j, kc, k)
 
     def take_current(

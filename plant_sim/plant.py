@@ -63,6 +63,17 @@ def noise_stream(seed: int, source: int, joint: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, source, joint])))
 
 
+def mean_over_substeps(stretches: list[tuple[tuple[float, ...], int]], n: int) -> list[float]:
+    """Each joint's torque averaged over a period's n substeps, N·m, from its stretches (the torques
+    held, how many substeps each): Σ over the substeps in their order / n, float by float as a
+    substep-by-substep sum makes it (Plant._advance_plain keeps them; tau_applied sums them)."""
+    total = [0.0] * 6
+    for held, length in stretches:
+        for _ in range(length):
+            total = [t + h for t, h in zip(total, held, strict=True)]
+    return [t / n for t in total]
+
+
 @dataclass
 class PlantSample:
     """What the plant publishes at sample k (arrays of 6). v_meas is None without a sensor."""
@@ -83,16 +94,13 @@ class Plant:
         self.config = config
         self.model = mujoco.MjModel.from_xml_path(str(model_path))
         self.model.opt.timestep = config.physics_substep
-        # No geom of the arm collides (contype 0): skip the collision pass (10 % of mj_step; the
-        # same trajectory bit for bit)
+        # no geom collides (contype 0): skip the collision pass (10 % of mj_step, bit for bit the same)
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
         self.data = mujoco.MjData(self.model)
         self.tau_max = arm_limits(model_path).tau_max
         self.tau_max_floats = self.tau_max.tolist()  # (clamp_one: a float, not a numpy scalar)
         self.resolution = 2 * math.pi / (1 << config.encoder_bits) if config.encoder_bits else 0.0
-        self.k = 0
         self._tau_held = np.zeros(6)
-        self._tau_sum = np.zeros(6)  # Σ over the last period's substeps of motor + brake torque
         self._tau_applied = np.zeros(6)
         self._stretches: list[tuple[tuple[float, ...], int]] = []  # the plain path's, unsummed
         safety = config.safety
@@ -252,8 +260,7 @@ class Plant:
             self._advance_plain(events, n)
             return
         pending = [list(e) for e in events]
-        total = self._tau_sum
-        total[:] = 0.0
+        total = np.zeros(6)  # Σ over the period's substeps of motor + brake torque
         # a safe stop, or a braked axis: substep by substep
         braked = self._braked
         first_stop = n if stop_from is None else stop_from
@@ -293,17 +300,12 @@ class Plant:
         """advance() with no stop and no brake, in Python floats (nothing here may change the
         physics: bit-identical runs). The held torques change only at an event's substep, so
         each stretch between two of those is one mj_step call of that many substeps (nstep: the
-        same steps, one call); τ_applied = Σ over the n substeps of the held torques / n, summed
-        when it is read (`tau_applied`: the stretches kept, the same sums in the same order)."""
+        same steps, one call); τ_applied: its stretches kept, summed if read (mean_over_substeps)."""
         lims, isfinite = self.tau_max_floats, math.isfinite
         changes: dict[int, list[tuple[int, float]]] = {}  # substep → (joint, τ) in time order
         for j, ev in enumerate(events):
             for s, tau in ev:
-                at = changes.get(s)
-                if at is None:
-                    changes[s] = [(j, tau)]
-                else:
-                    at.append((j, tau))
+                changes.setdefault(s, []).append((j, tau))
         held = self._tau_held.tolist()
         stretches = []
         ctrl, model, data, step = self.data.ctrl, self.model, self.data, mujoco.mj_step
@@ -331,12 +333,7 @@ class Plant:
     @property
     def tau_applied(self) -> np.ndarray:
         """The mean over the last integrated period of each axis's motor + brake torque, N·m."""
-        if self._stretches:  # the plain path's: Σ over its substeps (as each was stepped) / n
-            total = [0.0] * 6
-            for held, length in self._stretches:
-                for _ in range(length):
-                    total = [t + h for t, h in zip(total, held, strict=True)]
-            n = self.config.substeps_per_tick
-            self._tau_applied[:] = [t / n for t in total]
+        if self._stretches:  # the plain path's, summed now
+            self._tau_applied[:] = mean_over_substeps(self._stretches, self.config.substeps_per_tick)
             self._stretches = []
         return self._tau_applied.copy()

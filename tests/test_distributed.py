@@ -85,14 +85,16 @@ def test_a_process_killed_from_outside_ends_the_run_naming_it(tmp_path):
     """Killed 6 s after start (by then the arm is active here): the launcher tells the
     supervisor at once, which stops the arm safely, and the run ends saying which process died,
     how, and when. (Killed before the arm is active, the run fails at once instead, also naming
-    it and the step.)"""
+    it and the step.) T2 with its tick links on zenoh (~2–4 ms a tick in lockstep): over this
+    host's queues (the default, ~0.5 ms a tick on a fast hour) T1 was over before the kill
+    (CI of 9d6d325, 2026-12-22 09:40 UTC)."""
     started = time.monotonic()
     try:
         run_dir, summary = run_distributed(
-            "T1",
+            "T2",
             [Scheme.parse("CT3")],
             SIM,
-            RuntimeConfig(clock="lockstep"),
+            RuntimeConfig(clock="lockstep", links={"fieldbus": "zenoh", "wiring": "zenoh"}),
             out_base=tmp_path,
             kill_after=("joint3", 6.0),
             quiet=True,
