@@ -357,6 +357,7 @@ def test_roles_whose_supervisor_died_stop_by_themselves(tmp_path):
     from bus.node import ORPHAN_FACTOR, ORPHAN_MIN_S
 
     cmd = [sys.executable, "-m", "deploy.cli", "run", "--trajectory", "T1", "--scheme", "CT3"]
+    cmd += ["--fieldbus", "zenoh", "--wiring", "zenoh"]  # over the queues T1 can end before the kills
     proc = subprocess.Popen(
         [*cmd, "--no-figures", "--out", str(tmp_path)],
         stdout=subprocess.PIPE,
