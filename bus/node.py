@@ -20,6 +20,7 @@ import math
 import os
 import queue
 import socket
+import struct
 import sys
 import threading
 import time
@@ -642,3 +643,31 @@ class Recorder:
         out = io.BytesIO()
         np.savez(out, **arrays)
         return out.getvalue()
+
+
+class TableRecorder(Recorder):
+    """A Recorder whose fields are one numpy table, a row's fields side by side in `order`
+    (default: the fields'), its `arrays` the table's columns (views: rec[name] reads and writes
+    the table). A role writes fields that sit together in a row with one struct.pack_into
+    (`packer`), straight into their place: no kept tuple, no flush (keep still works)."""
+
+    def __init__(self, n_ticks: int, fields: dict[str, tuple[int, ...]], order: tuple[str, ...] = ()):
+        super().__init__(n_ticks, {})
+        self.order = order or tuple(fields)
+        kinds = {f: np.int64 if f.endswith("_ns") else np.float64 for f in self.order}
+        self.table = np.empty(n_ticks, np.dtype([(f, kinds[f], fields[f]) for f in self.order]))
+        self.shapes = {f: fields[f] for f in self.order}
+        for f in self.order:
+            self.table[f] = -1 if f.endswith("_ns") else np.nan  # unfilled
+        self.arrays = {f: self.table[f] for f in self.order}
+        self.buffer = self.table.view(np.uint8).data  # (struct.pack_into's: the rows' bytes)
+        self.itemsize = self.table.dtype.itemsize
+
+    def packer(self, names: tuple[str, ...]) -> tuple[struct.Struct, int]:
+        """The struct of the fields `names`, consecutive in a row, and their byte offset in it."""
+        at = self.order.index(names[0])
+        if self.order[at : at + len(names)] != names:
+            raise ValueError(f"{names} are not consecutive in the table's order {self.order}")
+        offset = sum(self.table.dtype[f].itemsize for f in self.order[:at])  # (packed: no padding)
+        kinds = "".join(("q" if f.endswith("_ns") else "d") * int(np.prod(self.shapes[f])) for f in names)
+        return struct.Struct("<" + kinds), offset

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
-from bus.node import Recorder, RoleNode, State, warm_start_tick
+from bus.node import RoleNode, State, TableRecorder, warm_start_tick
 from bus.transports.transport import Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
@@ -52,8 +52,10 @@ _now_ns = time.monotonic_ns
 
 #: the mask of a tick whose six inputs are in (bit j: joint j's)
 ALL_SIX = (1 << 6) - 1
-#: what a computed tick records of its row, in _compute's order (bus.node.Recorder.keep)
+#: what a computed tick records of its row, side by side in the record's table (one
+#: struct.pack_into: bus.node.TableRecorder), then τ's parts (filled at deactivate: _fill_parts)
 ROW_FIELDS = ("tau", "q", "v_hat", "state_latency_ns", "complete_ns", "publish_ns", "compute_ns")
+TABLE_ORDER = (*ROW_FIELDS, "tau_inertial", "tau_velocity", "tau_gravity")
 
 
 class _Slot:
@@ -101,7 +103,7 @@ class DynamicsNode(RoleNode):
         self.spare: list[_Slot] = []  # slots to reuse
         self.last = _Slot()  # the slot of the last tick computed: its inputs (held for a lost state)
         self.newest_computed = -1  # wire tick of the newest τ sent
-        self.rec: Recorder | None = None
+        self.rec: TableRecorder | None = None
         self.counters.update(
             computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
         )
@@ -122,7 +124,8 @@ class DynamicsNode(RoleNode):
         self.spare += self.slots.values()
         self.slots = {}
         self.newest_computed = -1
-        self.rec = Recorder(self.n_ticks, DYNAMICS_FIELDS)
+        self.rec = TableRecorder(self.n_ticks, DYNAMICS_FIELDS, TABLE_ORDER)
+        self.row_struct, _ = self.rec.packer(ROW_FIELDS)  # (at offset 0: the row's first fields)
         self.base = 0 if self.runtime.clock == "lockstep" else None
         for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
             self.counters[c] = 0
@@ -208,7 +211,7 @@ class DynamicsNode(RoleNode):
         self.slots[k] = slot
         return slot
 
-    def _fill_parts(self, rec: Recorder) -> None:
+    def _fill_parts(self, rec: TableRecorder) -> None:
         """The parts of every recorded τ(k) (tau_inertial, tau_velocity, tau_gravity:
         InverseDynamics.parts at the row's q, v̂ and τ), rows without a τ left NaN."""
         law, tau = self.scheme.torque_law, rec["tau"]
@@ -241,10 +244,11 @@ class DynamicsNode(RoleNode):
         base = self.base
         if base is not None and k >= base:  # row k − base (its τ's parts: _fill_parts, at the end)
             row = k - base
-            values = slot.inputs.tolist()  # (the slot and Pinocchio's τ are reused: copies kept)
+            values = slot.inputs.tolist()  # [q, v̂, u] (the slot and Pinocchio's τ are reused)
             latency = slot.latency_ns
-            kept = (row, tau.tolist(), values[:6], values[6:12], latency, complete_ns, publish_ns, compute_ns)
-            self.rec.keep(ROW_FIELDS, kept)
+            if row < self.rec.n:  # its row in place (TableRecorder: one write, no flush)
+                at, times = row * self.rec.itemsize, (complete_ns, publish_ns, compute_ns)
+                self.row_struct.pack_into(self.rec.buffer, at, *tau.tolist(), *values[:12], *latency, *times)
             self.counters["computed"] += 1
             if publish_ns - complete_ns > self.budget_ns:
                 self.counters["budget_misses"] += 1

@@ -97,3 +97,22 @@ def test_the_next_ticks_slot_opened_ahead_is_neither_counted_nor_recorded_when_n
     send_tick(node, 9)  # the last row: nothing opened past the run
     assert 10 not in node.slots
     node.close()
+
+
+def test_a_table_recorders_packed_fields_land_in_their_row_and_its_columns_are_the_table():
+    """bus.node.TableRecorder (the dynamics server's record): fields consecutive in the table's
+    order pack with one struct into their row; the columns are views with the fields' shapes and
+    kinds, unfilled NaN / −1; fields not side by side are refused; keep still works."""
+    from bus.node import TableRecorder
+
+    rec = TableRecorder(4, {"a": (6,), "b_ns": (), "c": (2,)}, ("c", "a", "b_ns"))
+    packer, offset = rec.packer(("a", "b_ns"))
+    assert packer.format == "<ddddddq" and offset == 16 and rec.itemsize == 72
+    packer.pack_into(rec.buffer, 2 * rec.itemsize + offset, *[0.5 * i for i in range(6)], 77)
+    assert rec["a"][2].tolist() == [0.5 * i for i in range(6)] and rec["b_ns"][2] == 77
+    assert np.isnan(rec["c"]).all() and np.isnan(rec["a"][[0, 1, 3]]).all() and rec["b_ns"][3] == -1
+    assert rec["a"].shape == (4, 6) and rec["b_ns"].dtype == np.int64 and rec["a"].base is not None
+    with pytest.raises(ValueError):
+        rec.packer(("c", "b_ns"))
+    rec.keep(("c",), (1, [1.0, 2.0]))
+    assert rec["c"][1].tolist() == [1.0, 2.0] and rec.table["c"][1].tolist() == [1.0, 2.0]
