@@ -645,6 +645,12 @@ class Recorder:
         return out.getvalue()
 
 
+def field_code(name: str) -> str:
+    """A record field's struct code: "q" (int64) for a *_ns field, else "d" (float64), as the
+    Recorder allocates them."""
+    return "q" if name.endswith("_ns") else "d"
+
+
 class TableRecorder(Recorder):
     """A Recorder whose fields are one numpy table, a row's fields side by side in `order`
     (default: the fields'), its `arrays` the table's columns (views: rec[name] reads and writes
@@ -656,7 +662,6 @@ class TableRecorder(Recorder):
         self.order = order or tuple(fields)
         kinds = {f: np.int64 if f.endswith("_ns") else np.float64 for f in self.order}
         self.table = np.empty(n_ticks, np.dtype([(f, kinds[f], fields[f]) for f in self.order]))
-        self.shapes = {f: fields[f] for f in self.order}
         for f in self.order:
             self.table[f] = -1 if f.endswith("_ns") else np.nan  # unfilled
         self.arrays = {f: self.table[f] for f in self.order}
@@ -669,5 +674,6 @@ class TableRecorder(Recorder):
         if self.order[at : at + len(names)] != names:
             raise ValueError(f"{names} are not consecutive in the table's order {self.order}")
         offset = sum(self.table.dtype[f].itemsize for f in self.order[:at])  # (packed: no padding)
-        kinds = "".join(("q" if f.endswith("_ns") else "d") * int(np.prod(self.shapes[f])) for f in names)
+        dtype = self.table.dtype
+        kinds = "".join(field_code(f) * int(np.prod(dtype[f].shape)) for f in names)
         return struct.Struct("<" + kinds), offset

@@ -206,6 +206,10 @@ class DynamicsNode(RoleNode):
         if k > newest + MAX_TICKS_AHEAD and newest >= 0:
             self.counters["stray"] += 1  # far in the future: no joint sends that (a forged tick)
             return None
+        return self._new_slot(k, sample_time)
+
+    def _new_slot(self, k: int, sample_time: float) -> _Slot:
+        """Tick k's slot, empty (a spare one reused), filed under k."""
         slot = self.spare.pop() if self.spare else _Slot()
         slot.reset(sample_time)
         self.slots[k] = slot
@@ -276,9 +280,7 @@ class DynamicsNode(RoleNode):
         base = self.base
         if k in self.slots or not self.uses_server or (base is not None and k - base >= self.n_ticks):
             return
-        slot = self.spare.pop() if self.spare else _Slot()
-        slot.reset(0.0)
-        self.slots[k] = slot
+        self._new_slot(k, 0.0)  # (its sample time: its first input's)
 
     def _drop_before(self, k: int) -> None:
         """Drop the open ticks before k (counted incomplete; the hops that came recorded)."""

@@ -9,11 +9,7 @@ Sent as joint{j}.npz at deactivate (bus.node.RoleNode.send_telemetry).
 
 from __future__ import annotations
 
-import struct
-
-import numpy as np
-
-from bus.node import Recorder
+from bus.node import TableRecorder
 from bus.wire.messages import LATENCY_NOT_MEASURED, encode_live_joint
 from joint_controllers.controller import JointState
 
@@ -59,32 +55,18 @@ ROW_COLUMNS = SAMPLE_COLUMNS + TORQUE_COLUMNS + COMMAND_COLUMNS
 STORAGE = ROW_COLUMNS + tuple(f for f in JOINT_FIELDS if f not in ROW_COLUMNS)
 
 
-def _packer(columns: tuple[str, ...]) -> struct.Struct:
-    """The little-endian layout of `columns` as they lie in a STORAGE row: int64 *_ns, else float64."""
-    return struct.Struct("<" + "".join("q" if c.endswith("_ns") else "d" for c in columns))
-
-
-ROW = _packer(ROW_COLUMNS)
-SAMPLE_PART, COMMAND_PART = _packer(SAMPLE_COLUMNS), _packer(COMMAND_COLUMNS)
-COMMAND_AT = _packer(SAMPLE_COLUMNS + TORQUE_COLUMNS).size  # COMMAND_COLUMNS' byte offset in a row
-
-
-class JointRecorder(Recorder):
-    """The JOINT_FIELDS of `n_ticks` rows, allocated at configure as one table (STORAGE: a row's
-    fields side by side; `arrays` are its columns); the writes below fill row k in the loop,
+class JointRecorder(TableRecorder):
+    """The JOINT_FIELDS of `n_ticks` rows, allocated at configure as one table (bus.node.
+    TableRecorder in STORAGE's order: `arrays` are its columns); the writes below fill row k in the loop,
     each once per tick: a whole row straight into its place (`row`), a part kept as one tuple
     until the parts go into the columns together (bus.node.Recorder.keep: a numpy write per
     value would be 17 a tick)."""
 
     def __init__(self, n_ticks: int):
-        super().__init__(n_ticks, JOINT_FIELDS)
-        dtype = np.dtype([(f, self.arrays[f].dtype) for f in STORAGE])
-        self.table = np.empty(n_ticks, dtype)  # row k's fields side by side (STORAGE)
-        for f in STORAGE:
-            self.table[f] = self.arrays[f]  # (Recorder's fill: NaN, −1)
-        self.arrays = {f: self.table[f] for f in JOINT_FIELDS}  # views: rec[name] is the table's column
-        self._bytes = self.table.view(np.uint8).data  # (struct.pack_into's buffer: bytes of the rows)
-        self._itemsize = dtype.itemsize
+        super().__init__(n_ticks, JOINT_FIELDS, STORAGE)
+        self._row, _ = self.packer(ROW_COLUMNS)  # (at 0: STORAGE begins with them)
+        self._sample_part, _ = self.packer(SAMPLE_COLUMNS)
+        self._command_part, self._command_at = self.packer(COMMAND_COLUMNS)
 
     def sample(self, k: int, st: JointState, recv_ns: int, send_ns: int) -> None:
         """Row k's sample: the controller's result `st`, received at recv_ns, sent at send_ns
@@ -135,18 +117,17 @@ class JointRecorder(Recorder):
         k, st, recv_ns, send_ns = sample
         _, _, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = st
         latency = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        at = k * self._itemsize
+        at, buffer = k * self.itemsize, self.buffer
         fb, sat = 1.0 if fallback else 0.0, 1.0 if saturated else 0.0
         if torque is None:
-            SAMPLE_PART.pack_into(
-                self._bytes, at, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency
-            )
-            COMMAND_PART.pack_into(self._bytes, at + COMMAND_AT, tau, fb, sat, sent_ns)
+            sample_values = (q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc, recv_ns, latency)
+            self._sample_part.pack_into(buffer, at, *sample_values)
+            self._command_part.pack_into(buffer, at + self._command_at, tau, fb, sat, sent_ns)
             return
         _, t_recv, t_send = torque
         t_latency = t_recv - t_send if t_send else LATENCY_NOT_MEASURED
-        ROW.pack_into(
-            self._bytes,
+        self._row.pack_into(
+            buffer,
             at,
             q,
             q_hat,

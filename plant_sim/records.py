@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from bus.node import Recorder
+from bus.node import Recorder, field_code
 
 #: a joint's input fields, of one command cell (the intake's: plant_sim.commands)
 COMMAND_FIELDS = (
@@ -48,13 +48,9 @@ PLANT_FIELDS: dict[str, tuple[int, ...]] = {
 }
 
 
-def _kind(name: str) -> str:
-    return "q" if name.endswith("_ns") else "d"  # int64 ns, else float64 (bus.node.Recorder)
-
-
 #: a command cell's bytes, and a sample's (without v_meas, then v_meas alone)
-COMMAND_CELL = struct.Struct("<" + "".join(_kind(f) for f in COMMAND_FIELDS))
-_SAMPLE_FORMAT = "".join(_kind(f) * (PLANT_FIELDS[f] or (1,))[0] for f in SAMPLE_FIELDS[:-1])
+COMMAND_CELL = struct.Struct("<" + "".join(field_code(f) for f in COMMAND_FIELDS))
+_SAMPLE_FORMAT = "".join(field_code(f) * (PLANT_FIELDS[f] or (1,))[0] for f in SAMPLE_FIELDS[:-1])
 SAMPLE_PART = struct.Struct("<" + _SAMPLE_FORMAT)
 V_MEAS_PART = struct.Struct("<6d")
 V_MEAS_AT = SAMPLE_PART.size  # v_meas's byte offset in a row
@@ -66,15 +62,15 @@ class PlantRecorder(Recorder):
 
     def __init__(self, n_ticks: int):
         super().__init__(n_ticks, {})
-        cell = np.dtype([(f, np.int64 if _kind(f) == "q" else np.float64) for f in COMMAND_FIELDS])
-        sample = [(f, np.int64 if _kind(f) == "q" else np.float64, PLANT_FIELDS[f]) for f in SAMPLE_FIELDS]
+        cell = np.dtype([(f, "<" + field_code(f)) for f in COMMAND_FIELDS])  # int64 or float64
+        sample = [(f, "<" + field_code(f), PLANT_FIELDS[f]) for f in SAMPLE_FIELDS]
         dtype = np.dtype([*sample, ("commands", cell, (6,))])
         assert dtype.itemsize == COMMANDS_AT + 6 * COMMAND_CELL.size  # (packed: the structs' layout)
         self.table = np.empty(n_ticks, dtype)
         columns: dict[str, Any] = {f: self.table[f] for f in SAMPLE_FIELDS}
         columns.update({f: self.table["commands"][f] for f in COMMAND_FIELDS})
         for name, column in columns.items():
-            column[...] = -1 if _kind(name) == "q" else np.nan  # unfilled
+            column[...] = -1 if field_code(name) == "q" else np.nan  # unfilled
         self.arrays = columns  # rec[name]: the table's column (a view)
         self._bytes = self.table.view(np.uint8).data  # (struct.pack_into's buffer)
         self._itemsize = dtype.itemsize
