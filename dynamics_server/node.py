@@ -18,7 +18,6 @@ In lockstep the output's sim_time is the latest input's sim_time plus the torque
 
 from __future__ import annotations
 
-import struct
 import time
 from typing import Any
 
@@ -27,10 +26,10 @@ import numpy as np
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import RoleNode, State, TableRecorder, warm_start_tick
 from bus.transports.transport import Transport
+from bus.wire import messages as wire
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
     LATENCY_NOT_MEASURED,
-    STATE_INLINE,
     STATE_TAG,
     KeySpace,
     LostMsg,
@@ -38,15 +37,30 @@ from bus.wire.messages import (
     MessageType,
     encode_joint_state,
     encode_live_dynamics,
-    encode_torque,
 )
 from bus.wire.records import DYNAMICS_FIELDS
 from dynamics_server.model import InverseDynamics
+from dynamics_server.tick_codec import (
+    COMPLETE,
+    FILED,
+    NO_SLOT,
+    STATE_SIZE,
+    TORQUE_SIZE,
+    StateFiler,
+    TickSlot,
+    TorqueEncoder,
+)
+
+_WIRE_SIZES = (wire.STATE_INLINE.size, wire.HEADER.size + wire.PAYLOADS[MessageType.TORQUE].size)
+if (STATE_SIZE, TORQUE_SIZE) != _WIRE_SIZES:  # (a build of another layout)
+    raise ImportError(
+        f"dynamics_server.tick_codec reads {STATE_SIZE}-byte states and writes {TORQUE_SIZE}-byte "
+        f"torques, bus.wire.messages {_WIRE_SIZES[0]} and {_WIRE_SIZES[1]}: rebuild it (bash deploy/setup.sh)"
+    )
 
 #: an input this many ticks past the newest τ sent is no joint's (counted stray, never held)
 MAX_TICKS_AHEAD = 1000
 _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a state)
-_unpack_state, _StructError = STATE_INLINE.unpack, struct.error
 _now_ns = time.monotonic_ns
 
 
@@ -56,31 +70,6 @@ ALL_SIX = (1 << 6) - 1
 #: struct.pack_into: bus.node.TableRecorder), then τ's parts (filled at deactivate: _fill_parts)
 ROW_FIELDS = ("tau", "q", "v_hat", "state_latency_ns", "complete_ns", "publish_ns", "compute_ns")
 TABLE_ORDER = (*ROW_FIELDS, "tau_inertial", "tau_velocity", "tau_gravity")
-
-
-class _Slot:
-    """Tick k's inputs as they come: `inputs` = [q_0..q_5, v̂_0..v̂_5, u_0..u_5] (rad, rad/s,
-    rad/s²) in one float64 array, written through `put` (its memoryview: a float stored with no
-    numpy call) and read as the views q, v, u (Pinocchio's arguments, no copy at completion);
-    mask (bit j: joint j's input is in), latency_ns (each state hop's, LATENCY_NOT_MEASURED
-    without a send time; -1 while missing). A slot is reused for a later tick (`reset`): no
-    array is made on the tick."""
-
-    __slots__ = ("inputs", "put", "q", "v", "u", "mask", "latency_ns", "sim_time", "sample_time")
-
-    def __init__(self) -> None:
-        self.inputs = np.zeros(18)
-        self.put = memoryview(self.inputs)  # type: ignore[arg-type]
-        self.q, self.v, self.u = self.inputs[:6], self.inputs[6:12], self.inputs[12:]
-        self.reset(0.0)
-
-    def reset(self, sample_time: float) -> None:
-        """Empty, for a tick sampled at sample_time (its old values stay until overwritten: all
-        18 are before the mask is complete)."""
-        self.mask = 0
-        self.latency_ns = [-1] * 6
-        self.sim_time = 0.0
-        self.sample_time = sample_time
 
 
 class DynamicsNode(RoleNode):
@@ -99,9 +88,11 @@ class DynamicsNode(RoleNode):
         self.listen(self.keys.joint_state_all)  # one subscription (one callback thread), not six
         self.listen(self.keys.start)  # the warm start's start tick (realtime)
         self.base: int | None = 0  # wire tick of row 0; None: in the warm start, not named yet
-        self.slots: dict[int, _Slot] = {}  # the ticks open, by wire tick
-        self.spare: list[_Slot] = []  # slots to reuse
-        self.last = _Slot()  # the slot of the last tick computed: its inputs (held for a lost state)
+        self.slots: dict[int, TickSlot] = {}  # the ticks open, by wire tick (the filer fills them)
+        self.filer = StateFiler(self.slots, STATE_TAG, LATENCY_NOT_MEASURED)
+        self.encoder = TorqueEncoder(wire.PROTOCOL_VERSION, MessageType.TORQUE, wire.ALL_JOINTS)
+        self.spare: list[TickSlot] = []  # slots to reuse
+        self.last = TickSlot()  # the slot of the last tick computed: its inputs (held for a lost state)
         self.newest_computed = -1  # wire tick of the newest τ sent
         self.rec: TableRecorder | None = None
         self.counters.update(
@@ -122,7 +113,7 @@ class DynamicsNode(RoleNode):
             self.torque_fn = self.model.torque_of(self.torque_law)  # τ = f(q, v̂, u), bound
         self.n_ticks = body.n_ticks
         self.spare += self.slots.values()
-        self.slots = {}
+        self.slots.clear()  # (the filer's dict too)
         self.newest_computed = -1
         self.rec = TableRecorder(self.n_ticks, DYNAMICS_FIELDS, TABLE_ORDER)
         self.row_struct, _ = self.rec.packer(ROW_FIELDS)  # (at offset 0: the row's first fields)
@@ -132,6 +123,8 @@ class DynamicsNode(RoleNode):
         self.last.inputs[:] = 0.0
 
     def on_deactivate(self, body: Control) -> None:
+        self.spare += self.slots.values()  # no input is filed after the run
+        self.slots.clear()
         if self.rec is not None:
             self._fill_parts(self.rec)
             self.send_telemetry(
@@ -147,33 +140,22 @@ class DynamicsNode(RoleNode):
         return {"mismatch": self.model.mismatch_record()["mismatch"]}
 
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """JOINT_STATE by the fast path: read inline (bus.wire.messages.STATE_INLINE: no call, no
-        object) and filed in its tick's slot (the sixth completes it: `_compute`); anything else
-        the general way (`decode`, which counts what it drops)."""
-        try:
-            tag, j, k, sample_time, sim_time, send_ns, q, v_hat, u = _unpack_state(payload)
-        except _StructError:  # not a JOINT_STATE's length
-            super().handle(key, payload, recv_ns)
+        """JOINT_STATE by the compiled fast path (dynamics_server.tick_codec.StateFiler: read and
+        filed in its tick's slot with no Python object made; the sixth completes it:
+        `_compute`); a state of a tick with no slot yet by `_open_slot`; anything else the
+        general way (`decode`, which counts what it drops)."""
+        filed = self.filer.file(payload, recv_ns)
+        if filed == FILED:
             return
-        if tag != STATE_TAG or j >= 6:
+        if filed == COMPLETE:
+            if self.state is _ACTIVE:
+                self._compute(self.filer.tick, recv_ns)
+        elif filed == NO_SLOT:
+            if self._open_slot(self.filer.tick, self.filer.sample_time) is not None:
+                if self.filer.file(payload, recv_ns) == COMPLETE:  # (a tick of one input: none here)
+                    self._compute(self.filer.tick, recv_ns)
+        else:
             super().handle(key, payload, recv_ns)
-            return
-        slot = self.slots.get(k)
-        if slot is None or self.state is not _ACTIVE:
-            slot = self._open_slot(k, sample_time)
-            if slot is None:
-                return
-        mask = slot.mask
-        if not mask:  # the tick's first input (its slot may be opened ahead: _open_next)
-            slot.sample_time = sample_time
-        put = slot.put
-        put[j], put[6 + j], put[12 + j] = q, v_hat, u
-        slot.latency_ns[j] = recv_ns - send_ns if send_ns else LATENCY_NOT_MEASURED
-        if sim_time > slot.sim_time:
-            slot.sim_time = sim_time
-        slot.mask = mask = mask | 1 << j
-        if mask == ALL_SIX:
-            self._compute(k, slot, recv_ns)
 
     def on_message(self, key: str, msg: Message, recv_ns: int) -> None:
         """A lost joint state (lockstep fault injection): reuse that joint's input of the last
@@ -189,7 +171,7 @@ class DynamicsNode(RoleNode):
             payload = encode_joint_state(h.joint, h.k, h.sample_time, h.sim_time, 0, *held[h.joint :: 6])
             self.handle(key, payload, recv_ns)
 
-    def _open_slot(self, k: int, sample_time: float) -> _Slot | None:
+    def _open_slot(self, k: int, sample_time: float) -> TickSlot | None:
         """Tick k's slot, new, for its first input; None (counted) when no input of tick k is
         taken: not active, a scheme without the dynamics server, past the run's rows, τ(k)
         sent already (stale) or k far ahead of it (stray)."""
@@ -208,9 +190,9 @@ class DynamicsNode(RoleNode):
             return None
         return self._new_slot(k, sample_time)
 
-    def _new_slot(self, k: int, sample_time: float) -> _Slot:
+    def _new_slot(self, k: int, sample_time: float) -> TickSlot:
         """Tick k's slot, empty (a spare one reused), filed under k."""
-        slot = self.spare.pop() if self.spare else _Slot()
+        slot = self.spare.pop() if self.spare else TickSlot()
         slot.reset(sample_time)
         self.slots[k] = slot
         return slot
@@ -224,10 +206,12 @@ class DynamicsNode(RoleNode):
             rec["tau_inertial"][row], rec["tau_velocity"][row] = inertial, velocity
             rec["tau_gravity"][row] = gravity
 
-    def _compute(self, k: int, slot: _Slot, complete_ns: int) -> None:
-        """τ(k) for wire tick k, published; recorded in row k − base (none in the warm start, while
-        the base is not named or k is before it: computed and sent all the same, not counted)."""
+    def _compute(self, k: int, complete_ns: int) -> None:
+        """τ(k) for wire tick k, its inputs complete at complete_ns, published; recorded in row
+        k − base (none in the warm start, while the base is not named or k is before it: computed
+        and sent all the same, not counted)."""
         assert self.rec is not None
+        slot = self.slots[k]
         t0 = _now_ns()  # (one clock, CLOCK_MONOTONIC: the ID's end is τ's send time)
         tau = self.torque_fn(slot.q, slot.v, slot.u)  # (InverseDynamics.torque_of) its parts after the send
         if self.busy_ns:  # a slow Marinco (fault injection, realtime): busy
@@ -236,7 +220,7 @@ class DynamicsNode(RoleNode):
                 pass
         send_ns = _now_ns()
         sim_time = slot.sim_time + self.torque_delay
-        payload = encode_torque(k, slot.sample_time, sim_time, send_ns, tau, send_ns - t0)
+        payload = self.encoder.encode(k, slot.sample_time, sim_time, send_ns, tau, send_ns - t0)
         compute_ns = _now_ns() - t0  # inverse dynamics + encode
         self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
