@@ -1,9 +1,10 @@
 """Benchmark: the dynamics server's work for one tick, in process: decode + inverse dynamics + encode.
 
 Per call, what the dynamics server does for one tick k, through its own code: the six
-JOINT_STATE messages into `DynamicsNode.handle` one after the other (each decoded on its fast
-path and filed in tick k's slot; the sixth completes it), then τ(k) for CT3 (one pass of
-Pinocchio's RNEA, τ = M̃u + C̃v + g̃) encoded into the TORQUE message and handed to the link.
+JOINT_STATE messages into `DynamicsNode.handle` one after the other (each read and filed in tick
+k's slot by the compiled tick path, dynamics_server.tick_codec; the sixth completes it), then τ(k)
+for CT3 (one pass of Pinocchio's RNEA, τ = M̃u + C̃v + g̃) encoded into the TORQUE message and
+handed to the link.
 A call is timed (time.perf_counter_ns) from before the first state's `handle` to the hand-off:
 the node's publisher here stamps the instant it is given the payload (the link's own send is
 not the server's work, and is not timed); the records after the send are not timed either.
