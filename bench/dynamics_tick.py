@@ -173,6 +173,45 @@ def stall_floor(length_us: float, calls: int) -> tuple[float, float]:
     return float(np.percentile(times, 99)) / 1e3, float(np.mean(times > length_ns + 2000))
 
 
+def measure(calls: int = 10_000, rounds: int = 3, cold_calls: int = 500, run_dir: Path | None = None) -> dict:
+    """The figures this script prints (module docstring): {inputs: recorded ticks, rounds: [(p50,
+    p99)], bares: [(p50, p99)], floors: [(p99, share)], median_p99_us, bare_p99_us, floor_p99_us,
+    cold: (p50, p99) through the node, cold_bare}, in µs; bench/shortest_period.py shows them
+    beside its runs."""
+    q, v, u = recorded_inputs(run_dir)
+    period = SimConfig().period
+    states = [  # tick k's six JOINT_STATEs: wire tick k, the inputs of recorded tick k mod n
+        [
+            m.encode_joint_state(j, k, k * period, k * period, 0, *(x[k % len(q), j] for x in (q, v, u)))
+            for j in range(6)
+        ]
+        for k in range(calls)
+    ]
+    keys = [m.KeySpace().joint_state(j) for j in range(6)]
+    one_round(states, min(1000, calls), keys)  # warm-up
+    times, bares, floors = [], [], []
+    for _ in range(rounds):
+        times.append(one_round(states, calls, keys))
+        bares.append(bare_round(states, calls))
+        floors.append(stall_floor(times[-1][0], calls))
+    cold_calls = min(cold_calls, calls)
+    cold = one_round(states, cold_calls, keys, sleep_s=period) if cold_calls else (math.nan,) * 2
+    cold_bare = bare_round(states, cold_calls, sleep_s=period) if cold_calls else (math.nan,) * 2
+    return {
+        "inputs": len(q),
+        "calls": calls,
+        "rounds": times,
+        "bares": bares,
+        "floors": floors,
+        "median_p99_us": statistics.median(p99 for _, p99 in times),
+        "bare_p99_us": statistics.median(b for _, b in bares),
+        "floor_p99_us": statistics.median(f for f, _ in floors),
+        "cold_calls": cold_calls,
+        "cold": cold,
+        "cold_bare": cold_bare,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--calls", type=int, default=10_000, help="ticks per round (default %(default)s)")
@@ -182,46 +221,29 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--run-dir", type=Path, help="take the inputs from this run's joint telemetry")
     args = p.parse_args(argv)
-    q, v, u = recorded_inputs(args.run_dir)
+    fig = measure(args.calls, args.rounds, args.cold_calls, args.run_dir)
     period = SimConfig().period
-    states = [  # tick k's six JOINT_STATEs: wire tick k, the inputs of recorded tick k mod n
-        [
-            m.encode_joint_state(j, k, k * period, k * period, 0, *(x[k % len(q), j] for x in (q, v, u)))
-            for j in range(6)
-        ]
-        for k in range(args.calls)
-    ]
-    keys = [m.KeySpace().joint_state(j) for j in range(6)]
-    one_round(states, min(1000, args.calls), keys)  # warm-up
-    rounds, bares, floors = [], [], []
-    for _ in range(args.rounds):
-        rounds.append(one_round(states, args.calls, keys))
-        bares.append(bare_round(states, args.calls))
-        floors.append(stall_floor(rounds[-1][0], args.calls))
-    cold_calls = min(args.cold_calls, args.calls)
-    cold = one_round(states, cold_calls, keys, sleep_s=period) if cold_calls else (math.nan,) * 2
-    cold_bare = bare_round(states, cold_calls, sleep_s=period) if cold_calls else (math.nan,) * 2
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     source = args.run_dir or "a lockstep reference of CT3 on T1"
     print(
         f"dynamics server, one tick in process (6 states through DynamicsNode.handle → τ handed off); {when}"
     )
-    print(f"inputs: {len(q)} recorded ticks from {source}; {args.calls} calls a round")
+    print(f"inputs: {fig['inputs']} recorded ticks from {source}; {args.calls} calls a round")
     print(
         "| round | p50 (µs) | p99 (µs) | the same work bare: p50 / p99 (µs) "
         "| floor: a spin of the p50, p99 (µs) | floor: share ≥ 2 µs over |"
     )
     print("| ---: | ---: | ---: | ---: | ---: | ---: |")
-    for i, ((p50, p99), (b50, b99), (f99, share)) in enumerate(zip(rounds, bares, floors, strict=True), 1):
+    rows = zip(fig["rounds"], fig["bares"], fig["floors"], strict=True)
+    for i, ((p50, p99), (b50, b99), (f99, share)) in enumerate(rows, 1):
         print(f"| {i} | {p50:.1f} | {p99:.1f} | {b50:.1f} / {b99:.1f} | {f99:.1f} | {share:.4f} |")
     print(
-        f"median of the p99s: {statistics.median(p99 for _, p99 in rounds):.1f} µs (target ≤ 10 µs); "
-        f"the same work bare: {statistics.median(b for _, b in bares):.1f} µs; "
-        f"a spin of the p50: {statistics.median(f for f, _ in floors):.1f} µs"
+        f"median of the p99s: {fig['median_p99_us']:.1f} µs (target ≤ 10 µs); "
+        f"the same work bare: {fig['bare_p99_us']:.1f} µs; a spin of the p50: {fig['floor_p99_us']:.1f} µs"
     )
     print(
-        f"after a sleep of T = {period * 1e3:g} ms before each of {cold_calls} ticks: p50 {cold[0]:.1f} µs "
-        f"through the node, {cold_bare[0]:.1f} µs bare"
+        f"after a sleep of T = {period * 1e3:g} ms before each of {fig['cold_calls']} ticks: p50 "
+        f"{fig['cold'][0]:.1f} µs through the node, {fig['cold_bare'][0]:.1f} µs bare"
     )
     return 0
 

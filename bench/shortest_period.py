@@ -53,6 +53,12 @@ alone (`compute_alone`: a joint's update, the ID, a joint's clamp, back to back 
 process; the same after a sleep of T each is printed beside it), late share ≤ 2 × the floor's +
 0.5 %, CPU ≤ the floor's + 20 points, ≥ 9 of 10 runs complete.
 
+The issue's other bounds come from the same invocation, after the runs (bench/other_bounds.py):
+per group the dynamics server's budget (missed on ≤ 0.1 % of its ticks) and whether the lockstep
+run predicts the realtime ones (bench/lockstep_predicts.py), and once the dynamics server's tick in
+process (bench/dynamics_tick.py: the median of 3 p99s ≤ 10 µs) and lockstep over this host's
+queues (CT3 on the first trajectory, ≤ 1 ms of wall time a tick).
+
 The raw histograms (log-spaced, 1 µs .. 10 s, 20 bins a decade: supervisor.telemetry.histogram)
 go into --json: the timer loop's wake-up lateness, each floor's sample → all six back, and our
 runs' sample → applied (each run's latency_histograms.json, summed over the runs).
@@ -91,6 +97,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 import deploy  # noqa: E402, F401  (one BLAS thread per process, before numpy loads)
+from bench import other_bounds  # noqa: E402
 from bus.model.config import (  # noqa: E402
     ConfigError,
     LiveConfig,
@@ -597,6 +604,8 @@ def ours(
     to_applied, misses, ticks, warm_s, cpu, wall, late_ticks = [], 0, 0, [], 0.0, 0.0, 0.0
     live_messages = 0
     hists: list[dict[str, list[float]]] = []  # each run's sample → applied (latency_histograms.json)
+    run_dirs: list[str] = []  # (bench/other_bounds.py: lockstep's prediction of them)
+    dynamics_counters: list[dict[str, int]] = []  # each run's (other_bounds: the server's budget)
     for i in range(runs):
         client = None
         if live:
@@ -623,6 +632,8 @@ def ours(
                 live_messages += stop_client(client)
         outcome = summary["outcome"]
         completed += outcome == "completed"
+        run_dirs.append(str(run_dir))
+        dynamics_counters.append(summary.get("counters", {}).get("dynamics", {}))
         reason = summary.get("safe_stop", {}).get("reason", "")
         outcomes.append(outcome if not reason else f"{outcome}: {reason}")
         hop = summary["latency_us"].get("sample_to_applied", {})
@@ -661,6 +672,8 @@ def ours(
         "live": live,
         **({"live_messages": live_messages} if live else {}),
         "sample_to_applied_histogram": summed_histograms(hists),
+        "run_dirs": run_dirs,
+        "dynamics_counters": dynamics_counters,
     }
 
 
@@ -816,6 +829,7 @@ def main(argv: list[str] | None = None) -> int:
                         "targets": targets(fl, ran, compute["critical_path_us"]),
                     }
                 )
+    once = other_bounds.measure(results, args.trajectories.split(",")[0], out)
     print(
         "the bare timer loop (this process alone, paced at T): wake-up late p50 / p99, CPU of 2 cores: "
         + "; ".join(
@@ -837,6 +851,8 @@ def main(argv: list[str] | None = None) -> int:
         + "):"
     )
     print(format_targets(results))
+    print("\nthe other bounds, from the same invocation (bench/other_bounds.py):")
+    print(other_bounds.format_bounds(results, once))
     if args.live:
         print(
             "\nthe floor alone → with the live view's floor beside it (a Foxglove server, no code "
@@ -877,6 +893,7 @@ def main(argv: list[str] | None = None) -> int:
                     "pin_cpus": args.pin_cpus,
                     "links": links,
                     "results": results,
+                    "other_bounds": once,
                 },
                 indent=2,
             )

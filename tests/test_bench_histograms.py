@@ -24,3 +24,26 @@ def test_the_timer_loop_counts_every_wake_up_it_paces():
     timer = timer_floor(0.002, 0.05)  # 25 periods, this process's scheduler as it is
     assert sum(timer["histogram"]["counts"]) == 25
     assert 0 <= timer["late_p50_us"] <= timer["late_p99_us"] and 0 <= timer["cpu_share"] <= 1
+
+
+def test_the_other_bounds_sum_the_groups_budget_and_say_which_cannot_be_predicted(tmp_path):
+    from bench.other_bounds import budget, format_bounds, predicts
+
+    counted = budget([{"budget_misses": 1, "computed": 1000}, {"budget_misses": 0, "computed": 1000}])
+    assert counted == {"misses": 1, "computed": 2000, "share": 0.0005, "met": True}
+    assert not budget([{"budget_misses": 3, "computed": 1000}])["met"]
+    (tmp_path / "summary.json").write_text('{"outcome": "safe_stop"}')
+    unpredicted = predicts([str(tmp_path)])  # (no completed run: nothing to compare)
+    assert unpredicted == {"predicted": False, "error": "no completed run among those given"}
+    group = {"link": "mq", "trajectory": "T1", "period_ms": 2.0}
+    tick = {"calls": 10, "rounds": [(6.0, 8.0)], "median_p99_us": 8.0, "met": True}
+    tick.update(bare_p99_us=7.0, floor_p99_us=6.5)
+    speed = {"trajectory": "T1", "ms_a_tick": 1.2, "outcome": "completed", "met": False}
+    table = format_bounds(
+        [{**group, "dynamics_budget": counted, "lockstep_predicts": unpredicted}],
+        {"dynamics_tick": tick, "lockstep_speed": speed},
+    )
+    row = "| mq | T1 | 2 | 1 of 2000 (0.050 %) met | no completed run among those given **not met** |"
+    assert row in table
+    assert "median of 1 p99s 8.0 µs (≤ 10: met)" in table and "1.200 ms of wall time a tick" in table
+    assert "2× faster than real time at 2 ms: **not met**" in table
