@@ -15,11 +15,13 @@ For each period tried (default 10, 7, 5, 4, 3, 2 ms), in one run on this machine
     InverseDynamics.torque once the six states are in): "floor + our compute"; what a run costs
     beyond it is the runtime's (links, codecs, nodes, records, the plant's physics, the supervisor);
     and the same with the plant's physics too (MuJoCo's mj_step of each period before each sample).
-    The floors are measured right before each group of runs (a trajectory over a link, `floors`),
-    so a group's limits are of the host in the same minutes as its runs: this host's speed drifts
-    by tens of percent within an hour (two invocations 20 min apart, 2026-12-22 08:38 and 09:02
-    UTC: the floor's p50 238 then 166 µs, its CPU 9 then 6 %, while our runs' moved 354 → 367 µs
-    and 29.5 → 29.7 %);
+    The floors are measured right before and right after each group of runs (a trajectory over a
+    link, `floors`), and a group's figures are the two's mean (`bracketed`), so its limits are of
+    the host in the same minutes as its runs: this host's speed drifts by tens of percent within
+    an hour (two invocations 20 min apart, 2026-12-22 08:38 and 09:02 UTC: the floor's p50 238 then
+    166 µs, its CPU 9 then 6 %, while our runs' moved 354 → 367 µs and 29.5 → 29.7 %), and one
+    5-second floor now and then comes out far off its neighbours (12:27 UTC: 200 µs beside a
+    floor with our compute in it of 187);
  2. `--runs` (default 10) runs of `ddarm run --clock realtime --period T --trajectory T1
     --scheme CT3` with the default options (every safety stop on, deadlines as fractions of T,
     the warm start), for each --link (mq: this host's POSIX message queues, the realtime
@@ -707,9 +709,10 @@ def format_table(results: list[dict]) -> str:
 def floors(period: float, args: argparse.Namespace, group: str) -> dict[str, Any]:
     """The floor chain at `period` (--floor-seconds each): bare, with our critical path's compute,
     with that and the plant's physics (and with --live the live view's floor beside it), measured
-    right before a group of runs (`group`: its trajectory and link), so each group's limits come
-    from the host as it was in the same minutes: its speed drifts by tens of percent within an
-    hour, more than the runs' figures move between two groups."""
+    right before and again right after a group of runs (`group`: its trajectory and link, and
+    which), so each group's limits come from the host as it was in the same minutes (`bracketed`):
+    its speed drifts by tens of percent within an hour, more than the runs' figures move between
+    two groups."""
     t, fifo, pin = f"{period * 1e3:g} ms", args.sched_fifo, args.pin_cpus
     print(f"  T = {t}, {group}: the floor ({args.floor_seconds:g} s) …", file=sys.stderr, flush=True)
     fl: dict[str, Any] = dict(floor(period, args.floor_seconds, fifo, pin=pin))
@@ -722,6 +725,30 @@ def floors(period: float, args: argparse.Namespace, group: str) -> dict[str, Any
     if args.live:
         print(f"  T = {t}, {group}: the floor with the live view's floor beside it …", file=sys.stderr)
         fl["with_stream"] = floor(period, args.floor_seconds, fifo, stream=True, pin=pin)
+    return fl
+
+
+FLOOR_FIGURES = ("p50_us", "p99_us", "late_share", "cpu_share")
+
+
+def bracketed(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """A group's floors from those measured right before and right after its runs (`floors`):
+    each figure the mean of the two, each histogram their sum, for the bare chain and each variant
+    (with_compute, with_compute_physics, with_stream); the two kept as `before` and `after`. The
+    runs sit between the two, so a drift of the host during them moves both ends alike."""
+
+    def mean_of(b: dict[str, Any], a: dict[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {k: round((b[k] + a[k]) / 2, 4) for k in FLOOR_FIGURES}
+        out["histogram"] = summed_histograms([b["histogram"], a["histogram"]])
+        if "live_messages" in b:
+            out["live_messages"] = b["live_messages"] + a["live_messages"]
+        return out
+
+    fl = mean_of(before, after)
+    for variant in ("with_compute", "with_compute_physics", "with_stream"):
+        if variant in before:
+            fl[variant] = mean_of(before[variant], after[variant])
+    fl["before"], fl["after"] = before, after
     return fl
 
 
@@ -800,7 +827,8 @@ def main(argv: list[str] | None = None) -> int:
         timers[period] = timer_floor(period, args.floor_seconds, args.sched_fifo, pin=args.pin_cpus)
         for trajectory in args.trajectories.split(","):
             for link in links:
-                fl = floors(period, args, f"{trajectory}, {link}")  # right before the group's runs
+                group = f"{trajectory}, {link}"
+                before = floors(period, args, f"{group}, before its runs")
                 print(
                     f"  T = {period * 1e3:g} ms, {trajectory}, {link}: {args.runs} runs …",
                     file=sys.stderr,
@@ -817,6 +845,7 @@ def main(argv: list[str] | None = None) -> int:
                     sched_fifo=args.sched_fifo,
                     pin_cpus=args.pin_cpus,
                 )
+                fl = bracketed(before, floors(period, args, f"{group}, after its runs"))
                 results.append(
                     {
                         "link": link,
@@ -839,6 +868,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     print(format_table(results))
+    print(
+        "the floor's p50 right before / right after each group's runs (µs; the table's is their mean): "
+        + "; ".join(
+            f"{r['link']} {r['trajectory']} {r['period_ms']:g} ms {r['floor']['before']['p50_us']:.0f} / "
+            f"{r['floor']['after']['p50_us']:.0f}"
+            for r in results
+        )
+    )
     print(
         "\nthe targets (limits from this invocation's floor and our critical path's compute alone: "
         + ", ".join(

@@ -47,3 +47,19 @@ def test_the_other_bounds_sum_the_groups_budget_and_say_which_cannot_be_predicte
     assert row in table
     assert "median of 1 p99s 8.0 µs (≤ 10: met)" in table and "1.200 ms of wall time a tick" in table
     assert "2× faster than real time at 2 ms: **not met**" in table
+
+
+def test_a_groups_floor_is_the_mean_of_the_floors_before_and_after_its_runs():
+    from bench.shortest_period import bracketed
+
+    def chain(p50: float, latencies_ns: list[int]) -> dict:
+        hist = histogram(np.array(latencies_ns))
+        return {"p50_us": p50, "p99_us": 2 * p50, "late_share": 0.0, "cpu_share": 0.1, "histogram": hist}
+
+    before = {**chain(200.0, [200_000]), "with_compute": chain(180.0, [180_000])}
+    after = {**chain(140.0, [140_000, 141_000]), "with_compute": chain(190.0, [190_000])}
+    fl = bracketed(before, after)
+    assert (fl["p50_us"], fl["p99_us"], fl["cpu_share"]) == (170.0, 340.0, 0.1)
+    assert fl["with_compute"]["p50_us"] == 185.0 and "with_compute_physics" not in fl
+    assert sum(fl["histogram"]["counts"]) == 3  # both floors' samples
+    assert fl["before"] is before and fl["after"] is after
