@@ -11,5 +11,15 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -r requirements.lock
-.venv/bin/python -m pip install -q --no-deps -e .
+# the dynamics server's compiled tick path (dynamics_server/tick_codec.pyx) is built here, in place
+if ! command -v "${CC:-cc}" >/dev/null || ! .venv/bin/python -c 'import os, sys, sysconfig
+sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))'; then
+    echo "deploy/setup.sh: building dynamics_server/tick_codec.pyx needs a C compiler (${CC:-cc}) and" \
+        "Python's headers (Python.h): e.g. apt-get install gcc python3-dev" >&2
+    exit 1
+fi
+# (setuptools warns that pyproject's ext-modules are experimental, and that an editable install's
+# folders may shadow others: both known here, the second why this is a venv of its own)
+PYTHONWARNINGS="ignore::UserWarning:setuptools.config.pyprojecttoml,ignore::UserWarning:setuptools.command.editable_wheel" \
+    .venv/bin/python -m pip install -q --no-deps -e .
 echo "ddarm installed in $(pwd)/.venv"
