@@ -64,8 +64,6 @@ _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1
 _now_ns = time.monotonic_ns
 
 
-#: the mask of a tick whose six inputs are in (bit j: joint j's)
-ALL_SIX = (1 << 6) - 1
 #: what a computed tick records of its row, side by side in the record's table (one
 #: struct.pack_into: bus.node.TableRecorder), then τ's parts (filled at deactivate: _fill_parts)
 ROW_FIELDS = ("tau", "q", "v_hat", "state_latency_ns", "complete_ns", "publish_ns", "compute_ns")
@@ -152,8 +150,7 @@ class DynamicsNode(RoleNode):
                 self._compute(self.filer.tick, recv_ns)
         elif filed == NO_SLOT:
             if self._open_slot(self.filer.tick, self.filer.sample_time) is not None:
-                if self.filer.file(payload, recv_ns) == COMPLETE:  # (a tick of one input: none here)
-                    self._compute(self.filer.tick, recv_ns)
+                self.filer.file(payload, recv_ns)  # (its tick's first input: FILED, never COMPLETE)
         else:
             super().handle(key, payload, recv_ns)
 

@@ -51,6 +51,9 @@ cdef packed struct Torque:
 STATE_SIZE = sizeof(JointState)
 TORQUE_SIZE = sizeof(Torque)
 
+cdef enum:
+    ALL_SIX = 0x3F  # the mask of a tick whose six inputs are in (bit j: joint j's)
+
 #: what StateFiler.file made of a payload
 NOT_STATE = -1  # not a JOINT_STATE of joints 0..5 (the general decode's: it counts what it drops)
 NO_SLOT = -2  # a JOINT_STATE of a tick with no open slot (`tick`, `sample_time` say which)
@@ -128,7 +131,7 @@ cdef class StateFiler:
         if s.sim_time > slot.sim_time:
             slot.sim_time = s.sim_time
         slot.mask |= 1 << j
-        if slot.mask == 0x3F:
+        if slot.mask == ALL_SIX:
             self.tick = s.k
             return COMPLETE
         return FILED
