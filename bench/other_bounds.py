@@ -46,21 +46,21 @@ def predicts(run_dirs: list[str]) -> dict[str, Any]:
         return {"predicted": False, "error": str(e)}
 
 
+def ct3_run(trajectory: str, sim: SimConfig, runtime: RuntimeConfig, out: Path) -> tuple[Path, dict]:
+    """One of the benchmarks' runs: CT3 on `trajectory` as nine processes, its run directory under
+    `out`, quiet, no figures, its roles forked (--prefork: the time goes to ticks, not imports);
+    (run directory, summary). Raises deploy.launch.LaunchFailed (shortest_period's runs too)."""
+    return run_distributed(
+        trajectory, [Scheme.parse("CT3")], sim, runtime, out_base=out, quiet=True, figures=False, prefork=True
+    )
+
+
 def lockstep_speed(trajectory: str, out: Path) -> dict[str, Any]:
     """CT3 on `trajectory` in lockstep, both tick links on this host's queues (forked roles, as
     the realtime runs): {ms_a_tick, ticks, outcome, met}; ms_a_tick NaN if it did not run."""
     runtime = RuntimeConfig(clock="lockstep", links={"fieldbus": "mq", "wiring": "mq"})
     try:
-        _, summary = run_distributed(
-            trajectory,
-            [Scheme.parse("CT3")],
-            SimConfig(),
-            runtime,
-            out_base=out,
-            quiet=True,
-            figures=False,
-            prefork=True,
-        )
+        _, summary = ct3_run(trajectory, SimConfig(), runtime, out)
     except LaunchFailed as e:
         return {"ms_a_tick": float("nan"), "outcome": f"failed: {e}", "met": False}
     ticks = int(summary["ticks"])

@@ -110,7 +110,7 @@ from bus.model.config import (  # noqa: E402
     pinned_cpu,
 )
 from deploy.cli import cpu_latency_arg, parse_duration  # noqa: E402
-from deploy.launch import LaunchFailed, free_port, run_distributed  # noqa: E402
+from deploy.launch import LaunchFailed, free_port  # noqa: E402
 from deploy.roles import hold_cpu_latency  # noqa: E402
 from supervisor.telemetry import histogram  # noqa: E402
 
@@ -615,16 +615,7 @@ def ours(
             runtime = dataclasses.replace(runtime, live=LiveConfig(enabled=True, port=port))
             client = start_client(port)
         try:
-            run_dir, summary = run_distributed(
-                trajectory,
-                [Scheme.parse("CT3")],
-                sim,
-                runtime,
-                out_base=out,
-                quiet=True,
-                figures=False,
-                prefork=True,
-            )
+            run_dir, summary = other_bounds.ct3_run(trajectory, sim, runtime, out)
         except LaunchFailed as e:
             outcomes.append(f"failed: {e}")
             print(f"    run {i + 1}/{runs}: failed: {e}", file=sys.stderr, flush=True)
