@@ -32,7 +32,7 @@ import numpy as np
 
 from bus.lifecycle import TRANSITIONS, RoleHooks, State
 from bus.model.config import RuntimeConfig, SimConfig
-from bus.transports.transport import ProtocolError, ProtocolVersionError, Publisher, Transport
+from bus.transports.transport import InboxClaim, ProtocolError, ProtocolVersionError, Publisher, Transport
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
     NODE_NAMES,
@@ -174,6 +174,7 @@ class Node(RoleHooks):
         self.publish_status()
         claim = self.transport.claim_receive() if not self.use_inbox else None
         if claim is not None:
+            claim = self.own_receive(claim)
             try:
                 self._serve_inbox(*claim)
             finally:
@@ -230,6 +231,11 @@ class Node(RoleHooks):
         finally:
             self._wake_inbox = None
             self._serve_thread = -1
+
+    def own_receive(self, claim: InboxClaim) -> InboxClaim:
+        """The (receive_one, wake) serve() waits with on the claimed inbox: the transport's
+        (`claim`), or a node's own (joint_controllers.loop: its compiled tick path)."""
+        return claim
 
     def next_deadline(self) -> float:
         """Absolute CLOCK_MONOTONIC time (s) of the next on_timeout."""

@@ -54,7 +54,7 @@ class JointState(NamedTuple):
     tau_ijc: float
 
 
-_new_state = tuple.__new__  # JointState from a tuple of its fields, in order, without keywords
+new_state = tuple.__new__  # JointState from a tuple of its fields, in order, without keywords
 
 
 class JointController:
@@ -143,7 +143,7 @@ class JointController:
             q_meas = q_hat
         u = commanded_acceleration(self._accel_law, self.kp, self.kv, q_d, v_d, a_d, q_meas, v_hat)
         # JointState(k, t, q, q_hat, v_hat, q_d, v_d, a_d, u, tau_ijc = J·u)
-        state = _new_state(JointState, (k, t, q_meas, q_hat, v_hat, q_d, v_d, a_d, u, self.J * u))
+        state = new_state(JointState, (k, t, q_meas, q_hat, v_hat, q_d, v_d, a_d, u, self.J * u))
         self.last = state
         return state
 

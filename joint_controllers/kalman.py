@@ -61,6 +61,7 @@ itself uses the jerk_psd it is given.
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
@@ -174,13 +175,21 @@ class VelocityEstimator:
         self._kf.x = np.array([[float(q0)], [0.0], [0.0]])
         self._kf.P = self._P0.copy()
         self._K_prev: np.ndarray | None = None
-        self._x: list[float] | None = None  # x = [q, v, a] as floats while steady, else None
+        self._x: array[float] | None = None  # x = [q, v, a] (doubles) while steady, else None
         self._gain: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the converged K, while steady
 
     @property
     def steady(self) -> bool:
         """The gain has converged (encoder only): updates take filterpy's steady-state path."""
         return self._x is not None
+
+    def steady_step(self) -> tuple[array[float], tuple[float, float, float], float, float] | None:
+        """While `steady`: (x, K, T, T²/2) of the steady step (`update`), x = [q̂, v̂, â] the
+        estimator's own array (a compiled step updates it in place: joint_controllers.tick_path);
+        None otherwise."""
+        if self._x is None:
+            return None
+        return self._x, self._gain, self._F01, self._F02
 
     @property
     def state(self) -> tuple[float, float, float]:
@@ -244,7 +253,7 @@ class VelocityEstimator:
         """K has converged: keep x and K as floats and take the steady step (`update`) from now on."""
         kf = self._kf
         self._gain = (float(kf.K[0, 0]), float(kf.K[1, 0]), float(kf.K[2, 0]))
-        self._x = [float(kf.x[0, 0]), float(kf.x[1, 0]), float(kf.x[2, 0])]
+        self._x = array("d", (float(kf.x[0, 0]), float(kf.x[1, 0]), float(kf.x[2, 0])))
 
     def _leave_steady(self) -> None:
         """Back to filterpy's full filter (a skipped measurement): x as it stands; P is the

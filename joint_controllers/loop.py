@@ -11,31 +11,49 @@ through Node.handle's decode.
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import RoleNode, State, latest_start_tick
-from bus.transports.transport import Transport
+from bus.transports.mq_transport import MqPublisher
+from bus.transports.transport import InboxClaim, Transport
 from bus.wire.messages import (
     ALL_JOINTS,
+    COMMAND_INLINE,
+    COMMAND_TAG,
     FLAG_FALLBACK,
     FLAG_SATURATED,
     JOINT_LIVE_DECIMATION,
     SAMPLE_TAG,
+    STATE_INLINE,
+    STATE_TAG,
     TORQUE_TAG,
     JointReader,
     KeySpace,
     encode_command,
     encode_joint_state,
 )
-from joint_controllers.controller import JointController, JointState
+from joint_controllers import tick_path
+from joint_controllers.controller import JointController, JointState, new_state
 from joint_controllers.misses import MissRow, PlantSchedule
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
 from joint_controllers.warm_start import WarmStart
 
 _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a message)
+
+if (tick_path.SAMPLE_SIZE, tick_path.TORQUE_SIZE, tick_path.STATE_SIZE, tick_path.COMMAND_SIZE) != (
+    JointReader(0).sample.size,
+    JointReader(0).torque.size,
+    STATE_INLINE.size,
+    COMMAND_INLINE.size,
+):
+    raise ImportError(
+        "joint_controllers.tick_path's message layouts are not bus.wire.messages': rebuild it "
+        "(bash deploy/setup.sh) after a change to the wire format, and change both together"
+    )
 
 #: what a joint counts (besides bus.node's drops), zeroed at each configure
 JOINT_COUNTERS = (
@@ -50,6 +68,8 @@ JOINT_COUNTERS = (
     "warmup_misses",
     "warm_start_samples",
     "warm_start_misses",
+    "compiled_samples",  # samples and τ(k) the compiled tick path took (joint_controllers.tick_path)
+    "compiled_torques",
 )
 
 
@@ -89,6 +109,8 @@ class JointLoop(RoleNode):
         self.controller: JointController | None = None
         self.rec: JointRecorder | None = None
         self.counters.update(dict.fromkeys(JOINT_COUNTERS, 0))
+        self.tick_path: tick_path.TickPath | None = None  # realtime over a same-host inbox (own_receive)
+        self._tick_path_pubs: tuple[MqPublisher, MqPublisher] | None = None  # its state's and command's
         self._new_run()
 
     def _new_run(self) -> None:
@@ -116,9 +138,98 @@ class JointLoop(RoleNode):
         """ACTIVE with a controller and records: the tick's messages are handled (else ignored)."""
         return self.state is _ACTIVE and self.controller is not None and self.rec is not None
 
+    # -- the compiled tick path (joint_controllers.tick_path) -------------------------------------
+
+    def own_receive(self, claim: InboxClaim) -> InboxClaim:
+        """Realtime over a same-host inbox that the node may read itself (Transport.raw_inbox: no
+        faults on it), with the state and the command each to one same-host inbox: the compiled
+        tick path waits on the inbox, and takes the steady ticks' messages itself; else `claim`."""
+        raw = self.transport.raw_inbox()
+        state_pub, command_pub = self.state_pub, self.command_pub
+        if raw is None or not self.realtime:
+            return claim
+        if not (isinstance(state_pub, MqPublisher) and isinstance(command_pub, MqPublisher)):
+            return claim
+        inbox, message_size, dispatch = raw
+        self._tick_path_pubs = state_pub, command_pub
+        self.tick_path = tick_path.TickPath(
+            self, self.joint, inbox, message_size, dispatch,
+            self.sample_key.encode(), self.torque_key.encode(), SAMPLE_TAG, TORQUE_TAG,
+            state_pub.prefix[:-1], (state_pub.link, state_pub.names[0]), STATE_TAG,
+            command_pub.prefix[:-1], (command_pub.link, command_pub.names[0]), COMMAND_TAG,
+            state_pub.transport.count_drop,
+        )  # fmt: skip
+        self._arm_tick_path()
+        return self.tick_path.receive, claim[1]
+
+    def _arm_tick_path(self) -> None:
+        """Arm the compiled tick path for the steady ticks (CT, RCT; ticking; the warm start's
+        base named; the filter steady; both receivers' inboxes open), with the trajectory's piece
+        of the last tick; else disarm it. Under the node's lock, after each message the Python
+        path handled (`handle`): each may change any of these."""
+        path, pubs, controller = self.tick_path, self._tick_path_pubs, self.controller
+        if path is None or pubs is None:
+            return
+        base = self.warm_start.base
+        steady = controller.estimator.steady_step() if controller is not None else None
+        state_queue, command_queue = pubs[0].descriptor(), pubs[1].descriptor()
+        if (
+            not self.ticking()
+            or controller is None
+            or not self.with_dynamics
+            or base is None
+            or steady is None
+            or state_queue is None
+            or command_queue is None
+        ):
+            path.disarm()
+            return
+        x, gain, T, half_T2 = steady
+        path.arm(
+            state_queue, command_queue, base, self.n_ticks, self.sim.settle_ticks, self.sim.period,
+            controller.segments.piece(), x, gain, T, half_T2,
+            controller.scheme.accel_law, controller.kp, controller.kv, controller.tau_max,
+            self.state_latency, self.command_latency, self.yield_cpu is os.sched_yield,
+        )  # fmt: skip
+
+    def after_fast_sample(
+        self, k: int, wire_k: int, sample_time: float, sim_time: float, send_ns: int, recv_ns: int,
+        t: float, q: float, q_hat: float, v_hat: float, q_d: float, v_d: float, a_d: float, u: float,
+    ) -> None:  # fmt: skip
+        """The rest of a sample that the compiled path took (its state is out, the CPU yielded):
+        as `_on_sample` after its put."""
+        assert self.controller is not None
+        st = new_state(JointState, (k, t, q, q_hat, v_hat, q_d, v_d, a_d, u, self.controller.J * u))
+        self.controller.last = st
+        self.last_k = k
+        self.pending_overdue = self.schedule.overdue(send_ns, sample_time)
+        self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
+        self.sample_row = (k, st, recv_ns, send_ns)
+        self.counters["compiled_samples"] += 1
+        self._sampled(k, st, recv_ns)
+
+    def after_fast_torque(
+        self, k: int, wire_k: int, sample_time: float, recv_ns: int, send_ns: int, tau: float, sent_ns: int
+    ) -> None:
+        """The rest of a τ(k) that the compiled path took (its command is out, unflagged; the CPU
+        yielded): as `_on_torque` and `_command` after its put."""
+        self.torque_row = (k, recv_ns, send_ns)
+        self.pending = None
+        self.misses.on_time()
+        self.counters["compiled_torques"] += 1
+        self._commanded(k, sample_time, tau, 0, False, sent_ns)
+
+    # -- the tick ------------------------------------------------------------------------------
+
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         """The tick's SAMPLE and τ(k) read inline (JointReader: decode's values) to their handlers
-        while ticking() (tested inline); anything else through Node.handle (decode, on_message)."""
+        while ticking() (tested inline); anything else through Node.handle (decode, on_message).
+        Then, with the compiled tick path, whether it may take the next messages."""
+        self._handle(key, payload, recv_ns)
+        if self.tick_path is not None:
+            self._arm_tick_path()
+
+    def _handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         if key == self.sample_key:
             if len(payload) == self._sample_size:
                 tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
@@ -166,12 +277,17 @@ class JointLoop(RoleNode):
             self.sample_row = (k, st, recv_ns, send_ns)  # recorded with the command (_command)
         else:
             self.rec.sample(k, st, recv_ns, send_ns)
+        self._sampled(k, st, recv_ns)
+        if not self.with_dynamics:
+            self._command(wire_k, sample_time, sim_time, st.tau_ijc, 0, k)
+
+    def _sampled(self, k: int, st: JointState, recv_ns: int) -> None:
+        """Row k's sample, received at recv_ns, is handled: counted; a tracking error beyond
+        the limit asks for a safe stop."""
         self.counters["samples"] += 1
         self.misses.sampled(recv_ns)
         if abs(st.q_d - st.q) > self.runtime.tracking_error_limit:
             self._raise_fault("tracking_error", k, error=round(abs(st.q_d - st.q), 6))
-        if not self.with_dynamics:
-            self._command(wire_k, sample_time, sim_time, st.tau_ijc, 0, k)
 
     def _on_torque(self, wire_k: int, sim_time: float, send_ns: int, tau: float, recv_ns: int) -> None:
         """τ(wire_k) for this joint, N·m, with the header's sim_time (s) and send_ns, received at
@@ -240,10 +356,17 @@ class JointLoop(RoleNode):
         sim_time += self.command_latency
         self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
         self.yield_cpu()  # the other joints' τ, the plant: before the records
-        if k is None:
-            return
+        if k is not None:
+            self._commanded(k, sample_time, tau, flags, saturated, now)
+
+    def _commanded(
+        self, k: int, sample_time: float, tau: float, flags: int, saturated: bool, sent_ns: int
+    ) -> None:
+        """Row k's command τ (N·m, with its flags, sent at sent_ns) is out: recorded with the
+        row's sample and τ arrival; then LIVE of the row if due."""
+        assert self.rec is not None
         fallback = bool(flags & FLAG_FALLBACK)
-        self._write_rows((k, tau, fallback, saturated, now))
+        self._write_rows((k, tau, fallback, saturated, sent_ns))
         if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
             misses = self.counters["deadline_misses"]
             live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)

@@ -89,6 +89,10 @@ class SegmentTable:
         a = 2 * c2 + tau * (6 * c3 + tau * (12 * c4 + tau * 20 * c5))
         return q, v, a
 
+    def piece(self) -> tuple[float, float, float, tuple[float, ...] | None, tuple[float, float, float]]:
+        """The piece of the last `evaluate` (or the first), as `_piece_at` gives it."""
+        return self._piece
+
     def _piece_at(
         self, t: float
     ) -> tuple[float, float, float, tuple[float, ...] | None, tuple[float, float, float]]:

@@ -46,6 +46,7 @@ from bus.transports.transport import (
     Callback,
     InboxClaim,
     Publisher,
+    RawInbox,
     Subscribers,
     Subscription,
     Transport,
@@ -313,6 +314,10 @@ class LinkRouter(Transport):
         its links needs a thread of its own (CAN links keep their receive threads anyway)."""
         claims = [c for t in dict.fromkeys(self.links.values()) if (c := t.claim_receive()) is not None]
         return claims[0] if len(claims) == 1 else None
+
+    def raw_inbox(self) -> RawInbox | None:
+        inboxes = [r for t in dict.fromkeys(self.links.values()) if (r := t.raw_inbox()) is not None]
+        return inboxes[0] if len(inboxes) == 1 else None
 
     def _close(self) -> None:
         for t in dict.fromkeys(self.links.values()):  # links of one namespace share a transport

@@ -44,6 +44,7 @@ from bus.transports.transport import (
     Callback,
     InboxClaim,
     Publisher,
+    RawInbox,
     Subscribers,
     Subscription,
     Transport,
@@ -161,6 +162,15 @@ class MqPublisher(Publisher):
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
 
+    def descriptor(self) -> int | None:
+        """The mq descriptor of this publisher's one receiver's inbox, O_NONBLOCK (a tick path
+        that sends itself: joint_controllers.tick_path); None if it is reliable, has several
+        receivers, or its one's inbox is not there (yet)."""
+        if self.blocking or self._closed or len(self.targets) != 1:
+            return None
+        queue = self.targets[0] if self.targets[0] is not None else self._reopen(0)
+        return None if queue is None else int(queue.mqd)
+
     def _reopen(self, i: int) -> Any:
         """Target i's inbox, opened now if its owner has created it since; None if it has not
         (yet), or has gone: then a counted drop."""
@@ -270,6 +280,12 @@ class MqTransport(Transport):
             return False
         except self._gone:
             return None  # unlinked and closed under us: the transport is closing
+        self.dispatch(message)
+        return True
+
+    def dispatch(self, message: bytes) -> None:
+        """Run the subscriptions one inbox message (the key, a NUL, the payload) matches, in the
+        calling thread (an empty key: a wake-up, nothing to run)."""
         key_bytes, sep, payload = message.partition(b"\0")
         single = self._single.get(key_bytes)
         if single is not None:  # the key's one subscription, called here: two frames less a message
@@ -283,7 +299,6 @@ class MqTransport(Transport):
             matched = self._subs.matched_bytes(key_bytes)
             if matched is not None and len(matched[1]) == 1 and len(self._single) < MAX_MATCH_CACHE:
                 self._single[key_bytes] = (matched[0], matched[1][0].callback)
-        return True
 
     def wake(self) -> None:
         """Make a wait in receive_one return now (a control-plane handler moved the node's
@@ -307,6 +322,14 @@ class MqTransport(Transport):
             self._rx.join(timeout=2 * RECEIVE_TIMEOUT_S + 1.0)
             self._rx = None
         return self.receive_one, self.wake
+
+    def raw_inbox(self) -> RawInbox | None:
+        """This node's inbox as its descriptor, its message size and `dispatch`, for a loop that
+        reads the queue itself (joint_controllers.tick_path); None without an inbox. Only once
+        the inbox is claimed (claim_receive): no other thread may read it."""
+        if self._inbox is None or self._rx is not None:
+            return None
+        return self._inbox.mqd, self._inbox.max_message_size, self.dispatch
 
     def stats(self, link: str | None = None) -> dict[str, Any]:
         """{"link": "mq:NAMESPACE", "drops": {receiver: sends dropped on a full inbox}} of `link`

@@ -52,6 +52,10 @@ Callback = Callable[[str, bytes], None]
 InboxClaim = tuple[Callable[[float], bool | None], Callable[[], None]]
 """``callback(key, payload)``: the concrete key of the sample and its payload."""
 
+#: (descriptor, message size, dispatch) of a same-host inbox read by the node's own code:
+#: Transport.raw_inbox
+RawInbox = tuple[int, int, Callable[[bytes], None]]
+
 _C = TypeVar("_C", bound="_Closeable")
 
 
@@ -440,6 +444,13 @@ class Transport(ABC):
         up to timeout s for one message and runs its callbacks in the calling thread (True: one
         came, False: none, None: closed); wake() makes a waiting receive_one return, from any
         thread. None (the default): callbacks run in the transport's own threads."""
+        return None
+
+    def raw_inbox(self) -> RawInbox | None:
+        """(descriptor, message size, dispatch) of the claimed same-host inbox (claim_receive),
+        for a node that reads it itself and hands dispatch(message) what it does not handle
+        (bus.transports.mq_transport). None (the default): no such inbox, or its messages must
+        pass through this transport's own callbacks (faults)."""
         return None
 
     @abstractmethod
