@@ -112,9 +112,8 @@ class Node(RoleHooks):
 
         Direct dispatch (the default): the handler runs at once in the transport's callback
         thread, under the node's lock: no hand-off to another thread on the tick path (each
-        costs a wake-up: CPU and latency per message). Nodes with
-        `use_inbox` (the supervisor) get the messages queued for their own loop instead.
-        """
+        costs a wake-up: CPU and latency per message). Nodes with `use_inbox` (the supervisor)
+        get the messages queued for their own loop instead."""
         if self.use_inbox:
             inbox = self.inbox
 
@@ -161,22 +160,18 @@ class Node(RoleHooks):
     # -- the loop ------------------------------------------------------------------------------
 
     def serve(self) -> None:
-        """Run until FINALIZED: handlers run as messages arrive; this thread runs on_timeout
-        at the times `next_timeout()` asks for (spinning the last `spin_below` seconds).
-
-        A node whose tick messages come into one same-host inbox (Transport.claim_receive)
-        waits on that inbox itself, with the time to its next deadline as the timeout, and runs
-        their handlers in this thread: one wake-up of one thread per message, and none at a
-        deadline that a message has moved away. The control plane's handlers still run in the
-        transport's threads (under the lock) and wake this wait when they move the deadline
-        earlier."""
+        """Run until FINALIZED: handlers run as messages arrive; this thread runs on_timeout at
+        the times `next_timeout()` asks for (spinning the last `spin_below` seconds). A node
+        whose tick messages come into one same-host inbox (Transport.claim_receive) waits on it
+        itself (`own_receive`) until its next deadline and runs their handlers in this thread
+        (one wake-up of one thread a message); the control plane's run in the transport's
+        threads (under the lock) and wake this wait when they move the deadline earlier."""
         self._heartbeat.start()
         self.publish_status()
         claim = self.transport.claim_receive() if not self.use_inbox else None
         if claim is not None:
-            claim = self.own_receive(claim)
             try:
-                self._serve_inbox(*claim)
+                self._serve_inbox(*self.own_receive(claim))
             finally:
                 self._heartbeat.stop(join=True)
             return
@@ -233,8 +228,7 @@ class Node(RoleHooks):
             self._serve_thread = -1
 
     def own_receive(self, claim: InboxClaim) -> InboxClaim:
-        """The (receive_one, wake) serve() waits with on the claimed inbox: the transport's
-        (`claim`), or a node's own (joint_controllers.loop: its compiled tick path)."""
+        """serve()'s (receive_one, wake) on the claimed inbox: the transport's, or the node's own."""
         return claim
 
     def next_deadline(self) -> float:

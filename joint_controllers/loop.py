@@ -1,8 +1,10 @@
 """A joint board's tick (joint_controllers.node describes it): the SAMPLE and τ(k) handlers,
 the fallback at the deadline, the command out, the warm start's ticks.
 
-`JointLoop` is the process shell's base (as plant_sim.loop's PlantLoop is the plant's):
-joint_controllers.node.JointNode adds the lifecycle's handlers and the messages off the tick
+`JointLoop` is the process shell's base (as plant_sim.loop's PlantLoop is the plant's), over
+`JointOutputs` (the command out, its records, LIVE, the fault):
+joint_controllers.compiled_loop.CompiledJointLoop adds the compiled tick path where it applies,
+joint_controllers.node.JointNode the lifecycle's handlers and the messages off the tick
 (segments, the start tick, lockstep's LOST). The tick's two messages come in through `handle`
 read inline (bus.wire.messages.JointReader: one unpack, no call, nothing built), everything else
 through Node.handle's decode.
@@ -11,32 +13,25 @@ through Node.handle's decode.
 from __future__ import annotations
 
 import math
-import os
 import time
 from typing import Any
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import RoleNode, State, latest_start_tick
-from bus.transports.mq_transport import MqPublisher
-from bus.transports.transport import InboxClaim, Transport
+from bus.transports.transport import Publisher, Transport
 from bus.wire.messages import (
     ALL_JOINTS,
-    COMMAND_INLINE,
-    COMMAND_TAG,
     FLAG_FALLBACK,
     FLAG_SATURATED,
     JOINT_LIVE_DECIMATION,
     SAMPLE_TAG,
-    STATE_INLINE,
-    STATE_TAG,
     TORQUE_TAG,
     JointReader,
     KeySpace,
     encode_command,
     encode_joint_state,
 )
-from joint_controllers import tick_path
-from joint_controllers.controller import JointController, JointState, new_state
+from joint_controllers.controller import JointController, JointState
 from joint_controllers.misses import MissRow, PlantSchedule
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
@@ -44,16 +39,6 @@ from joint_controllers.warm_start import WarmStart
 
 _ACTIVE = State.ACTIVE  # (a module constant: an Enum member's lookup costs ~0.1 µs a message)
 
-if (tick_path.SAMPLE_SIZE, tick_path.TORQUE_SIZE, tick_path.STATE_SIZE, tick_path.COMMAND_SIZE) != (
-    JointReader(0).sample.size,
-    JointReader(0).torque.size,
-    STATE_INLINE.size,
-    COMMAND_INLINE.size,
-):
-    raise ImportError(
-        "joint_controllers.tick_path's message layouts are not bus.wire.messages': rebuild it "
-        "(bash deploy/setup.sh) after a change to the wire format, and change both together"
-    )
 
 #: what a joint counts (besides bus.node's drops), zeroed at each configure
 JOINT_COUNTERS = (
@@ -73,7 +58,70 @@ JOINT_COUNTERS = (
 )
 
 
-class JointLoop(RoleNode):
+class JointOutputs(RoleNode):
+    """A joint's outputs, below its tick (JointLoop): the COMMAND to its amplifier, the row it
+    records with it, LIVE, and the fault that asks for a safe stop. The attributes are
+    JointLoop's (set up in its __init__ and _new_run)."""
+
+    joint: int
+    controller: JointController | None
+    rec: JointRecorder | None
+    command_pub: Publisher
+    command_latency: float
+    joint_live_every: int
+    sample_row: tuple[int, JointState, int, int] | None
+    torque_row: tuple[int, int, int] | None
+    fault: dict[str, Any] | None
+
+    def _raise_fault(self, kind: str, k: int, **detail: Any) -> None:
+        """Ask the supervisor for a safe stop (once per run): a STATUS with "fault" at once."""
+        if self.fault is None:
+            self.fault = {"kind": kind, "joint": self.joint + 1, "tick": k, **detail}
+            self.publish_status(**self.status_extra())
+
+    def _command(
+        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int, k: int | None = None
+    ) -> None:
+        """COMMAND τ (clamped to the limit) for wire tick wire_k. Of row k (wire tick k + base):
+        recorded, then LIVE of the row if due; k None (a warm-start tick): nothing recorded."""
+        assert self.controller is not None and self.rec is not None
+        limit = self.controller.tau_max
+        if -limit <= tau <= limit:  # (the controller's torque_command, inline: a call less)
+            saturated = False
+        else:  # beyond the limit, or not finite (NaN, ±inf: 0.0, never to an amplifier)
+            tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
+            flags |= FLAG_SATURATED
+        now = time.monotonic_ns()
+        sim_time += self.command_latency
+        self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
+        self.yield_cpu()  # the other joints' τ, the plant: before the records
+        if k is not None:
+            self._commanded(k, sample_time, tau, flags, saturated, now)
+
+    def _commanded(
+        self, k: int, sample_time: float, tau: float, flags: int, saturated: bool, sent_ns: int
+    ) -> None:
+        """Row k's command τ (N·m, with its flags, sent at sent_ns) is out: recorded with the
+        row's sample and τ arrival; then LIVE of the row if due."""
+        assert self.rec is not None
+        fallback = bool(flags & FLAG_FALLBACK)
+        self._write_rows((k, tau, fallback, saturated, sent_ns))
+        if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
+            misses = self.counters["deadline_misses"]
+            live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
+            self.live_pub.put(live)
+
+    def _write_rows(self, command: tuple[int, float, bool, bool, int] | None = None) -> None:
+        """Record the pending tick's sample and τ arrival, held while its command was due (with
+        the dynamics server, a joint's records wait until its command is out: on the tick's path
+        they would hold up the joints and the dynamics server queued behind this joint's CPU),
+        and `command` (k, τ, fallback, saturated, sent_ns) if given (JointRecorder.rows)."""
+        assert self.rec is not None
+        self.rec.rows(self.sample_row, self.torque_row, command)
+        self.sample_row = self.torque_row = None
+
+
+class JointLoop(JointOutputs):
     """Joint `joint` (0-based): its tick on the bus. The run's scheme, n_ticks and label are
     set by the lifecycle (JointNode.on_configure)."""
 
@@ -109,8 +157,6 @@ class JointLoop(RoleNode):
         self.controller: JointController | None = None
         self.rec: JointRecorder | None = None
         self.counters.update(dict.fromkeys(JOINT_COUNTERS, 0))
-        self.tick_path: tick_path.TickPath | None = None  # realtime over a same-host inbox (own_receive)
-        self._tick_path_pubs: tuple[MqPublisher, MqPublisher] | None = None  # its state's and command's
         self._new_run()
 
     def _new_run(self) -> None:
@@ -126,110 +172,15 @@ class JointLoop(RoleNode):
         self.torque_row: tuple[int, int, int] | None = None
         self.fault: dict[str, Any] | None = None
 
-    def _raise_fault(self, kind: str, k: int, **detail: Any) -> None:
-        """Ask the supervisor for a safe stop (once per run): a STATUS with "fault" at once."""
-        if self.fault is None:
-            self.fault = {"kind": kind, "joint": self.joint + 1, "tick": k, **detail}
-            self.publish_status(**self.status_extra())
-
     # -- the tick ------------------------------------------------------------------------------
 
     def ticking(self) -> bool:
         """ACTIVE with a controller and records: the tick's messages are handled (else ignored)."""
         return self.state is _ACTIVE and self.controller is not None and self.rec is not None
 
-    # -- the compiled tick path (joint_controllers.tick_path) -------------------------------------
-
-    def own_receive(self, claim: InboxClaim) -> InboxClaim:
-        """Realtime over a same-host inbox that the node may read itself (Transport.raw_inbox: no
-        faults on it), with the state and the command each to one same-host inbox: the compiled
-        tick path waits on the inbox, and takes the steady ticks' messages itself; else `claim`."""
-        raw = self.transport.raw_inbox()
-        state_pub, command_pub = self.state_pub, self.command_pub
-        if raw is None or not self.realtime:
-            return claim
-        if not (isinstance(state_pub, MqPublisher) and isinstance(command_pub, MqPublisher)):
-            return claim
-        inbox, message_size, dispatch = raw
-        self._tick_path_pubs = state_pub, command_pub
-        self.tick_path = tick_path.TickPath(
-            self, self.joint, inbox, message_size, dispatch,
-            self.sample_key.encode(), self.torque_key.encode(), SAMPLE_TAG, TORQUE_TAG,
-            state_pub.prefix[:-1], (state_pub.link, state_pub.names[0]), STATE_TAG,
-            command_pub.prefix[:-1], (command_pub.link, command_pub.names[0]), COMMAND_TAG,
-            state_pub.transport.count_drop,
-        )  # fmt: skip
-        self._arm_tick_path()
-        return self.tick_path.receive, claim[1]
-
-    def _arm_tick_path(self) -> None:
-        """Arm the compiled tick path for the steady ticks (CT, RCT; ticking; the warm start's
-        base named; the filter steady; both receivers' inboxes open), with the trajectory's piece
-        of the last tick; else disarm it. Under the node's lock, after each message the Python
-        path handled (`handle`): each may change any of these."""
-        path, pubs, controller = self.tick_path, self._tick_path_pubs, self.controller
-        if path is None or pubs is None:
-            return
-        base = self.warm_start.base
-        steady = controller.estimator.steady_step() if controller is not None else None
-        state_queue, command_queue = pubs[0].descriptor(), pubs[1].descriptor()
-        if (
-            not self.ticking()
-            or controller is None
-            or not self.with_dynamics
-            or base is None
-            or steady is None
-            or state_queue is None
-            or command_queue is None
-        ):
-            path.disarm()
-            return
-        x, gain, T, half_T2 = steady
-        path.arm(
-            state_queue, command_queue, base, self.n_ticks, self.sim.settle_ticks, self.sim.period,
-            controller.segments.piece(), x, gain, T, half_T2,
-            controller.scheme.accel_law, controller.kp, controller.kv, controller.tau_max,
-            self.state_latency, self.command_latency, self.yield_cpu is os.sched_yield,
-        )  # fmt: skip
-
-    def after_fast_sample(
-        self, k: int, wire_k: int, sample_time: float, sim_time: float, send_ns: int, recv_ns: int,
-        t: float, q: float, q_hat: float, v_hat: float, q_d: float, v_d: float, a_d: float, u: float,
-    ) -> None:  # fmt: skip
-        """The rest of a sample that the compiled path took (its state is out, the CPU yielded):
-        as `_on_sample` after its put."""
-        assert self.controller is not None
-        st = new_state(JointState, (k, t, q, q_hat, v_hat, q_d, v_d, a_d, u, self.controller.J * u))
-        self.controller.last = st
-        self.last_k = k
-        self.pending_overdue = self.schedule.overdue(send_ns, sample_time)
-        self.pending = (k, sample_time, sim_time, recv_ns + self.torque_wait_ns)
-        self.sample_row = (k, st, recv_ns, send_ns)
-        self.counters["compiled_samples"] += 1
-        self._sampled(k, st, recv_ns)
-
-    def after_fast_torque(
-        self, k: int, wire_k: int, sample_time: float, recv_ns: int, send_ns: int, tau: float, sent_ns: int
-    ) -> None:
-        """The rest of a τ(k) that the compiled path took (its command is out, unflagged; the CPU
-        yielded): as `_on_torque` and `_command` after its put."""
-        self.torque_row = (k, recv_ns, send_ns)
-        self.pending = None
-        self.misses.on_time()
-        self.counters["compiled_torques"] += 1
-        self._commanded(k, sample_time, tau, 0, False, sent_ns)
-
-    # -- the tick ------------------------------------------------------------------------------
-
     def handle(self, key: str, payload: bytes, recv_ns: int) -> None:
         """The tick's SAMPLE and τ(k) read inline (JointReader: decode's values) to their handlers
-        while ticking() (tested inline); anything else through Node.handle (decode, on_message).
-        Then, with the compiled tick path, whether it may take the next messages."""
-        self._handle(key, payload, recv_ns)
-        if self.tick_path is not None:
-            self._arm_tick_path()
-
-    def _handle(self, key: str, payload: bytes, recv_ns: int) -> None:
+        while ticking() (tested inline); anything else through Node.handle (decode, on_message)."""
         if key == self.sample_key:
             if len(payload) == self._sample_size:
                 tag, joint, k, sample_time, sim_time, send_ns, q, v = self._read_sample(payload)
@@ -339,47 +290,6 @@ class JointLoop(RoleNode):
             self._raise_fault("deadline_misses", k, consecutive=self.misses.consecutive)
         at = max(sample_sim_time, sample_time + self.deadlines.torque_wait)  # the deadline's sim time
         self._command(k + base, sample_time, at, float(self.rec["tau_ijc"][k]), FLAG_FALLBACK, k)
-
-    def _command(
-        self, wire_k: int, sample_time: float, sim_time: float, tau: float, flags: int, k: int | None = None
-    ) -> None:
-        """COMMAND τ (clamped to the limit) for wire tick wire_k. Of row k (wire tick k + base):
-        recorded, then LIVE of the row if due; k None (a warm-start tick): nothing recorded."""
-        assert self.controller is not None and self.rec is not None
-        limit = self.controller.tau_max
-        if -limit <= tau <= limit:  # (the controller's torque_command, inline: a call less)
-            saturated = False
-        else:  # beyond the limit, or not finite (NaN, ±inf: 0.0, never to an amplifier)
-            tau, saturated = self.controller.torque_command(tau)  # τ from here on: the one sent
-            flags |= FLAG_SATURATED
-        now = time.monotonic_ns()
-        sim_time += self.command_latency
-        self.command_pub.put(encode_command(self.joint, wire_k, sample_time, sim_time, now, tau, flags))
-        self.yield_cpu()  # the other joints' τ, the plant: before the records
-        if k is not None:
-            self._commanded(k, sample_time, tau, flags, saturated, now)
-
-    def _commanded(
-        self, k: int, sample_time: float, tau: float, flags: int, saturated: bool, sent_ns: int
-    ) -> None:
-        """Row k's command τ (N·m, with its flags, sent at sent_ns) is out: recorded with the
-        row's sample and τ arrival; then LIVE of the row if due."""
-        assert self.rec is not None
-        fallback = bool(flags & FLAG_FALLBACK)
-        self._write_rows((k, tau, fallback, saturated, sent_ns))
-        if self.live_pub is not None and k % self.joint_live_every == 0:  # after the command: off its path
-            misses = self.counters["deadline_misses"]
-            live = self.rec.live(self.joint, k, sample_time, time.monotonic_ns(), saturated, fallback, misses)
-            self.live_pub.put(live)
-
-    def _write_rows(self, command: tuple[int, float, bool, bool, int] | None = None) -> None:
-        """Record the pending tick's sample and τ arrival, held while its command was due (with
-        the dynamics server, a joint's records wait until its command is out: on the tick's path
-        they would hold up the joints and the dynamics server queued behind this joint's CPU),
-        and `command` (k, τ, fallback, saturated, sent_ns) if given (JointRecorder.rows)."""
-        assert self.rec is not None
-        self.rec.rows(self.sample_row, self.torque_row, command)
-        self.sample_row = self.torque_row = None
 
     def _warm_sample(
         self, wire_k: int, sample_time: float, sim_time: float, q: float, v: float, recv_ns: int

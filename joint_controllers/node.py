@@ -50,13 +50,13 @@ from bus.model.config import Scheme
 from bus.node import State, warm_start_tick
 from bus.wire.control_plane import Control
 from bus.wire.messages import LostMsg, Message, MessageType, SampleMsg, SegmentMsg, TorqueMsg
+from joint_controllers.compiled_loop import CompiledJointLoop
 from joint_controllers.controller import JointController
-from joint_controllers.loop import JointLoop
 from joint_controllers.records import JointRecorder
 from joint_controllers.trajectory import TrajectorySegments
 
 
-class JointNode(JointLoop):
+class JointNode(CompiledJointLoop):
     """Joint `joint` (0-based) as a bus node: the lifecycle and the messages off the tick (the
     tick itself: joint_controllers.loop.JointLoop)."""
 

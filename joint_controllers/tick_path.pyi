@@ -14,6 +14,7 @@ class TickPath:
     def __init__(
         self,
         node: Any,
+        active: Any,
         joint: int,
         inbox: int,
         message_size: int,

@@ -53,6 +53,10 @@ from libc.string cimport memcmp, memcpy
 from posix.time cimport CLOCK_MONOTONIC, CLOCK_REALTIME, clock_gettime, timespec
 from cpython.bytes cimport PyBytes_AS_STRING, PyBytes_FromStringAndSize, PyBytes_GET_SIZE
 
+import logging
+
+log = logging.getLogger(__name__)
+
 
 cdef extern from "<mqueue.h>" nogil:
     ctypedef int mqd_t
@@ -113,14 +117,15 @@ cdef inline int64_t monotonic_ns() noexcept nogil:
 
 
 cdef class TickPath:
-    """Joint `joint`'s compiled tick path (module docstring) on its inbox (an mq descriptor,
+    """Joint `joint`'s compiled tick path (module docstring) while `node` (the JointLoop) is in
+    state `active` (State.ACTIVE), on its inbox (an mq descriptor,
     `inbox`, and its message size), handing what it does not take to `dispatch(message)`, the
     transport's. `node` is the JointLoop: its `_lock` is held while a message is handled here,
     and its after-hooks run after each fast message. Keys are the links' keys as the queues carry
     them (UTF-8, then a NUL). A put into a full inbox is counted by `count_drop(*state_drop)`
     (`*command_drop`): the transport's count, by link and receiver."""
 
-    cdef object node, dispatch, acquire, release, count_drop
+    cdef object node, active, dispatch, acquire, release, count_drop
     cdef object after_sample, after_torque
     cdef mqd_t inbox, state_queue, command_queue
     cdef char *buffer
@@ -150,7 +155,7 @@ cdef class TickPath:
         self.buffer = NULL
 
     def __init__(
-        self, node, int joint, int inbox, size_t message_size, dispatch,
+        self, node, active, int joint, int inbox, size_t message_size, dispatch,
         bytes sample_key, bytes torque_key, int sample_tag, int torque_tag,
         bytes state_key, tuple state_drop, int state_tag,
         bytes command_key, tuple command_drop, int command_tag,
@@ -158,7 +163,7 @@ cdef class TickPath:
     ):
         if len(state_key) + 1 > MAX_PREFIX or len(command_key) + 1 > MAX_PREFIX:
             raise ValueError("a key longer than the tick path's room for it")
-        self.node, self.joint, self.inbox, self.dispatch = node, joint, inbox, dispatch
+        self.node, self.active, self.joint, self.inbox, self.dispatch = node, active, joint, inbox, dispatch
         self.acquire, self.release = node._lock.acquire, node._lock.release
         self.after_sample, self.after_torque = node.after_fast_sample, node.after_fast_torque
         self.buffer = <char *>malloc(message_size)
@@ -250,16 +255,27 @@ cdef class TickPath:
         return True
 
     cdef bint _locked_sample(self, const char *payload, int64_t recv_ns) except -1:
+        """The sample taken here (True), or to be handed on (False): under the node's lock, armed
+        and the node ACTIVE (a state that changed without a message, as on the supervisor's
+        silence, ends the fast path as it ends the Python path's). An exception from the
+        after-hook is logged, as the transport logs its callbacks' (the message was taken)."""
         self.acquire()
         try:
-            return self.armed and self._sample(payload, recv_ns)
+            return self.armed and self.node.state is self.active and self._sample(payload, recv_ns)
+        except Exception:
+            log.exception("joint%d: the compiled tick path's sample failed", self.joint + 1)
+            return True
         finally:
             self.release()
 
     cdef bint _locked_torque(self, const char *payload, int64_t recv_ns) except -1:
+        """τ(k) taken here, or to be handed on: as `_locked_sample`."""
         self.acquire()
         try:
-            return self.armed and self._torque(payload, recv_ns)
+            return self.armed and self.node.state is self.active and self._torque(payload, recv_ns)
+        except Exception:
+            log.exception("joint%d: the compiled tick path's τ(k) failed", self.joint + 1)
+            return True
         finally:
             self.release()
 

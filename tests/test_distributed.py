@@ -169,6 +169,11 @@ def test_realtime_run_completes_counts_its_misses_and_reaps_everything(tmp_path)
     for hop in ("sample", "command", "sample_to_applied"):
         assert summary["latency_us"][hop]["n"] > 0
     assert set(summary["cpu_s"]) == {"supervisor", "plant", "dynamics", *(f"joint{j}" for j in range(1, 7))}
+    # over the same-host queues (the realtime default) each joint's compiled tick path took ticks
+    assert summary["links"]["fieldbus"] == summary["links"]["wiring"] == "mq"
+    for j in range(1, 7):
+        counters = summary["counters"][f"joint{j}"]
+        assert counters["compiled_samples"] > 0 and counters["compiled_torques"] > 0, counters
     run = read_mcap(run_dir / "timeseries.mcap")["CT3"]
     assert np.isfinite(run["q"]).all()
     assert not ddarm_processes_with(str(run_dir))

@@ -151,3 +151,17 @@ def test_the_compiled_path_sends_and_records_what_the_python_path_does():
     for name in ("samples", "stale_samples", "bad_torques", "deadline_misses", "late_torques"):
         assert counters_c[name] == counters_py[name], name
     assert counters_c["stale_samples"] == 1 and counters_c["bad_torques"] == 1
+
+
+def test_faults_on_a_link_keep_the_python_path_so_they_act():
+    """A faulted link's messages must pass the injector's callbacks: no raw inbox under faults."""
+    from bus.transports.faults import with_faults
+
+    ns = "tickpathfaults"
+    mq = MqTransport(TransportConfig(mq_link=f"mq:{ns}", mq_node="joint1"), ("fieldbus", "wiring"))
+    try:
+        assert mq.claim_receive() is not None and mq.raw_inbox() is not None
+        faulty = with_faults(mq, {"wiring": {"drop": 0.5}}, 0, "joint1", "realtime", PERIOD)
+        assert faulty is not mq and faulty.raw_inbox() is None
+    finally:
+        mq.close()

@@ -168,7 +168,9 @@ class MqPublisher(Publisher):
         receivers, or its one's inbox is not there (yet)."""
         if self.blocking or self._closed or len(self.targets) != 1:
             return None
-        queue = self.targets[0] if self.targets[0] is not None else self._reopen(0)
+        if self.targets[0] is None:  # (opened now if it is there; not yet is no drop: nothing was sent)
+            self.targets[0] = self.transport.queue_to(self.names[0], False)
+        queue = self.targets[0]
         return None if queue is None else int(queue.mqd)
 
     def _reopen(self, i: int) -> Any:
