@@ -25,7 +25,8 @@ import numpy as np
 
 from bus.model.config import RuntimeConfig, Scheme, SimConfig
 from bus.node import RoleNode, State, TableRecorder, warm_start_tick
-from bus.transports.transport import Transport
+from bus.transports.mq_transport import MqPublisher
+from bus.transports.transport import InboxClaim, Publisher, Transport
 from bus.wire import messages as wire
 from bus.wire.control_plane import Control
 from bus.wire.messages import (
@@ -47,6 +48,7 @@ from dynamics_server.tick_codec import (
     STATE_SIZE,
     TORQUE_SIZE,
     StateFiler,
+    StateInbox,
     TickSlot,
     TorqueEncoder,
 )
@@ -89,12 +91,22 @@ class DynamicsNode(RoleNode):
         self.slots: dict[int, TickSlot] = {}  # the ticks open, by wire tick (the filer fills them)
         self.filer = StateFiler(self.slots, STATE_TAG, LATENCY_NOT_MEASURED)
         self.encoder = TorqueEncoder(wire.PROTOCOL_VERSION, MessageType.TORQUE, wire.ALL_JOINTS)
+        self.torque_direct = False  # τ(k) put by the encoder itself (realtime over the queues: on_configure)
+        self.state_inbox: StateInbox | None = (
+            None  # the compiled inbox (realtime over the queues: own_receive)
+        )
         self.spare: list[TickSlot] = []  # slots to reuse
         self.last = TickSlot()  # the slot of the last tick computed: its inputs (held for a lost state)
         self.newest_computed = -1  # wire tick of the newest τ sent
         self.rec: TableRecorder | None = None
         self.counters.update(
-            computed=0, budget_misses=0, incomplete=0, stray=0, lost_inputs=0, stale_inputs=0
+            computed=0,
+            budget_misses=0,
+            incomplete=0,
+            stray=0,
+            lost_inputs=0,
+            stale_inputs=0,
+            compiled_states=0,
         )
         # τ(k)'s simulated send time is its inputs' + the torque hop's latency + a slow Marinco's
         # time; that time is spent busy (ns) in realtime
@@ -116,13 +128,39 @@ class DynamicsNode(RoleNode):
         self.rec = TableRecorder(self.n_ticks, DYNAMICS_FIELDS, TABLE_ORDER)
         self.row_struct, _ = self.rec.packer(ROW_FIELDS)  # (at offset 0: the row's first fields)
         self.base = 0 if self.runtime.clock == "lockstep" else None
-        for c in ("computed", "budget_misses", "incomplete", "stray", "lost_inputs", "stale_inputs"):
+        for c in (
+            "computed",
+            "budget_misses",
+            "incomplete",
+            "stray",
+            "lost_inputs",
+            "stale_inputs",
+            "compiled_states",
+        ):
             self.counters[c] = 0
         self.last.inputs[:] = 0.0
+        self.torque_direct = self.runtime.clock == "realtime" and send_directly(self.torque_pub, self.encoder)
+        if self.state_inbox is not None:
+            self.state_inbox.taken = 0
+
+    def own_receive(self, claim: InboxClaim) -> InboxClaim:
+        """Realtime over a same-host inbox the node may read itself (Transport.raw_inbox: no
+        faults on it): the compiled StateInbox waits on it and files the states; else `claim`."""
+        raw = self.transport.raw_inbox()
+        if raw is None or self.runtime.clock != "realtime":
+            return claim
+        inbox, message_size, dispatch = raw
+        stem = self.keys.joint_state(0).rsplit("/", 1)[0] + "/"
+        self.state_inbox = StateInbox(
+            self.filer, self, _ACTIVE, self._lock, self._compute, inbox, message_size, dispatch, stem.encode()
+        )
+        return self.state_inbox.receive, claim[1]
 
     def on_deactivate(self, body: Control) -> None:
         self.spare += self.slots.values()  # no input is filed after the run
         self.slots.clear()
+        if self.state_inbox is not None:
+            self.counters["compiled_states"] = self.state_inbox.taken  # (the states filed there)
         if self.rec is not None:
             self._fill_parts(self.rec)
             self.send_telemetry(
@@ -219,7 +257,10 @@ class DynamicsNode(RoleNode):
         sim_time = slot.sim_time + self.torque_delay
         payload = self.encoder.encode(k, slot.sample_time, sim_time, send_ns, tau, send_ns - t0)
         compute_ns = _now_ns() - t0  # inverse dynamics + encode
-        self.torque_pub.put(payload)
+        if self.torque_direct:
+            self.encoder.send()  # (the payload just encoded)
+        else:
+            self.torque_pub.put(payload)
         publish_ns = time.monotonic_ns()
         self.yield_cpu()  # the joints' τ handlers on this CPU: before the records
         del self.slots[k]
@@ -275,3 +316,15 @@ class DynamicsNode(RoleNode):
             if self.base is not None and 0 <= old - self.base < self.n_ticks:
                 self.rec.keep(("state_latency_ns",), (old - self.base, partial.latency_ns))
             self.spare.append(partial)
+
+
+def send_directly(pub: Publisher, encoder: TorqueEncoder) -> bool:
+    """With τ(k)'s publisher to the six joints' same-host inboxes, all open: the encoder set to
+    put each TORQUE itself (TorqueEncoder.send_to: no Python on the way), True; else False (the
+    publisher puts it)."""
+    queues = pub.descriptors() if isinstance(pub, MqPublisher) else None
+    if not isinstance(pub, MqPublisher) or queues is None:
+        return False
+    receivers = tuple((pub.link, name) for name in pub.names)
+    encoder.send_to(pub.prefix[:-1], queues, receivers, pub.transport.count_drop)
+    return True

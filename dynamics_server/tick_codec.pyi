@@ -1,5 +1,8 @@
 """Types of dynamics_server.tick_codec (compiled from tick_codec.pyx)."""
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 STATE_SIZE: int
@@ -33,3 +36,27 @@ class TorqueEncoder:
     def encode(
         self, k: int, sample_time: float, sim_time: float, send_ns: int, tau: np.ndarray, compute_ns: int
     ) -> bytes: ...
+    def send_to(
+        self,
+        key: bytes,
+        queues: tuple[int, ...],
+        receivers: tuple[tuple[str, str], ...],
+        count_drop: Callable[[str, str], None],
+    ) -> None: ...
+    def send(self) -> None: ...
+
+class StateInbox:
+    taken: int
+    def __init__(
+        self,
+        filer: StateFiler,
+        node: Any,
+        active: Any,
+        lock: Any,
+        compute: Callable[[int, int], None],
+        inbox: int,
+        message_size: int,
+        dispatch: Callable[[bytes], None],
+        state_stem: bytes,
+    ) -> None: ...
+    def receive(self, timeout: float) -> bool | None: ...

@@ -90,7 +90,9 @@ class CompiledJointLoop(JointLoop):
             return
         base = self.warm_start.base
         steady = controller.estimator.steady_step() if controller is not None else None
-        state_queue, command_queue = pubs[0].descriptor(), pubs[1].descriptor()
+        state_queues, command_queues = pubs[0].descriptors(), pubs[1].descriptors()
+        state_queue = state_queues[0] if state_queues is not None and len(state_queues) == 1 else None
+        command_queue = command_queues[0] if command_queues is not None and len(command_queues) == 1 else None
         if (
             not self.ticking()
             or controller is None

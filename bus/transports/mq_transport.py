@@ -162,16 +162,19 @@ class MqPublisher(Publisher):
             except ValueError as e:  # too long for the queue's message size
                 raise BusError(f"mq: {self.key}: {len(message)} bytes: {e}") from e
 
-    def descriptor(self) -> int | None:
-        """The mq descriptor of this publisher's one receiver's inbox, O_NONBLOCK (a tick path
-        that sends itself: joint_controllers.tick_path); None if it is reliable, has several
-        receivers, or its one's inbox is not there (yet)."""
-        if self.blocking or self._closed or len(self.targets) != 1:
+    def descriptors(self) -> tuple[int, ...] | None:
+        """The mq descriptors of this publisher's receivers' inboxes, in `names`' order,
+        O_NONBLOCK (a tick path that sends itself: joint_controllers.tick_path,
+        dynamics_server.tick_codec); None if it is reliable or closed, or an inbox is not there
+        (yet: nothing was sent, so no drop is counted)."""
+        if self.blocking or self._closed:
             return None
-        if self.targets[0] is None:  # (opened now if it is there; not yet is no drop: nothing was sent)
-            self.targets[0] = self.transport.queue_to(self.names[0], False)
-        queue = self.targets[0]
-        return None if queue is None else int(queue.mqd)
+        for i, queue in enumerate(self.targets):
+            if queue is None:
+                self.targets[i] = self.transport.queue_to(self.names[i], False)
+        if any(queue is None for queue in self.targets):
+            return None
+        return tuple(int(queue.mqd) for queue in self.targets)
 
     def _reopen(self, i: int) -> Any:
         """Target i's inbox, opened now if its owner has created it since; None if it has not
