@@ -11,10 +11,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -r requirements.lock
-# the dynamics server's compiled tick path (dynamics_server/tick_codec.pyx) is built here, in place
+# the compiled tick paths (dynamics_server/tick_codec.pyx, joint_controllers/tick_path.pyx) are built
+# here, in place
 if ! command -v "${CC:-cc}" >/dev/null || ! .venv/bin/python -c 'import os, sys, sysconfig
 sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))'; then
-    echo "deploy/setup.sh: building dynamics_server/tick_codec.pyx needs a C compiler (${CC:-cc}) and" \
+    echo "deploy/setup.sh: building the compiled tick paths (.pyx) needs a C compiler (${CC:-cc}) and" \
         "Python's headers (Python.h): e.g. apt-get install gcc python3-dev" >&2
     exit 1
 fi
